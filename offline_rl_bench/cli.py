@@ -1,0 +1,220 @@
+"""``bench``: the command line. ``bench --help`` and ``bench COMMAND --help`` explain each command.
+
+argparse (standard library) rather than typer/tyro: the commands are few, the per-algorithm
+hyperparameters are data (TOML), not Python signatures, and ``--set key=value`` reaches every
+field of every algorithm without generating flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tomllib
+from pathlib import Path
+
+from offline_rl_bench.errors import BenchError, ConfigError
+from offline_rl_bench.paths import ALGORITHMS_DIR
+
+
+def _csv(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def load_preset(name: str) -> dict:
+    with open(ALGORITHMS_DIR / "presets.toml", "rb") as f:
+        presets = tomllib.load(f)
+    if name not in presets:
+        raise ConfigError(f"unknown preset '{name}'; known: {', '.join(presets)} (algorithms/presets.toml)")
+    return presets[name]
+
+
+def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
+    """``--set key=v`` applies to every algorithm that has the field; ``--set algo.key=v`` to one."""
+    import dataclasses
+
+    from offline_rl_bench.algos import get_algo
+    from offline_rl_bench.core.config import parse_override
+
+    per = {a: {} for a in algos}
+    for item in items:
+        key, value = parse_override(item)
+        if "." in key:
+            algo, key = key.split(".", 1)
+            if algo not in per:
+                raise ConfigError(f"--set {item}: '{algo}' is not among --algo {','.join(algos)}")
+            per[algo][key] = value  # an unknown field is reported by the config resolver
+            continue
+        hit = False
+        for a in algos:
+            if key in {f.name for f in dataclasses.fields(get_algo(a).Config)}:
+                per[a][key] = value
+                hit = True
+        if not hit:
+            raise ConfigError(f"--set {item}: no algorithm among {','.join(algos)} has a field '{key}' "
+                              f"(`bench list --fields ALGO` lists them)")
+    return per
+
+
+def cmd_run(args) -> int:
+    import torch
+
+    from offline_rl_bench.algos import get_algo
+    from offline_rl_bench.data.registry import default_task, get_task, load_path, load_task
+    from offline_rl_bench.progress import console, progress_bar
+    from offline_rl_bench.report.summary import print_summary
+    from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    algos = _csv(args.algo)
+    for a in algos:
+        get_algo(a)
+    seeds = [int(s) for s in _csv(args.seeds)]
+    preset = load_preset(args.preset)
+    protocol = Protocol(
+        steps=args.steps or preset["steps"],
+        eval_every=args.eval_every or preset["eval_every"],
+        eval_episodes=args.eval_episodes or preset["eval_episodes"],
+        log_every=args.log_every or preset["log_every"],
+    )
+    overrides = split_overrides(args.set or [], algos)
+    if args.dataset:
+        ds, env_id = load_path(args.dataset, args.env)
+        task_name = args.task or Path(args.dataset).name.removesuffix(".hdf5")
+    else:
+        task = get_task(args.task or default_task())
+        ds = load_task(task, progress=not args.no_progress)
+        env_id, task_name = task.gym_id, task.id
+    console.print(f"[bold]dataset[/] {ds.source} ({ds.kind}, {len(ds):,} transitions, env {env_id})")
+    if ds.meta.get("dropped_transitions"):
+        console.print(f"  the file has no next_observations: {ds.meta['dropped_transitions']} timeout "
+                      f"transitions without a successor state were dropped")
+    prov = dataset_provenance(ds)
+    runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
+                        runs_dir=Path(args.runs_dir), device=args.device, overrides=overrides[a]), prov)
+            for a in algos for s in seeds]
+    results = []
+    with progress_bar(not args.no_progress, "score") as prog:
+        for run in runs:
+            results.append(run.execute(progress=prog))
+    print_summary(results, protocol)
+    return 0
+
+
+def cmd_list(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from offline_rl_bench.algos import ALGORITHMS, get_algo
+    from offline_rl_bench.core.config import describe
+    from offline_rl_bench.data.registry import all_tasks, default_task
+
+    out = Console()
+    if args.fields:
+        t = Table(title=f"{args.fields} hyperparameters (algorithms/{args.fields}.toml)")
+        for col in ("field", "type", "meaning"):
+            t.add_column(col)
+        for name, typ, doc in describe(get_algo(args.fields).Config):
+            t.add_row(name, typ, doc)
+        out.print(t)
+        return 0
+    t = Table(title="algorithms")
+    t.add_column("name")
+    t.add_column("backbone")
+    t.add_column("summary")
+    for name, cls in ALGORITHMS.items():
+        base = next((b.name for b in cls.__mro__[1:] if getattr(b, "name", "") in ("sac", "td3")), "-")
+        t.add_row(name, base if name not in ("sac", "td3") else "(is the backbone)", (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0])
+    out.print(t)
+    t = Table(title=f"tasks (default: {default_task()})")
+    t.add_column("task", no_wrap=True)
+    t.add_column("kind")
+    t.add_column("env", no_wrap=True)
+    t.add_column("file", overflow="fold")
+    t.add_column("present")
+    for task in all_tasks():
+        present = task.path.exists()
+        how = "yes" if present else ("generated on first use" if task.suite == "replica" else "no")
+        t.add_row(task.id, task.kind, task.gym_id, str(task.path), how)
+    out.print(t)
+    with open(ALGORITHMS_DIR / "presets.toml", "rb") as f:
+        presets = tomllib.load(f)
+    t = Table(title="presets (algorithms/presets.toml)")
+    for col in ("preset", "steps", "eval_every", "eval_episodes"):
+        t.add_column(col)
+    for name, p in presets.items():
+        t.add_row(name, f"{p['steps']:,}", f"{p['eval_every']:,}", str(p["eval_episodes"]))
+    out.print(t)
+    return 0
+
+
+def cmd_data_random(args) -> int:
+    from offline_rl_bench.data.generate import make_random
+    from offline_rl_bench.data.registry import env_families, get_task
+
+    env_id = env_families().get(args.env, args.env)
+    if args.out:
+        path = Path(args.out)
+    else:
+        family = next((f for f, g in env_families().items() if g == env_id), None)
+        if family is None:
+            raise ConfigError(f"--env {args.env}: give --out for an env outside the registry")
+        path = get_task(f"{family}-random-replica").path
+    make_random(env_id, path, size=args.size, seed=args.seed, progress=not args.no_progress)
+    print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bench", description="offline-rl-bench: train, evaluate and compare offline RL algorithms.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="train and evaluate algorithms on a task or dataset, print a score table")
+    r.add_argument("--algo", default="bc,td3bc", help="comma-separated algorithms (default: bc,td3bc; `bench list`)")
+    r.add_argument("--task", help="task id, e.g. hopper-medium-v2 or hopper-random-replica (default: the registry's default)")
+    r.add_argument("--dataset", help="a D4RL-layout .hdf5 file, or a Minari dataset directory or id, instead of --task")
+    r.add_argument("--env", help="gymnasium env for --dataset (default: what the dataset says), e.g. Hopper-v4 or hopper")
+    r.add_argument("--seeds", default="0", help="comma-separated seeds (default: 0)")
+    r.add_argument("--preset", default="paper", help="protocol: paper (1M steps, default), quick, smoke")
+    r.add_argument("--steps", type=int, help="gradient steps (overrides the preset)")
+    r.add_argument("--eval-every", type=int, help="evaluate every N steps (overrides the preset)")
+    r.add_argument("--eval-episodes", type=int, help="episodes per evaluation (overrides the preset)")
+    r.add_argument("--log-every", type=int, help="write a train record every N steps")
+    r.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a hyperparameter, e.g. --set alpha=2.5 or --set td3bc.actor_lr=1e-4 (repeatable)")
+    r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
+    r.add_argument("--threads", type=int, help="torch CPU threads (use 1 when running several processes)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.set_defaults(func=cmd_run)
+
+    ls = sub.add_parser("list", help="algorithms, tasks (and which files are present), presets")
+    ls.add_argument("--fields", metavar="ALGO", help="list one algorithm's hyperparameter fields")
+    ls.set_defaults(func=cmd_list)
+
+    d = sub.add_parser("data", help="make datasets")
+    dsub = d.add_subparsers(dest="data_command", required=True)
+    dr = dsub.add_parser("random", help="collect a uniform-random-action dataset in D4RL layout (a replica)")
+    dr.add_argument("--env", default="hopper", help="env family or gymnasium id (default: hopper)")
+    dr.add_argument("--size", type=int, default=1_000_000, help="transitions (default: 1M, as D4RL)")
+    dr.add_argument("--seed", type=int, default=0)
+    dr.add_argument("--out", help="output file (default: the replica task's cache path)")
+    dr.add_argument("--no-progress", action="store_true")
+    dr.set_defaults(func=cmd_data_random)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except BenchError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: run the same command again to resume from the last checkpoint", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,111 @@
+"""The Agent base class: one optimiser, one backward pass, namespaced metrics.
+
+An agent declares its trainable parts as *owners* (``"actor"``, ``"critic"``, ``"alpha"``,
+``"behavior"`` ...), each a list of parameters with its learning rate, and computes one loss per
+owner in :meth:`losses`. A loss may only move its owner's parameters: values from other networks
+enter it detached (or, for the actor's Q term, through the critic evaluated with detached
+weights). That contract, checked by ``tests/test_contract.py``, is what lets :meth:`update` sum the
+losses and run a single backward pass and a single (foreach) Adam step.
+
+``update`` returns detached 0-dim tensors keyed ``"<part>/<name>"`` and never logs or syncs: the
+runner decides when to read them.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+
+
+class Agent(nn.Module):
+    #: Filled by subclasses; used by the registry and the CLI.
+    name: str = ""
+    Config: type = None  # type: ignore[assignment]
+
+    def __init__(self, cfg, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.cfg, self.obs_dim, self.act_dim = cfg, obs_dim, act_dim
+        self.num_updates = 0  # a Python int (no device sync); saved via get_extra_state
+        self._opt: torch.optim.Optimizer | None = None
+
+    # -- what subclasses provide -------------------------------------------------------------
+    def owners(self) -> dict[str, tuple[list[nn.Parameter], float]]:
+        """owner name -> (parameters, learning rate)."""
+        raise NotImplementedError
+
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Main-phase losses, one per owner that steps now, and metrics."""
+        raise NotImplementedError
+
+    def pretrain_losses(self, batch):
+        """Losses of the pretraining phase (extra models); only agents with pretrain_steps > 0."""
+        raise NotImplementedError
+
+    def after_step(self) -> None:
+        """Called after each optimiser step (target-network updates)."""
+
+    def policy(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic evaluation action for (normalised) observations."""
+        raise NotImplementedError
+
+    # -- shared machinery --------------------------------------------------------------------
+    @property
+    def optimizer(self) -> torch.optim.Optimizer:
+        if self._opt is None:
+            groups = [{"params": ps, "lr": lr, "name": name} for name, (ps, lr) in self.owners().items()]
+            self._opt = torch.optim.Adam(groups, foreach=True)
+        return self._opt
+
+    @property
+    def in_pretraining(self) -> bool:
+        return self.num_updates < self.cfg.pretrain_steps
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One gradient step on every loss; returns detached metrics."""
+        pre = self.in_pretraining
+        losses, metrics = self.pretrain_losses(batch) if pre else self.losses(batch)
+        opt = self.optimizer
+        opt.zero_grad(set_to_none=True)
+        sum(losses.values()).backward()
+        opt.step()
+        if not pre:
+            self.after_step()
+        self.num_updates += 1
+        return {k: v.detach() for k, v in metrics.items()}
+
+    def get_extra_state(self):
+        return {"num_updates": self.num_updates}
+
+    def set_extra_state(self, state) -> None:
+        self.num_updates = int(state["num_updates"])
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        device = next(self.parameters()).device
+        return self.policy(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+
+    def full_state(self) -> dict:
+        """Networks, targets, counters and optimiser state: everything needed to resume."""
+        return {"model": self.state_dict(), "optimizer": self.optimizer.state_dict()}
+
+    def load_full_state(self, state: dict) -> None:
+        self.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+def make_target(net: nn.Module) -> nn.Module:
+    """A frozen copy of ``net`` for Polyak-averaged targets."""
+    target = copy.deepcopy(net)
+    for p in target.parameters():
+        p.requires_grad_(False)
+    return target
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) target + tau source, over all parameters at once."""
+    t, s = list(target.parameters()), list(source.parameters())
+    torch._foreach_lerp_(t, s, tau)

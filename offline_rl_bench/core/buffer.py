@@ -1,0 +1,35 @@
+"""The dataset as tensors on the training device, with a seeded minibatch sampler."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from offline_rl_bench.data.dataset import Dataset
+from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
+
+
+class TensorBuffer:
+    """All transitions on ``device``; ``sample`` draws indices with its own torch Generator, so
+    the batch sequence depends on the seed alone and is saved / restored with the run."""
+
+    def __init__(self, dataset: Dataset, normalizer: StateNormalizer, reward: RewardTransform,
+                 device: torch.device, seed: int):
+        def t(x: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)
+
+        self.obs = t(normalizer(dataset.observations))
+        self.next_obs = t(normalizer(dataset.next_observations))
+        self.act = t(dataset.actions)
+        self.rew = t(reward(dataset.rewards))
+        # TD targets stop at true terminals only; timeouts bootstrap (see data/dataset.py).
+        self.done = t(dataset.terminals.astype(np.float32))
+        self.size = len(dataset)
+        self.device = device
+        self.generator = torch.Generator(device=device)
+        self.generator.manual_seed(seed)
+
+    def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=self.generator)
+        return {"obs": self.obs[idx], "act": self.act[idx], "rew": self.rew[idx],
+                "next_obs": self.next_obs[idx], "done": self.done[idx]}

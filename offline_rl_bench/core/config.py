@@ -1,0 +1,117 @@
+"""Hyperparameters as data: one config dataclass per algorithm (a docstring per field, in
+``metadata['doc']``), with values read from ``algorithms/<algo>.toml``.
+
+Resolution order, later wins:
+1. ``[defaults]`` of ``algorithms/<algo>.toml`` (the paper's settings, cited there);
+2. every ``[tasks."<pattern>"]`` table whose pattern matches the task id (``fnmatch``: an exact
+   id such as ``"hopper-medium-v2"`` or a glob such as ``"*-expert-v2"``), in file order;
+3. command-line overrides, ``--set key=value`` (the value is a TOML literal).
+
+Every field must be given by the TOML file: there are no hidden code defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.paths import ALGORITHMS_DIR
+
+
+def doc(text: str, **kw):
+    """A dataclass field with its documentation attached."""
+    return field(metadata={"doc": text}, **kw)
+
+
+@dataclass
+class CommonConfig:
+    hidden: list[int] = doc("Hidden layer sizes of every actor and critic MLP.")
+    batch_size: int = doc("Minibatch size.")
+    normalize_states: bool = doc("Standardise observations with the dataset's mean and std.")
+    reward_transform: str = doc("none | affine (scale * r + shift) | return_range (IQL's 1000 / return spread).")
+    reward_scale: float = doc("Scale for reward_transform = affine.")
+    reward_shift: float = doc("Shift for reward_transform = affine.")
+    pretrain_steps: int = doc("Updates of the extra models before the main phase (0: none).")
+
+
+def algo_toml(algo: str) -> Path:
+    return ALGORITHMS_DIR / f"{algo}.toml"
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """``key=value`` with value a TOML literal (``1e-4``, ``[256, 256]``, ``true``); a bare
+    word is taken as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set '{text}': expected key=value")
+    key, raw = text.split("=", 1)
+    key, raw = key.strip(), raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def _coerce(cls, name: str, value, source: str):
+    hint = typing.get_type_hints(cls)[name]
+    origin = typing.get_origin(hint) or hint
+    ok = True
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    elif origin is list:
+        ok = isinstance(value, list)
+    elif hint in (int, str, bool):
+        ok = isinstance(value, hint) and not (hint is int and isinstance(value, bool))
+    elif hint is float:
+        ok = isinstance(value, float)
+    if not ok:
+        raise ConfigError(f"{source}: field '{name}' must be {getattr(hint, '__name__', hint)}, got {value!r}")
+    return value
+
+
+def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_path: Path | None = None):
+    """Build ``cls`` from the TOML defaults, the matching task overrides and ``overrides``.
+
+    Returns ``(config, sources)`` where ``sources`` names where each field's value came from."""
+    path = toml_path or algo_toml(algo)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no hyperparameter file for algorithm '{algo}'") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    names = {f.name for f in dataclasses.fields(cls)}
+    values: dict = {}
+    sources: dict = {}
+
+    def apply(table: dict, where: str):
+        for k, v in table.items():
+            if k not in names:
+                raise ConfigError(
+                    f"{where}: unknown field '{k}' for {algo}; fields are: {', '.join(sorted(names))}"
+                )
+            values[k] = _coerce(cls, k, v, where)
+            sources[k] = where
+
+    apply(data.get("defaults", {}), f"{path} [defaults]")
+    for pattern, table in data.get("tasks", {}).items():
+        if fnmatch.fnmatchcase(task_id, pattern):
+            apply(table, f'{path} [tasks."{pattern}"]')
+    apply(overrides or {}, "--set")
+    missing = sorted(names - values.keys())
+    if missing:
+        raise ConfigError(f"{path}: [defaults] lacks field(s) {', '.join(missing)}")
+    return cls(**values), sources
+
+
+def describe(cls) -> list[tuple[str, str, str]]:
+    """(name, type, doc) for every field: what `bench list --fields ALGO` prints."""
+    hints = typing.get_type_hints(cls)
+    return [(f.name, getattr(hints[f.name], "__name__", str(hints[f.name])), f.metadata.get("doc", ""))
+            for f in dataclasses.fields(cls)]

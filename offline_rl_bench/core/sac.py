@@ -1,0 +1,124 @@
+"""Soft Actor-Critic backbone (Haarnoja et al. 2018, arXiv 1812.05905) with strategy hooks.
+
+An offline algorithm on SAC overrides one or more of:
+
+- :meth:`SACAgent.critic_target`  the Bellman target y for dataset transitions;
+- :meth:`SACAgent.critic_regulariser`  an extra critic loss (CQL's penalty, BRS's OOD term);
+- :meth:`SACAgent.actor_objective`  the actor loss;
+- :meth:`SACAgent.extra_owners` / :meth:`Agent.pretrain_losses`  extra models and their
+  pretraining phase (PBRS's behaviour policy).
+
+DEVIATION (from the sequential SAC update): critic, actor and temperature losses of a step are
+computed from the same pre-step parameters and applied with one backward pass and one Adam step;
+the actor's Q term goes through the critic with detached weights, so no actor gradient reaches the
+critic. Standard SAC steps the critic first and then evaluates the actor against the updated
+critic; here the actor sees the critic one step older (as in implementations that update the actor
+first). This removes two backward passes and two optimiser calls per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from offline_rl_bench.core.agent import Agent, make_target, soft_update
+from offline_rl_bench.core.config import CommonConfig, doc
+from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor
+
+
+@dataclass
+class SACConfig(CommonConfig):
+    gamma: float = doc("Discount factor.")
+    tau: float = doc("Polyak rate of the target critics.")
+    actor_lr: float = doc("Actor learning rate (Adam).")
+    critic_lr: float = doc("Critic learning rate (Adam).")
+    alpha_lr: float = doc("Entropy-temperature learning rate (Adam).")
+    n_critics: int = doc("Number of Q-functions; targets and the actor use their minimum.")
+    init_alpha: float = doc("Initial entropy temperature.")
+    auto_alpha: bool = doc("Tune the temperature toward target_entropy (else keep init_alpha).")
+    target_entropy: float = doc("Target entropy per action dimension, times act_dim (-1.0: SAC's -|A|).")
+    backup_entropy: bool = doc("Subtract alpha * log pi(a'|s') in the Bellman target.")
+
+
+class SACAgent(Agent):
+    name = "sac"
+    Config = SACConfig
+
+    def __init__(self, cfg: SACConfig, obs_dim: int, act_dim: int):
+        super().__init__(cfg, obs_dim, act_dim)
+        self.actor = TanhGaussianActor(obs_dim, act_dim, cfg.hidden)
+        self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics)
+        self.critic_targ = make_target(self.critic)
+        self.log_alpha = torch.nn.Parameter(torch.tensor(float(cfg.init_alpha)).log())
+        self.target_entropy = cfg.target_entropy * act_dim
+
+    # -- owners ------------------------------------------------------------------------------
+    def owners(self):
+        out = {"actor": (list(self.actor.parameters()), self.cfg.actor_lr),
+               "critic": (list(self.critic.parameters()), self.cfg.critic_lr)}
+        if self.cfg.auto_alpha:
+            out["alpha"] = ([self.log_alpha], self.cfg.alpha_lr)
+        out.update(self.extra_owners())
+        return out
+
+    def extra_owners(self) -> dict:
+        return {}
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.detach().exp()
+
+    # -- hooks -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def critic_target(self, batch) -> torch.Tensor:
+        """y = r + gamma (1 - d) [min_i Q'_i(s', a') - alpha log pi(a'|s')], a' ~ pi(s'): (B,)."""
+        next_act, next_logp = self.actor(batch["next_obs"])
+        q_next = self.critic_targ(batch["next_obs"], next_act).min(0).values
+        if self.cfg.backup_entropy:
+            q_next = q_next - self.alpha * next_logp
+        return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * q_next
+
+    def critic_regulariser(self, batch, q_data: torch.Tensor, pi_act: torch.Tensor, pi_logp: torch.Tensor):
+        """Extra critic loss (0 for plain SAC) and its metrics. ``q_data``: (E, B)."""
+        return q_data.new_zeros(()), {}
+
+    def actor_objective(self, batch, pi_act: torch.Tensor, pi_logp: torch.Tensor):
+        """SAC: E[alpha log pi(a|s) - min_i Q_i(s, a)], a ~ pi(s), critic weights detached."""
+        q_pi = self.critic(batch["obs"], pi_act, detach_params=True).min(0).values
+        return (self.alpha * pi_logp - q_pi).mean(), {"actor/q_pi": q_pi.mean()}
+
+    # -- the update --------------------------------------------------------------------------
+    def losses(self, batch):
+        y = self.critic_target(batch)  # (B,) or (E, B)
+        q = self.critic(batch["obs"], batch["act"])  # (E, B)
+        td = ((q - y) ** 2).mean(-1).sum()  # each critic's mean squared TD error, summed
+        pi_act, pi_logp = self.actor(batch["obs"])  # (B, A), (B,)
+        reg, reg_m = self.critic_regulariser(batch, q, pi_act, pi_logp)
+        actor_loss, actor_m = self.actor_objective(batch, pi_act, pi_logp)
+        losses = {"critic": td + reg, "actor": actor_loss}
+        if self.cfg.auto_alpha:
+            losses["alpha"] = -(self.log_alpha * (pi_logp.detach() + self.target_entropy)).mean()
+        losses.update(self.extra_losses(batch))
+        metrics = {
+            "critic/loss": losses["critic"],
+            "critic/td_loss": td,
+            "q/data_mean": q.mean(),
+            "q/target_mean": y.mean(),
+            "actor/loss": actor_loss,
+            "actor/entropy": -pi_logp.mean(),
+            "alpha/value": self.alpha,
+            **reg_m,
+            **actor_m,
+        }
+        return losses, metrics
+
+    def extra_losses(self, batch) -> dict:
+        """Losses of extra models trained alongside the main phase (none by default)."""
+        return {}
+
+    def after_step(self) -> None:
+        soft_update(self.critic_targ, self.critic, self.cfg.tau)
+
+    def policy(self, obs):
+        return self.actor(obs, deterministic=True)[0]

@@ -1,0 +1,89 @@
+"""TD3 backbone (Fujimoto et al. 2018, arXiv 1802.09477) with strategy hooks.
+
+Hooks: :meth:`TD3Agent.critic_target`, :meth:`TD3Agent.actor_objective`, and extra models with a
+pretraining phase, as on the SAC backbone. Critic and (every ``policy_freq`` steps) actor losses
+share one backward pass; the actor's Q term goes through the critic with detached weights.
+Targets are updated on actor steps, as in TD3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from offline_rl_bench.core.agent import Agent, make_target, soft_update
+from offline_rl_bench.core.config import CommonConfig, doc
+from offline_rl_bench.nets import DeterministicActor, EnsembleCritic
+
+
+@dataclass
+class TD3Config(CommonConfig):
+    gamma: float = doc("Discount factor.")
+    tau: float = doc("Polyak rate of the target actor and critics.")
+    actor_lr: float = doc("Actor learning rate (Adam).")
+    critic_lr: float = doc("Critic learning rate (Adam).")
+    n_critics: int = doc("Number of Q-functions; the target uses their minimum.")
+    policy_noise: float = doc("Std of the target-policy smoothing noise.")
+    noise_clip: float = doc("Clip of the target-policy smoothing noise.")
+    policy_freq: int = doc("Actor and target updates every this many critic updates.")
+
+
+class TD3Agent(Agent):
+    name = "td3"
+    Config = TD3Config
+
+    def __init__(self, cfg: TD3Config, obs_dim: int, act_dim: int):
+        super().__init__(cfg, obs_dim, act_dim)
+        self.actor = DeterministicActor(obs_dim, act_dim, cfg.hidden)
+        self.actor_targ = make_target(self.actor)
+        self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics)
+        self.critic_targ = make_target(self.critic)
+        self._actor_step = False
+
+    def owners(self):
+        return {"actor": (list(self.actor.parameters()), self.cfg.actor_lr),
+                "critic": (list(self.critic.parameters()), self.cfg.critic_lr), **self.extra_owners()}
+
+    def extra_owners(self) -> dict:
+        return {}
+
+    @torch.no_grad()
+    def critic_target(self, batch) -> torch.Tensor:
+        """y = r + gamma (1 - d) min_i Q'_i(s', clip(pi'(s') + clip(eps, -c, c), -1, 1)): (B,)."""
+        next_act = self.actor_targ(batch["next_obs"])[0]
+        noise = (torch.randn_like(next_act) * self.cfg.policy_noise).clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
+        next_act = (next_act + noise).clamp(-1.0, 1.0)
+        q_next = self.critic_targ(batch["next_obs"], next_act).min(0).values
+        return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * q_next
+
+    def actor_objective(self, batch, pi_act: torch.Tensor):
+        """TD3: -E[Q_1(s, pi(s))], critic weights detached."""
+        q_pi = self.critic(batch["obs"], pi_act, detach_params=True)[0]
+        return -q_pi.mean(), {"actor/q_pi": q_pi.mean()}
+
+    def losses(self, batch):
+        y = self.critic_target(batch)
+        q = self.critic(batch["obs"], batch["act"])  # (E, B)
+        td = ((q - y) ** 2).mean(-1).sum()
+        losses = {"critic": td}
+        metrics = {"critic/loss": td, "q/data_mean": q.mean(), "q/target_mean": y.mean()}
+        self._actor_step = (self.num_updates + 1) % self.cfg.policy_freq == 0
+        if self._actor_step:
+            pi_act = self.actor(batch["obs"])[0]
+            actor_loss, m = self.actor_objective(batch, pi_act)
+            losses["actor"] = actor_loss
+            metrics.update({"actor/loss": actor_loss, **m})
+        losses.update(self.extra_losses(batch))
+        return losses, metrics
+
+    def extra_losses(self, batch) -> dict:
+        return {}
+
+    def after_step(self) -> None:
+        if self._actor_step:
+            soft_update(self.critic_targ, self.critic, self.cfg.tau)
+            soft_update(self.actor_targ, self.actor, self.cfg.tau)
+
+    def policy(self, obs):
+        return self.actor(obs)[0]

@@ -1,0 +1,177 @@
+"""Reader and writer for the D4RL -v2 HDF5 layout, with h5py (D4RL itself does not install here).
+
+Layout (Fu et al. 2020, ``d4rl/offline_env.py``): top-level datasets ``observations (N, obs)``,
+``actions (N, act)``, ``rewards (N,)`` or ``(N, 1)``, ``terminals (N,)``, ``timeouts (N,)``,
+usually ``next_observations (N, obs)``, plus ``infos/*`` and ``metadata/*`` groups that this
+reader ignores. Arrays may be float32 or float64 (medium-replay files are float64).
+
+Unlike D4RL's ``qlearning_dataset``, which drops every transition that ends in a timeout, the
+reader keeps them: with ``next_observations`` stored, a timeout transition is a normal
+transition whose TD target bootstraps (done = terminal, not timeout). Only a file without
+``next_observations`` loses its timeout transitions, since their successor state is not in the
+file; the reader says how many it dropped (``meta['dropped_transitions']``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from offline_rl_bench.data.dataset import Dataset
+from offline_rl_bench.errors import DatasetError
+
+REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+
+# `<env>_<dataset>-v2.hdf5`, e.g. hopper_medium_replay-v2.hdf5 (D4RL's own naming).
+_FILENAME = re.compile(r"^(?P<env>[a-z0-9]+)_(?P<dataset>[a-z_]+)-(?P<version>v\d+)")
+
+
+def _open(path: Path):
+    import h5py
+
+    if not path.exists():
+        raise DatasetError(f"{path}: no such file")
+    if path.is_dir():
+        raise DatasetError(f"{path}: is a directory, expected a D4RL .hdf5 file (for a Minari dataset pass its directory with --dataset and it is detected)")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"{path}: not a readable HDF5 file (truncated, or not HDF5 at all): {e}") from None
+
+
+def _read(f, key: str, path: Path) -> np.ndarray:
+    try:
+        node = f[key]
+        return np.asarray(node[()])
+    except KeyError:
+        raise DatasetError(
+            f"{path}: missing key '{key}' (the D4RL layout needs {', '.join(REQUIRED_KEYS)}; "
+            f"this file has {', '.join(sorted(f.keys())) or 'no keys'})"
+        ) from None
+    except (OSError, ValueError, TypeError) as e:
+        raise DatasetError(f"{path}: key '{key}' cannot be read (truncated or corrupt file?): {e}") from None
+
+
+def _flat(arr: np.ndarray, key: str, path: Path) -> np.ndarray:
+    if arr.ndim == 2 and arr.shape[1] == 1:
+        arr = arr[:, 0]
+    if arr.ndim != 1:
+        raise DatasetError(f"{path}: key '{key}' has shape {arr.shape}, expected (N,) or (N, 1)")
+    return arr
+
+
+def env_from_filename(path: str | Path) -> str | None:
+    """``hopper_medium_replay-v2.hdf5`` -> ``hopper`` (the D4RL env family), else None."""
+    m = _FILENAME.match(Path(path).name)
+    return m.group("env") if m else None
+
+
+def read_d4rl(path: str | Path, kind: str = "d4rl-layout") -> Dataset:
+    path = Path(path).expanduser()
+    with _open(path) as f:
+        raw = {k: _read(f, k, path) for k in REQUIRED_KEYS}
+        has_next = "next_observations" in f
+        if has_next:
+            raw["next_observations"] = _read(f, "next_observations", path)
+        attrs = {}
+        if "metadata" in f and hasattr(f["metadata"], "attrs"):
+            attrs = {k: _attr(v) for k, v in f["metadata"].attrs.items()}
+        for k, v in f.attrs.items():
+            attrs.setdefault(k, _attr(v))
+        if "metadata/env_id" in f:
+            attrs["env_id"] = _attr(f["metadata/env_id"][()])
+
+    for key in ("rewards", "terminals", "timeouts"):
+        raw[key] = _flat(raw[key], key, path)
+    for key in ("observations", "actions") + (("next_observations",) if has_next else ()):
+        if raw[key].ndim != 2:
+            raise DatasetError(f"{path}: key '{key}' has shape {raw[key].shape}, expected (N, dim)")
+        if raw[key].dtype.kind not in "fiu":
+            raise DatasetError(f"{path}: key '{key}' has dtype {raw[key].dtype}, expected numbers")
+
+    n = raw["observations"].shape[0]
+    for key, arr in raw.items():
+        if arr.shape[0] != n:
+            raise DatasetError(
+                f"{path}: lengths don't match: '{key}' has {arr.shape[0]} rows, 'observations' has {n}"
+            )
+
+    obs = raw["observations"].astype(np.float32)
+    terminals = raw["terminals"].astype(bool)
+    timeouts = raw["timeouts"].astype(bool)
+    meta: dict = {"dropped_transitions": 0, "has_next_observations": has_next, "attrs": attrs}
+    if has_next:
+        next_obs = raw["next_observations"].astype(np.float32)
+        keep = np.ones(n, dtype=bool)
+    else:
+        # The successor of transition i is row i+1 unless the episode ended there by timeout
+        # (then row i+1 is the next episode's reset) or i is the file's last row.
+        next_obs = np.concatenate([obs[1:], obs[-1:]], axis=0)
+        keep = ~timeouts
+        keep[-1] = keep[-1] and bool(terminals[-1])
+        # A dropped timeout transition still ends its episode: move the boundary back one row.
+        ends_dropped = ~keep
+        prev = np.flatnonzero(ends_dropped) - 1
+        prev = prev[prev >= 0]
+        timeouts = timeouts.copy()
+        timeouts[prev] |= ~terminals[prev]
+        meta["dropped_transitions"] = int((~keep).sum())
+
+    env_id = attrs.get("env_id")
+    return Dataset(
+        observations=obs[keep],
+        actions=raw["actions"].astype(np.float32)[keep],
+        rewards=raw["rewards"].astype(np.float32)[keep],
+        next_observations=next_obs[keep],
+        terminals=terminals[keep],
+        timeouts=timeouts[keep],
+        source=str(path),
+        kind=str(attrs.get("dataset_kind", kind)),
+        env_id=str(env_id) if env_id else None,
+        meta=meta,
+    )
+
+
+def _attr(v):
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
+
+
+def write_d4rl(
+    path: str | Path,
+    arrays: dict[str, np.ndarray],
+    infos: dict[str, np.ndarray] | None = None,
+    metadata: dict[str, np.ndarray] | None = None,
+    attrs: dict | None = None,
+) -> Path:
+    """Write arrays in the D4RL -v2 layout. Atomic: the file appears complete or not at all.
+
+    ``arrays`` holds the top-level keys (observations, actions, rewards, next_observations,
+    terminals, timeouts); ``infos`` and ``metadata`` become the ``infos/*`` and ``metadata/*``
+    datasets; ``attrs`` become attributes of the ``metadata`` group (strings and numbers).
+    """
+    import h5py
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        for k, v in arrays.items():
+            f.create_dataset(k, data=v, compression="gzip", compression_opts=4)
+        for group, values in (("infos", infos or {}), ("metadata", metadata or {})):
+            g = f.require_group(group)
+            for k, v in values.items():
+                g.create_dataset(k, data=v)
+        g = f.require_group("metadata")
+        for k, v in (attrs or {}).items():
+            g.attrs[k] = v
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,133 @@
+"""Reader for a local Minari dataset (HDF5 storage), with h5py; Minari itself is not needed.
+
+Layout (Minari "Dataset Standards"): ``<root>/<dataset_id>/data/`` holds ``metadata.json``
+(``env_spec`` as a JSON string, serialised ``observation_space`` / ``action_space``,
+``data_format``, optional ``ref_min_score`` / ``ref_max_score``) and ``main_data.hdf5`` with one
+group ``episode_<i>`` per episode: ``observations`` (T+1 rows: the reset observation and every
+next observation), ``actions``, ``rewards``, ``terminations`` and ``truncations`` (T rows each).
+``<root>`` is ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+from offline_rl_bench.data.dataset import Dataset
+from offline_rl_bench.errors import DatasetError
+from offline_rl_bench.paths import minari_dir
+
+EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
+
+
+def resolve_minari(id_or_path: str | Path) -> Path:
+    """A Minari dataset id or directory -> the directory holding ``metadata.json``."""
+    p = Path(id_or_path).expanduser()
+    candidates = [p, p / "data"]
+    if not p.is_absolute() and not p.exists():
+        candidates += [minari_dir() / p, minari_dir() / p / "data"]
+    for c in candidates:
+        if (c / "metadata.json").is_file():
+            return c
+    raise DatasetError(
+        f"{id_or_path}: no Minari dataset here (looked for metadata.json in "
+        + ", ".join(str(c) for c in candidates)
+        + "). Set MINARI_DATASETS_PATH or pass the dataset's directory."
+    )
+
+
+def is_minari(path: str | Path) -> bool:
+    p = Path(path).expanduser()
+    return (p / "metadata.json").is_file() or (p / "data" / "metadata.json").is_file()
+
+
+def read_minari(id_or_path: str | Path) -> Dataset:
+    import h5py
+
+    data_dir = resolve_minari(id_or_path)
+    meta_path = data_dir / "metadata.json"
+    try:
+        metadata = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError(f"{meta_path}: not valid JSON: {e}") from None
+    fmt = metadata.get("data_format", "hdf5")
+    if fmt != "hdf5":
+        raise DatasetError(f"{meta_path}: data_format '{fmt}' is not supported (only 'hdf5')")
+    env_id = None
+    spec = metadata.get("env_spec")
+    if spec:
+        try:
+            env_id = (json.loads(spec) if isinstance(spec, str) else spec).get("id")
+        except (json.JSONDecodeError, AttributeError):
+            raise DatasetError(f"{meta_path}: 'env_spec' is not a JSON env spec") from None
+
+    main = data_dir / "main_data.hdf5"
+    if not main.is_file():
+        raise DatasetError(f"{main}: no such file (a Minari hdf5 dataset keeps its episodes there)")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next", "act", "rew", "term", "trunc")}
+    try:
+        f = h5py.File(main, "r")
+    except OSError as e:
+        raise DatasetError(f"{main}: not a readable HDF5 file (truncated, or not HDF5 at all): {e}") from None
+    with f:
+        names = [k for k in f.keys() if re.fullmatch(r"episode_\d+", k)]
+        if not names:
+            raise DatasetError(f"{main}: no 'episode_<i>' groups")
+        for name in sorted(names, key=lambda s: int(s.split("_")[1])):
+            g = f[name]
+            ep = {}
+            for key in EPISODE_KEYS:
+                if key not in g:
+                    raise DatasetError(f"{main}: missing key '{name}/{key}'")
+                if not hasattr(g[key], "shape"):
+                    raise DatasetError(
+                        f"{main}: '{name}/{key}' is a group (dict or tuple space); only Box spaces are supported"
+                    )
+                try:
+                    ep[key] = np.asarray(g[key][()])
+                except (OSError, ValueError) as e:
+                    raise DatasetError(f"{main}: '{name}/{key}' cannot be read: {e}") from None
+            t = len(ep["actions"])
+            if ep["observations"].shape[0] != t + 1:
+                raise DatasetError(
+                    f"{main}: lengths don't match in '{name}': 'observations' has "
+                    f"{ep['observations'].shape[0]} rows, expected {t + 1} (actions + 1)"
+                )
+            for key in ("rewards", "terminations", "truncations"):
+                if ep[key].reshape(-1).shape[0] != t:
+                    raise DatasetError(
+                        f"{main}: lengths don't match in '{name}': '{key}' has "
+                        f"{ep[key].reshape(-1).shape[0]} rows, 'actions' has {t}"
+                    )
+            obs = ep["observations"].reshape(t + 1, -1)
+            parts["obs"].append(obs[:-1])
+            parts["next"].append(obs[1:])
+            parts["act"].append(ep["actions"].reshape(t, -1))
+            parts["rew"].append(ep["rewards"].reshape(-1))
+            term = ep["terminations"].reshape(-1).astype(bool)
+            trunc = ep["truncations"].reshape(-1).astype(bool)
+            if t and not (term[-1] or trunc[-1]):
+                trunc[-1] = True  # an episode cut by the collector: treat its end as a timeout
+            parts["term"].append(term)
+            parts["trunc"].append(trunc & ~term)
+
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    return Dataset(
+        observations=cat["obs"].astype(np.float32),
+        actions=cat["act"].astype(np.float32),
+        rewards=cat["rew"].astype(np.float32),
+        next_observations=cat["next"].astype(np.float32),
+        terminals=cat["term"],
+        timeouts=cat["trunc"],
+        source=str(data_dir),
+        kind="minari",
+        env_id=env_id,
+        meta={
+            "dataset_id": metadata.get("dataset_id"),
+            "ref_min_score": metadata.get("ref_min_score"),
+            "ref_max_score": metadata.get("ref_max_score"),
+        },
+    )

@@ -1,0 +1,148 @@
+"""The task registry (``datasets/tasks.toml``) and the one reference-score table
+(``datasets/ref_scores.csv``), plus ``load_dataset`` for a task id or a path."""
+
+from __future__ import annotations
+
+import csv
+import functools
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from offline_rl_bench.data.d4rl import env_from_filename, read_d4rl
+from offline_rl_bench.data.dataset import Dataset, check_fits_env
+from offline_rl_bench.data.minari import is_minari, read_minari
+from offline_rl_bench.errors import ConfigError, DatasetError
+from offline_rl_bench.paths import DATASETS_DIR, cache_dir, d4rl_dir
+
+
+@functools.cache
+def _registry() -> dict:
+    with open(DATASETS_DIR / "tasks.toml", "rb") as f:
+        return tomllib.load(f)
+
+
+@functools.cache
+def ref_scores() -> dict[str, tuple[float, float]]:
+    """env family -> (REF_MIN_SCORE, REF_MAX_SCORE), from D4RL's ``d4rl/infos.py``."""
+    with open(DATASETS_DIR / "ref_scores.csv", newline="") as f:
+        return {r["env"]: (float(r["ref_min_score"]), float(r["ref_max_score"])) for r in csv.DictReader(f)}
+
+
+def default_task() -> str:
+    return _registry()["default_task"]
+
+
+def env_families() -> dict[str, str]:
+    """env family (``hopper``) -> gymnasium id (``Hopper-v4``)."""
+    return {name: e["gym_id"] for name, e in _registry()["envs"].items()}
+
+
+def family_of(env_id: str) -> str | None:
+    """``Hopper-v4`` / ``Hopper-v5`` / ``hopper`` -> ``hopper``; None if not a known family."""
+    base = env_id.split("-")[0].lower()
+    return base if base in env_families() else None
+
+
+@dataclass(frozen=True)
+class Task:
+    id: str
+    env: str  # family, e.g. "hopper"
+    dataset: str  # e.g. "medium-replay"
+    suite: str  # "d4rl" or "replica"
+    gym_id: str
+
+    @property
+    def path(self) -> Path:
+        if self.suite == "d4rl":
+            version = _registry()["suites"]["d4rl"]["version"]
+            return d4rl_dir() / f"{self.env}_{self.dataset.replace('-', '_')}-{version}.hdf5"
+        return cache_dir() / "replicas" / f"{self.env}_{self.dataset.replace('-', '_')}-replica.hdf5"
+
+    @property
+    def kind(self) -> str:
+        return "d4rl" if self.suite == "d4rl" else "replica"
+
+
+def all_tasks() -> list[Task]:
+    reg = _registry()
+    out = []
+    for suite, spec in reg["suites"].items():
+        suffix = spec["version"] if suite == "d4rl" else "replica"
+        for env, gym_id in env_families().items():
+            for ds in spec["datasets"]:
+                out.append(Task(f"{env}-{ds}-{suffix}", env, ds, suite, gym_id))
+    return out
+
+
+def get_task(task_id: str) -> Task:
+    for t in all_tasks():
+        if t.id == task_id:
+            return t
+    near = [t.id for t in all_tasks() if t.env in task_id or t.dataset in task_id][:6]
+    raise ConfigError(
+        f"unknown task '{task_id}'. Known tasks look like hopper-medium-v2 (D4RL) or "
+        f"hopper-random-replica (generated here)"
+        + (f"; close matches: {', '.join(near)}" if near else "")
+        + ". `bench list` shows them all."
+    )
+
+
+def load_task(task: Task, generate: bool = True, progress: bool = True) -> Dataset:
+    """Read a task's dataset. A missing D4RL file is an error that says where it looked;
+    a missing replica is generated when the suite knows how (``generate``)."""
+    path = task.path
+    if not path.exists():
+        if task.suite == "replica" and generate:
+            from offline_rl_bench.data.generate import make_replica
+
+            make_replica(task, path, progress=progress)
+        elif task.suite == "d4rl":
+            raise DatasetError(
+                f"task {task.id}: dataset file not found at {path} "
+                f"(looked in $D4RL_DATASET_DIR, else ~/.d4rl/datasets). D4RL files cannot be "
+                f"downloaded on this machine: copy {path.name} there, or set D4RL_DATASET_DIR "
+                f"to the folder that holds it, or run on any D4RL-layout file with "
+                f"`bench run --dataset PATH --env {task.gym_id}`, or on a replica made here: "
+                f"`bench run --task {task.env}-random-replica`. No other dataset is substituted."
+            )
+        else:
+            raise DatasetError(f"task {task.id}: replica not found at {path}")
+    ds = read_d4rl(path, kind=task.kind)
+    ds.kind = task.kind
+    ds.env_id = task.gym_id
+    check_fits_env(ds, task.gym_id)
+    return ds
+
+
+def resolve_env(dataset: Dataset, env: str | None) -> str:
+    """The gymnasium env for a dataset given by path: ``--env`` wins, then what the file says."""
+    if env:
+        return env_families().get(env, env)  # `hopper` -> Hopper-v4; a gymnasium id as given
+    if dataset.env_id:
+        return dataset.env_id
+    fam = env_from_filename(dataset.source)
+    if fam and fam in env_families():
+        return env_families()[fam]
+    raise DatasetError(
+        f"{dataset.source}: the file does not say which env it belongs to; pass --env "
+        f"(for example --env Hopper-v4)"
+    )
+
+
+def load_path(path: str | Path, env: str | None = None) -> tuple[Dataset, str]:
+    """Read a D4RL-layout file or a Minari dataset (directory or id) and check it fits its env."""
+    p = Path(path).expanduser()
+    if is_minari(p) or (not p.exists() and not p.suffix):
+        ds = read_minari(path)
+    else:
+        ds = read_d4rl(p)
+    env_id = resolve_env(ds, env)
+    check_fits_env(ds, env_id)
+    ds.env_id = env_id
+    return ds, env_id
+
+
+def ref_scores_for(env_id: str) -> tuple[float, float] | None:
+    fam = family_of(env_id)
+    return ref_scores().get(fam) if fam else None

@@ -1,0 +1,61 @@
+"""The one evaluation loop: a deterministic policy for N episodes in a gymnasium vector env.
+
+Episode i is reset with seed ``seed + i``, so every evaluation of every run sees the same N
+start states. All N episodes run side by side in one ``SyncVectorEnv`` (one policy forward pass
+per step for all of them); an env whose episode ended is ignored until the rest finish.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from offline_rl_bench.envs import make_vec_env
+from offline_rl_bench.eval.scores import normalized_score
+
+#: Evaluation seeds start here, far from training seeds.
+EVAL_SEED = 10_000
+
+
+def evaluate(
+    policy: Callable[[np.ndarray], np.ndarray],
+    env_id: str,
+    episodes: int,
+    seed: int = EVAL_SEED,
+    obs_transform: Callable[[np.ndarray], np.ndarray] | None = None,
+    max_envs: int = 10,
+) -> dict:
+    """Returns ``{"returns", "lengths", "return_mean", "return_std", "score_mean", "score_std"}``
+    (scores are D4RL-normalised x 100, None when the env has no reference scores)."""
+    returns, lengths = [], []
+    done_eps = 0
+    while done_eps < episodes:
+        n = min(max_envs, episodes - done_eps)
+        env = make_vec_env(env_id, n)
+        try:
+            obs, _ = env.reset(seed=[seed + done_eps + i for i in range(n)])
+            active = np.ones(n, dtype=bool)
+            ret = np.zeros(n)
+            length = np.zeros(n, dtype=int)
+            while active.any():
+                x = obs_transform(obs) if obs_transform else obs
+                act = np.clip(policy(x.astype(np.float32)), -1.0, 1.0)
+                obs, rew, term, trunc, _ = env.step(act)
+                ret += np.where(active, rew, 0.0)
+                length += active
+                active &= ~(term | trunc)
+        finally:
+            env.close()
+        returns += ret.tolist()
+        lengths += length.tolist()
+        done_eps += n
+    scores = normalized_score(env_id, returns)
+    return {
+        "returns": returns,
+        "lengths": lengths,
+        "return_mean": float(np.mean(returns)),
+        "return_std": float(np.std(returns)),
+        "score_mean": None if scores is None else float(np.mean(scores)),
+        "score_std": None if scores is None else float(np.std(scores)),
+    }

@@ -1,0 +1,16 @@
+"""Networks shared by every algorithm: MLPs, vectorised ensembles, actors, critics."""
+
+from offline_rl_bench.nets.actors import DeterministicActor, GaussianPolicy, TanhGaussianActor
+from offline_rl_bench.nets.critics import EnsembleCritic, ValueNet
+from offline_rl_bench.nets.layers import MLP, EnsembleLinear, EnsembleMLP
+
+__all__ = [
+    "MLP",
+    "EnsembleLinear",
+    "EnsembleMLP",
+    "EnsembleCritic",
+    "ValueNet",
+    "TanhGaussianActor",
+    "GaussianPolicy",
+    "DeterministicActor",
+]

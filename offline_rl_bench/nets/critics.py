@@ -1,0 +1,42 @@
+"""Q and V networks."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from offline_rl_bench.nets.layers import MLP, EnsembleMLP
+
+
+class EnsembleCritic(nn.Module):
+    """E Q-functions in one module: ``Q(s, a) -> (E, B)``.
+
+    ``obs`` and ``act`` are ``(B, d)``; extra leading dims are flattened, so
+    ``(K, B, d)`` sampled actions give ``(E, K, B)`` values in one pass.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], n_critics: int = 2):
+        super().__init__()
+        self.net = EnsembleMLP(obs_dim + act_dim, 1, hidden, n_critics)
+        self.n_critics = n_critics
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        lead = act.shape[:-1]
+        if obs.shape[:-1] != lead:
+            obs = obs.expand(*lead, obs.shape[-1])
+        x = torch.cat([obs, act], dim=-1).reshape(-1, obs.shape[-1] + act.shape[-1])
+        q = self.net(x, detach_params)  # (E, prod(lead), 1)
+        return q.view(self.n_critics, *lead)
+
+
+class ValueNet(nn.Module):
+    """V(s) -> (B,)."""
+
+    def __init__(self, obs_dim: int, hidden: Sequence[int]):
+        super().__init__()
+        self.net = MLP(obs_dim, 1, hidden)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)

@@ -1,0 +1,75 @@
+"""MLP and the vectorised ensemble linear layer.
+
+``EnsembleLinear`` holds E independent linear layers as one ``(E, in, out)`` weight, so all E
+critics of an agent run as one batched matmul (``torch.baddbmm``) and take one optimiser step,
+instead of E separate modules, E forward passes and E backward passes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+
+class MLP(nn.Module):
+    """``in -> hidden... -> out`` with ReLU between layers (none after the last)."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int], activation=nn.ReLU):
+        super().__init__()
+        dims = [in_dim, *hidden]
+        layers: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:], strict=True):
+            layers += [nn.Linear(a, b), activation()]
+        layers.append(nn.Linear(dims[-1], out_dim))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class EnsembleLinear(nn.Module):
+    """E linear layers in one module: ``(E, B, in) -> (E, B, out)``; a ``(B, in)`` input is
+    shared by all members. Each member is initialised like ``nn.Linear``."""
+
+    def __init__(self, in_dim: int, out_dim: int, ensemble: int):
+        super().__init__()
+        self.in_dim, self.out_dim, self.ensemble = in_dim, out_dim, ensemble
+        bound = 1.0 / math.sqrt(in_dim)
+        self.weight = nn.Parameter(torch.empty(ensemble, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(ensemble, 1, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        w, b = (self.weight.detach(), self.bias.detach()) if detach_params else (self.weight, self.bias)
+        if x.dim() == 2:
+            # (B, in) shared by all members: one matmul against the (in, E*out) stacked weight.
+            out = x @ w.permute(1, 0, 2).reshape(self.in_dim, -1)
+            return out.view(x.shape[0], self.ensemble, self.out_dim).transpose(0, 1) + b
+        return torch.baddbmm(b, x, w)
+
+    def extra_repr(self) -> str:
+        return f"in={self.in_dim}, out={self.out_dim}, ensemble={self.ensemble}"
+
+
+class EnsembleMLP(nn.Module):
+    """E MLPs evaluated together: ``(B, in)`` or ``(E, B, in)`` -> ``(E, B, out)``.
+
+    ``detach_params=True`` evaluates the same function with the weights cut from autograd: the
+    actor's loss then sends gradients through the critic's input but never into its weights,
+    which lets the backbone sum all losses and take a single backward pass.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int], ensemble: int):
+        super().__init__()
+        dims = [in_dim, *hidden, out_dim]
+        self.layers = nn.ModuleList(EnsembleLinear(a, b, ensemble) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        self.ensemble = ensemble
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(x, detach_params)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x

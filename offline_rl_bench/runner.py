@@ -1,0 +1,270 @@
+"""Train and evaluate one (algorithm, dataset, seed) run in its own folder, resumably.
+
+``runs/<task>/<algo>/seed<k>/`` holds:
+
+- ``config.json``: algorithm, effective hyperparameters (and which file/table set each one),
+  protocol, dataset provenance (path, sha256, kind), env, device, library versions;
+- ``transforms.json``: the state normaliser and reward transform fitted on the dataset;
+- ``metrics.jsonl``: one JSON record per line, ``{"type": "train" | "eval", "step": ...}``,
+  appended and flushed as they happen;
+- ``checkpoint.pt``: written atomically after every evaluation.
+
+Running again on an existing folder resumes from the checkpoint: records after the checkpoint's
+step are dropped first (they are recomputed identically), so no record is duplicated or lost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from offline_rl_bench import __version__
+from offline_rl_bench.algos import get_algo
+from offline_rl_bench.core.buffer import TensorBuffer
+from offline_rl_bench.core.config import resolve
+from offline_rl_bench.data.dataset import Dataset, file_sha256
+from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
+from offline_rl_bench.errors import ConfigError, RunError
+from offline_rl_bench.eval import evaluate, final_score
+
+#: Fields of config.json that must match for a folder to be resumed (steps may grow).
+_MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256")
+
+
+@dataclass
+class Protocol:
+    steps: int
+    eval_every: int
+    eval_episodes: int
+    log_every: int
+
+
+@dataclass
+class RunSpec:
+    algo: str
+    task: str
+    seed: int
+    dataset: Dataset
+    env_id: str
+    protocol: Protocol
+    runs_dir: Path = Path("runs")
+    device: str = "cpu"
+    overrides: dict = field(default_factory=dict)
+
+    @property
+    def out(self) -> Path:
+        return Path(self.runs_dir) / self.task / self.algo / f"seed{self.seed}"
+
+
+def resolve_device(device: str) -> torch.device:
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__})")
+    try:
+        return torch.device(device)
+    except RuntimeError as e:
+        raise ConfigError(f"--device {device}: {e}") from None
+
+
+def read_records(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    out = []
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if line:
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    break  # a line cut by a crash: everything after it is dropped on resume
+    return out
+
+
+def _jsonable(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None if math.isnan(v) else str(v)
+    return v
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def dataset_provenance(ds: Dataset) -> dict:
+    return {"path": ds.source, "sha256": file_sha256(ds.source) if Path(ds.source).exists() else None,
+            "kind": ds.kind, **ds.summary(), "dropped_transitions": ds.meta.get("dropped_transitions", 0)}
+
+
+class Run:
+    def __init__(self, spec: RunSpec, provenance: dict | None = None):
+        self.spec = spec
+        self.Algo = get_algo(spec.algo)
+        self.cfg, self.sources = resolve(self.Algo.Config, spec.algo, spec.task, spec.overrides)
+        self.device = resolve_device(spec.device)
+        self.out = spec.out
+        prov = provenance or dataset_provenance(spec.dataset)
+        p = spec.protocol
+        self.config = {
+            "algo": spec.algo,
+            "task": spec.task,
+            "seed": spec.seed,
+            "env_id": spec.env_id,
+            "steps": p.steps,
+            "eval_every": p.eval_every,
+            "eval_episodes": p.eval_episodes,
+            "log_every": p.log_every,
+            "hparams": dataclasses.asdict(self.cfg),
+            "hparam_sources": self.sources,
+            "dataset": prov,
+            "dataset_sha256": prov["sha256"],
+            "dataset_kind": prov["kind"],
+            "device": str(self.device),
+            "versions": {
+                "offline_rl_bench": __version__, "torch": torch.__version__, "numpy": np.__version__,
+                "python": platform.python_version(), **_lib_versions(),
+            },
+        }
+
+    # -- folder ------------------------------------------------------------------------------
+    @property
+    def metrics_path(self) -> Path:
+        return self.out / "metrics.jsonl"
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def _check_existing(self) -> None:
+        path = self.out / "config.json"
+        if not path.exists():
+            return
+        old = json.loads(path.read_text())
+        diff = [k for k in _MUST_MATCH if old.get(k) != self.config.get(k)]
+        if diff:
+            raise RunError(
+                f"{self.out}: this run folder holds a run with a different {', '.join(diff)}; "
+                f"it is not overwritten. Use another --runs-dir, or delete the folder to start again."
+            )
+
+    def eval_records(self) -> list[dict]:
+        return [r for r in read_records(self.metrics_path) if r.get("type") == "eval"]
+
+    # -- training ----------------------------------------------------------------------------
+    def execute(self, progress=None, on_eval=None) -> dict:
+        spec, cfg, p = self.spec, self.cfg, self.spec.protocol
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._check_existing()
+        torch.manual_seed(spec.seed)
+        np.random.seed(spec.seed)
+        ds = spec.dataset
+        normalizer = StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states)
+        reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
+        agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
+        buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed)
+        total = cfg.pretrain_steps + p.steps
+
+        if self.ckpt_path.exists():
+            ckpt = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+            agent.load_full_state(ckpt["agent"])
+            buffer.generator.set_state(ckpt["buffer_rng"])
+            torch.set_rng_state(ckpt["torch_rng"])
+            if self.device.type == "cuda" and ckpt.get("cuda_rng") is not None:
+                torch.cuda.set_rng_state(ckpt["cuda_rng"])
+            keep = [r for r in read_records(self.metrics_path) if r["update"] <= agent.num_updates]
+            tmp = self.metrics_path.with_name("metrics.jsonl.tmp")
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in keep))
+            os.replace(tmp, self.metrics_path)
+        elif self.metrics_path.exists():
+            self.metrics_path.unlink()  # records without a checkpoint cannot be continued
+        _write_json_atomic(self.out / "config.json", self.config)
+        _write_json_atomic(self.out / "transforms.json",
+                           {"state_normalizer": normalizer.to_dict(), "reward_transform": reward.to_dict()})
+
+        def eval_policy(obs):
+            return agent.act(obs)
+
+        scores = [r["score_mean"] if r["score_mean"] is not None else r["return_mean"] for r in self.eval_records()]
+        task_id = None
+        if progress is not None:
+            task_id = progress.add_task(f"{spec.algo} {spec.task} s{spec.seed}", total=total,
+                                        completed=agent.num_updates,
+                                        score=f"score {scores[-1]:.1f}" if scores else "score --")
+        log = open(self.metrics_path, "a")
+        t0, n0 = time.perf_counter(), agent.num_updates
+        try:
+            while agent.num_updates < total:
+                metrics = agent.update(buffer.sample(cfg.batch_size))
+                n = agent.num_updates
+                main_step = n - cfg.pretrain_steps
+                pre = main_step <= 0
+                if n % p.log_every == 0 or (pre and main_step == 0):
+                    rate = (n - n0) / max(time.perf_counter() - t0, 1e-9)
+                    rec = {"type": "train", "step": max(main_step, 0), "update": n,
+                           "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2),
+                           **{k: _jsonable(float(v)) for k, v in metrics.items()}}
+                    log.write(json.dumps(rec) + "\n")
+                    log.flush()
+                if pre and main_step == 0:
+                    self._checkpoint(agent, buffer, 0)
+                if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
+                    ev = evaluate(eval_policy, spec.env_id, p.eval_episodes, obs_transform=normalizer)
+                    rec = {"type": "eval", "step": main_step, "update": n, **ev}
+                    log.write(json.dumps(rec) + "\n")
+                    log.flush()
+                    scores.append(ev["score_mean"] if ev["score_mean"] is not None else ev["return_mean"])
+                    self._checkpoint(agent, buffer, main_step)
+                    if on_eval:
+                        on_eval(self, rec)
+                if task_id is not None:
+                    progress.update(task_id, completed=n,
+                                    score=f"score {scores[-1]:.1f}" if scores else "score --")
+        finally:
+            log.close()
+            if task_id is not None:
+                progress.update(task_id, visible=True)
+        return self.result()
+
+    def _checkpoint(self, agent, buffer, main_step: int) -> None:
+        state = {
+            "agent": agent.full_state(),
+            "buffer_rng": buffer.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state() if self.device.type == "cuda" else None,
+            "main_step": main_step,
+        }
+        tmp = self.ckpt_path.with_name("checkpoint.pt.tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.ckpt_path)
+
+    def result(self) -> dict:
+        evals = self.eval_records()
+        score_key = "score_mean" if evals and evals[-1].get("score_mean") is not None else "return_mean"
+        return {
+            "algo": self.spec.algo, "task": self.spec.task, "seed": self.spec.seed,
+            "steps": evals[-1]["step"] if evals else 0,
+            "final_score": final_score([e[score_key] for e in evals]) if evals else float("nan"),
+            "final_return": final_score([e["return_mean"] for e in evals]) if evals else float("nan"),
+            "normalized": score_key == "score_mean",
+            "out": str(self.out),
+        }
+
+
+def _lib_versions() -> dict:
+    out = {}
+    for mod in ("gymnasium", "mujoco", "h5py"):
+        try:
+            out[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - versions are informational
+            out[mod] = None
+    return out
