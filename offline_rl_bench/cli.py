@@ -108,6 +108,7 @@ def cmd_list(args) -> int:
     from offline_rl_bench.algos import ALGORITHMS, get_algo
     from offline_rl_bench.core.config import describe
     from offline_rl_bench.data.registry import all_tasks, default_task
+    from offline_rl_bench.paths import cache_dir, d4rl_dir
 
     out = Console()
     if args.fields:
@@ -130,13 +131,15 @@ def cmd_list(args) -> int:
     t.add_column("task", no_wrap=True)
     t.add_column("kind")
     t.add_column("env", no_wrap=True)
-    t.add_column("file", overflow="fold")
-    t.add_column("present")
+    t.add_column("file present", no_wrap=True)
     for task in all_tasks():
         present = task.path.exists()
-        how = "yes" if present else ("generated on first use" if task.suite == "replica" else "no")
-        t.add_row(task.id, task.kind, task.gym_id, str(task.path), how)
+        how = "yes" if present else ("no: made on use" if task.suite == "replica" else "no")
+        t.add_row(task.id, task.kind, task.gym_id, how)
     out.print(t)
+    out.print(f"D4RL files are looked for in {d4rl_dir()} (set D4RL_DATASET_DIR), named like "
+              f"hopper_medium_replay-v2.hdf5.\nReplicas are generated into {cache_dir() / 'replicas'} "
+              f"(set OFFLINE_RL_BENCH_CACHE).", soft_wrap=True)
     with open(ALGORITHMS_DIR / "presets.toml", "rb") as f:
         presets = tomllib.load(f)
     t = Table(title="presets (algorithms/presets.toml)")

@@ -89,7 +89,7 @@ def make_random(env_id: str, path: Path, size: int = D4RL_SIZE, seed: int = 0, p
     )
 
 
-def make_replica(task, path: Path, progress: bool = True, size: int = D4RL_SIZE, seed: int = 0) -> Path:
+def make_replica(task, path: Path, progress: bool = True, size: int | None = None, seed: int = 0) -> Path:
     if task.dataset == "random":
-        return make_random(task.gym_id, path, size=size, seed=seed, progress=progress)
+        return make_random(task.gym_id, path, size=size or D4RL_SIZE, seed=seed, progress=progress)
     raise NotImplementedError(f"replica '{task.dataset}' needs `bench data make` (not built yet)")

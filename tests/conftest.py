@@ -1,0 +1,86 @@
+"""Shared fixtures. Every test process uses one torch thread (DESIGN.md: busy cores make a
+2-thread process collapse), and every data path points into a temporary folder."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+OBS, ACT = 11, 3  # Hopper-v4
+
+
+def synthetic_arrays(n: int = 300, episode_len: int = 50, seed: int = 0, obs_dim: int = OBS, act_dim: int = ACT,
+                     dtype=np.float32) -> dict:
+    """D4RL-style arrays: episodes of ``episode_len`` ending alternately in a terminal and a timeout."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n + 1, obs_dim)).astype(dtype)
+    terminals = np.zeros(n, bool)
+    timeouts = np.zeros(n, bool)
+    for k, end in enumerate(range(episode_len - 1, n, episode_len)):
+        (terminals if k % 2 == 0 else timeouts)[end] = True
+    next_obs = obs[1:].copy()
+    return {
+        "observations": obs[:n],
+        "actions": rng.uniform(-1, 1, size=(n, act_dim)).astype(dtype),
+        "rewards": rng.normal(size=n).astype(dtype),
+        "next_observations": next_obs,
+        "terminals": terminals,
+        "timeouts": timeouts,
+    }
+
+
+def write_h5(path, arrays: dict, extra: bool = False, rewards_2d: bool = False, env_id: str | None = None):
+    with h5py.File(path, "w") as f:
+        for k, v in arrays.items():
+            f.create_dataset(k, data=v[:, None] if (k == "rewards" and rewards_2d) else v)
+        if extra:
+            n = len(arrays["observations"])
+            f.create_dataset("infos/qpos", data=np.zeros((n, 6)))
+            f.create_dataset("infos/qvel", data=np.zeros((n, 6)))
+            f.create_dataset("infos/action_log_probs", data=np.zeros(n))
+            f.create_dataset("metadata/algorithm", data="SAC")
+            f.create_dataset("metadata/policy/fc0/weight", data=np.zeros((4, 4)))
+        if env_id:
+            f.require_group("metadata").attrs["env_id"] = env_id
+    return path
+
+
+def write_minari(root, dataset_id: str, arrays: dict, env_id: str = "Hopper-v4", ref=None):
+    """A Minari hdf5 dataset as Minari 0.5 lays it out (observations T+1 per episode)."""
+    data = root / dataset_id / "data"
+    data.mkdir(parents=True)
+    ends = np.flatnonzero(arrays["terminals"] | arrays["timeouts"]) + 1
+    starts = np.concatenate([[0], ends[:-1]])
+    with h5py.File(data / "main_data.hdf5", "w") as f:
+        for i, (s, e) in enumerate(zip(starts, ends, strict=True)):
+            g = f.create_group(f"episode_{i}")
+            g.attrs["id"] = i
+            g.attrs["total_steps"] = e - s
+            g.create_dataset("observations", data=np.concatenate([arrays["observations"][s:e],
+                                                                  arrays["next_observations"][e - 1:e]]))
+            g.create_dataset("actions", data=arrays["actions"][s:e])
+            g.create_dataset("rewards", data=arrays["rewards"][s:e].astype(np.float64))
+            g.create_dataset("terminations", data=arrays["terminals"][s:e])
+            g.create_dataset("truncations", data=arrays["timeouts"][s:e])
+            g.create_group("infos")
+    spec = {"id": env_id, "entry_point": "gymnasium.envs.mujoco.hopper_v4:HopperEnv", "max_episode_steps": 1000}
+    meta = {"dataset_id": dataset_id, "total_episodes": int(len(ends)), "total_steps": int(ends[-1]),
+            "data_format": "hdf5", "env_spec": json.dumps(spec), "minari_version": "0.5.4"}
+    if ref:
+        meta["ref_min_score"], meta["ref_max_score"] = ref
+    (data / "metadata.json").write_text(json.dumps(meta))
+    return data
+
+
+@pytest.fixture(autouse=True)
+def isolated_paths(tmp_path, monkeypatch):
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl"))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("OFFLINE_RL_BENCH_CACHE", str(tmp_path / "cache"))
+    return tmp_path

@@ -1,0 +1,64 @@
+import h5py
+import numpy as np
+
+from offline_rl_bench.cli import main
+from offline_rl_bench.data.d4rl import read_d4rl
+from offline_rl_bench.data.generate import make_random
+from offline_rl_bench.data.registry import get_task, load_task
+from offline_rl_bench.eval import evaluate
+
+
+def test_random_replica_is_d4rl_layout_and_deterministic(tmp_path):
+    a = make_random("Hopper-v4", tmp_path / "a.hdf5", size=1500, seed=3, progress=False)
+    b = make_random("Hopper-v4", tmp_path / "b.hdf5", size=1500, seed=3, progress=False)
+    with h5py.File(a) as fa, h5py.File(b) as fb:
+        for key in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts"):
+            assert key in fa, key  # plain h5py sees the D4RL keys
+            np.testing.assert_array_equal(fa[key][()], fb[key][()])
+        assert fa["infos/qpos"].shape == (1500, 6) and fa["infos/qvel"].shape == (1500, 6)
+        assert fa["metadata"].attrs["dataset_kind"] == "replica"
+    ds = read_d4rl(a)
+    assert ds.kind == "replica" and ds.env_id == "Hopper-v4" and len(ds) == 1500
+    assert np.all(np.abs(ds.actions) <= 1.0)
+    # episodes chain: next_observations[i] == observations[i+1] inside an episode
+    ends = set((ds.episode_ends - 1).tolist())
+    inner = [i for i in range(len(ds) - 1) if i not in ends]
+    np.testing.assert_array_equal(ds.next_observations[inner], ds.observations[np.array(inner) + 1])
+    assert ds.terminals.sum() > 0  # a random hopper falls
+
+
+def test_replica_task_is_generated_on_first_use(isolated_paths, monkeypatch):
+    import offline_rl_bench.data.generate as gen
+
+    monkeypatch.setattr(gen, "D4RL_SIZE", 800)
+    task = get_task("hopper-random-replica")
+    ds = load_task(task, progress=False)
+    assert task.path.exists() and str(task.path).startswith(str(isolated_paths / "cache"))
+    assert "replica" in task.path.name and len(ds) == 800 and ds.kind == "replica"
+
+
+def test_bench_data_random_cli(tmp_path, capsys):
+    out = tmp_path / "w.hdf5"
+    assert main(["data", "random", "--env", "walker2d", "--size", "500", "--out", str(out), "--no-progress"]) == 0
+    assert read_d4rl(out).env_id == "Walker2d-v4"
+
+
+def test_evaluation_uses_fixed_seeds():
+    def policy(obs):
+        return np.tanh(obs[:, :3])
+
+    a = evaluate(policy, "Hopper-v4", episodes=3)
+    b = evaluate(policy, "Hopper-v4", episodes=3)
+    assert a == b and len(a["returns"]) == 3
+    assert a["score_mean"] is not None and all(1 <= n <= 1000 for n in a["lengths"])
+    c = evaluate(policy, "Hopper-v4", episodes=3, max_envs=2)  # split over two vector envs
+    assert c["returns"] == a["returns"]
+
+
+def test_bench_list_shows_tasks_and_presence(isolated_paths, capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "hopper-medium-replay-v2" in out and "td3bc" in out and "no: made on use" in out
+    assert str(isolated_paths / "d4rl") in out
+    assert main(["list", "--fields", "td3bc"]) == 0
+    assert "policy_noise" in capsys.readouterr().out

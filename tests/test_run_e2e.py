@@ -1,0 +1,132 @@
+"""End to end: `bench run` on a tiny dataset, resume after an interruption, CLI errors."""
+
+import json
+
+import pytest
+
+from offline_rl_bench.cli import main
+from offline_rl_bench.core.agent import Agent
+from offline_rl_bench.data.d4rl import read_d4rl
+from offline_rl_bench.runner import Protocol, Run, RunSpec, read_records
+from tests.conftest import synthetic_arrays, write_h5
+
+TINY = ["--set", "hidden=[32,32]", "--set", "batch_size=32"]
+
+
+@pytest.fixture
+def tiny_file(tmp_path):
+    return write_h5(tmp_path / "hopper_medium-v2.hdf5", synthetic_arrays(n=400))
+
+
+def test_bench_run_prints_table_and_writes_run_folder(tmp_path, tiny_file, capsys):
+    runs = tmp_path / "runs"
+    rc = main(["run", "--algo", "bc,td3bc", "--dataset", str(tiny_file), "--steps", "300", "--eval-every", "100",
+               "--eval-episodes", "2", "--log-every", "50", "--seeds", "0,1", "--runs-dir", str(runs),
+               "--no-progress", *TINY])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "final scores" in out and "td3bc" in out and "hopper_medium-v2" in out
+    folder = runs / "hopper_medium-v2" / "td3bc" / "seed1"
+    cfg = json.loads((folder / "config.json").read_text())
+    assert cfg["dataset"]["sha256"] and len(cfg["dataset"]["sha256"]) == 64
+    assert cfg["dataset"]["path"] == str(tiny_file) and cfg["env_id"] == "Hopper-v4"
+    assert cfg["hparams"]["alpha"] == 2.5 and cfg["hparams"]["hidden"] == [32, 32]
+    assert cfg["hparam_sources"]["hidden"] == "--set"
+    recs = read_records(folder / "metrics.jsonl")
+    evals = [r for r in recs if r["type"] == "eval"]
+    assert [e["step"] for e in evals] == [100, 200, 300]
+    assert all(len(e["returns"]) == 2 and e["score_mean"] is not None for e in evals)
+    assert [r["step"] for r in recs if r["type"] == "train"] == [50, 100, 150, 200, 250, 300]
+    assert (folder / "checkpoint.pt").exists() and (folder / "transforms.json").exists()
+
+
+def _spec(ds, runs, steps=300):
+    return RunSpec(algo="td3bc", task="tiny", seed=0, dataset=ds, env_id="Hopper-v4",
+                   protocol=Protocol(steps=steps, eval_every=100, eval_episodes=2, log_every=50),
+                   runs_dir=runs, overrides={"hidden": [32, 32], "batch_size": 32})
+
+
+def test_resume_after_interruption_matches_an_uninterrupted_run(tmp_path, tiny_file, monkeypatch):
+    ds = read_d4rl(tiny_file)
+    full = Run(_spec(ds, tmp_path / "a")).execute()
+
+    real_update = Agent.update
+    calls = {"n": 0}
+
+    def crashing_update(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 251:  # after the checkpoint at 200 and the train record at 250
+            raise KeyboardInterrupt
+        return real_update(self, batch)
+
+    monkeypatch.setattr(Agent, "update", crashing_update)
+    with pytest.raises(KeyboardInterrupt):
+        Run(_spec(ds, tmp_path / "b")).execute()
+    monkeypatch.setattr(Agent, "update", real_update)
+    partial = read_records(tmp_path / "b/tiny/td3bc/seed0/metrics.jsonl")
+    assert [r["step"] for r in partial if r["type"] == "eval"] == [100, 200]
+    assert partial[-1]["step"] == 250  # written after the last checkpoint: dropped and redone on resume
+
+    resumed = Run(_spec(ds, tmp_path / "b")).execute()
+    a = read_records(tmp_path / "a/tiny/td3bc/seed0/metrics.jsonl")
+    b = read_records(tmp_path / "b/tiny/td3bc/seed0/metrics.jsonl")
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rs]  # noqa: E731
+    assert strip(a) == strip(b)  # no record lost or duplicated, and the same numbers
+    assert resumed["final_score"] == full["final_score"]
+
+    # Running a finished folder again trains nothing and reports the same result.
+    again = Run(_spec(ds, tmp_path / "b")).execute()
+    assert again == resumed
+    # Extending the steps continues from the checkpoint.
+    longer = Run(_spec(ds, tmp_path / "b", steps=400)).execute()
+    evals = [r["step"] for r in read_records(tmp_path / "b/tiny/td3bc/seed0/metrics.jsonl") if r["type"] == "eval"]
+    assert evals == [100, 200, 300, 400] and longer["steps"] == 400
+
+
+def test_resume_refuses_a_different_config(tmp_path, tiny_file):
+    ds = read_d4rl(tiny_file)
+    Run(_spec(ds, tmp_path, steps=100)).execute()
+    spec = _spec(ds, tmp_path, steps=100)
+    spec.overrides = {**spec.overrides, "alpha": 1.0}
+    before = (tmp_path / "tiny/td3bc/seed0/metrics.jsonl").read_text()
+    from offline_rl_bench.errors import RunError
+
+    with pytest.raises(RunError, match="different hparams"):
+        Run(spec).execute()
+    assert (tmp_path / "tiny/td3bc/seed0/metrics.jsonl").read_text() == before  # nothing lost
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["run", "--algo", "nope"], "unknown algorithm 'nope'"),
+    (["run", "--task", "hopper-mediun-v2"], "unknown task 'hopper-mediun-v2'"),
+    (["run", "--task", "walker2d-medium-v2"], "dataset file not found at"),
+    (["run", "--dataset", "/no/such/file.hdf5"], "no such file"),
+    (["run", "--preset", "fast"], "unknown preset 'fast'"),
+])
+def test_cli_errors_are_one_clear_line(argv, message, capsys, isolated_paths):
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("error: ") and message in err
+
+
+def test_cuda_request_without_cuda(tmp_path, tiny_file, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the error path cannot be reached")
+    rc = main(["run", "--dataset", str(tiny_file), "--device", "cuda", "--steps", "10", "--no-progress"])
+    assert rc == 2 and "CUDA is not available" in capsys.readouterr().err
+
+
+def test_minari_dataset_trains_and_evaluates(tmp_path, isolated_paths, capsys):
+    from tests.conftest import write_minari
+
+    write_minari(isolated_paths / "minari", "hopper-tiny-v0", synthetic_arrays(n=400))
+    rc = main(["run", "--algo", "bc", "--dataset", "hopper-tiny-v0", "--steps", "100", "--eval-every", "50",
+               "--eval-episodes", "2", "--runs-dir", str(tmp_path / "runs"), "--no-progress", *TINY])
+    assert rc == 0
+    recs = read_records(tmp_path / "runs/hopper-tiny-v0/bc/seed0/metrics.jsonl")
+    assert [r["step"] for r in recs if r["type"] == "eval"] == [50, 100]
+    cfg = json.loads((tmp_path / "runs/hopper-tiny-v0/bc/seed0/config.json").read_text())
+    assert cfg["dataset_kind"] == "minari"

@@ -1,0 +1,58 @@
+import numpy as np
+import pytest
+
+from offline_rl_bench.data.dataset import Dataset
+from offline_rl_bench.data.registry import ref_scores
+from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
+from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.eval.scores import final_score, normalized_score
+from tests.conftest import synthetic_arrays
+
+
+@pytest.mark.parametrize("env_id,family", [("Hopper-v4", "hopper"), ("HalfCheetah-v4", "halfcheetah"),
+                                           ("Walker2d-v4", "walker2d"), ("Hopper-v5", "hopper")])
+def test_normaliser_maps_reference_min_to_0_and_max_to_100(env_id, family):
+    lo, hi = ref_scores()[family]
+    np.testing.assert_allclose(normalized_score(env_id, [lo, hi, (lo + hi) / 2]), [0.0, 100.0, 50.0], atol=1e-9)
+
+
+def test_reference_table_is_d4rls():
+    # d4rl/infos.py REF_MIN_SCORE / REF_MAX_SCORE
+    assert ref_scores()["hopper"] == (-20.272305, 3234.3)
+    assert ref_scores()["halfcheetah"] == (-280.178953, 12135.0)
+    assert ref_scores()["walker2d"] == (1.629008, 4592.3)
+
+
+def test_unknown_env_has_no_normalised_score():
+    assert normalized_score("Pendulum-v1", [1.0]) is None
+
+
+def test_final_score_is_mean_of_last_10():
+    assert final_score(range(20)) == pytest.approx(np.mean(range(10, 20)))
+    assert final_score([3.0, 5.0]) == 4.0
+
+
+def test_state_normalizer():
+    obs = np.random.default_rng(0).normal(3.0, 2.0, size=(1000, 4)).astype(np.float32)
+    n = StateNormalizer.fit(obs)
+    z = n(obs)
+    np.testing.assert_allclose(z.mean(0), 0, atol=1e-4)
+    np.testing.assert_allclose(z.std(0), obs.std(0) / (obs.std(0) + 1e-3), rtol=1e-4)
+    off = StateNormalizer.fit(obs, enabled=False)
+    np.testing.assert_array_equal(off(obs), obs)
+    assert StateNormalizer(**n.to_dict()) == n
+
+
+def _ds():
+    return Dataset(**synthetic_arrays())
+
+
+def test_reward_transforms():
+    ds = _ds()
+    assert RewardTransform.fit(ds, "none")(ds.rewards) is not None
+    np.testing.assert_allclose(RewardTransform.fit(ds, "affine", 2.0, -1.0)(ds.rewards), 2 * ds.rewards - 1)
+    rets = ds.episode_returns()
+    t = RewardTransform.fit(ds, "return_range")
+    assert t.scale == pytest.approx(1000.0 / (rets.max() - rets.min()))
+    with pytest.raises(ConfigError, match="reward_transform 'log' is unknown"):
+        RewardTransform.fit(ds, "log")
