@@ -28,7 +28,7 @@ class TD3BC(TD3Agent):
     Config = TD3BCConfig
 
     def actor_objective(self, batch, pi_act):
-        q = self.critic(batch["obs"], pi_act, detach_params=True)[0]  # (B,) Q_1(s, pi(s))
+        q = self.critic(batch["obs"], pi_act, detach_params=True, members=slice(0, 1))[0]  # (B,) Q_1(s, pi(s))
         lmbda = self.cfg.alpha / q.abs().mean().detach()  # Eq. 5
         bc_mse = ((pi_act - batch["act"]) ** 2).mean()
         loss = -lmbda * q.mean() + bc_mse  # Eq. 3, as a loss to minimise

@@ -59,7 +59,7 @@ class TD3Agent(Agent):
 
     def actor_objective(self, batch, pi_act: torch.Tensor):
         """TD3: -E[Q_1(s, pi(s))], critic weights detached."""
-        q_pi = self.critic(batch["obs"], pi_act, detach_params=True)[0]
+        q_pi = self.critic(batch["obs"], pi_act, detach_params=True, members=slice(0, 1))[0]
         return -q_pi.mean(), {"actor/q_pi": q_pi.mean()}
 
     def losses(self, batch):

@@ -22,13 +22,14 @@ class EnsembleCritic(nn.Module):
         self.net = EnsembleMLP(obs_dim + act_dim, 1, hidden, n_critics)
         self.n_critics = n_critics
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, detach_params: bool = False,
+                members: slice | None = None) -> torch.Tensor:
         lead = act.shape[:-1]
         if obs.shape[:-1] != lead:
             obs = obs.expand(*lead, obs.shape[-1])
         x = torch.cat([obs, act], dim=-1).reshape(-1, obs.shape[-1] + act.shape[-1])
-        q = self.net(x, detach_params)  # (E, prod(lead), 1)
-        return q.view(self.n_critics, *lead)
+        q = self.net(x, detach_params, members)  # (E', prod(lead), 1)
+        return q.view(q.shape[0], *lead)
 
 
 class ValueNet(nn.Module):

@@ -41,12 +41,16 @@ class EnsembleLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(ensemble, in_dim, out_dim).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(ensemble, 1, out_dim).uniform_(-bound, bound))
 
-    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, detach_params: bool = False, members: slice | None = None) -> torch.Tensor:
         w, b = (self.weight.detach(), self.bias.detach()) if detach_params else (self.weight, self.bias)
+        if members is not None:
+            w, b = w[members], b[members]
+        if w.shape[0] == 1:  # one member: a plain addmm
+            return torch.addmm(b[0], x.reshape(-1, self.in_dim), w[0]).unsqueeze(0)
         if x.dim() == 2:
             # (B, in) shared by all members: one matmul against the (in, E*out) stacked weight.
             out = x @ w.permute(1, 0, 2).reshape(self.in_dim, -1)
-            return out.view(x.shape[0], self.ensemble, self.out_dim).transpose(0, 1) + b
+            return out.view(x.shape[0], w.shape[0], self.out_dim).transpose(0, 1) + b
         return torch.baddbmm(b, x, w)
 
     def extra_repr(self) -> str:
@@ -67,9 +71,10 @@ class EnsembleMLP(nn.Module):
         self.layers = nn.ModuleList(EnsembleLinear(a, b, ensemble) for a, b in zip(dims[:-1], dims[1:], strict=True))
         self.ensemble = ensemble
 
-    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, detach_params: bool = False, members: slice | None = None) -> torch.Tensor:
+        """``members`` (a slice) evaluates only those ensemble members, e.g. ``slice(0, 1)``."""
         for i, layer in enumerate(self.layers):
-            x = layer(x, detach_params)
+            x = layer(x, detach_params, members)
             if i < len(self.layers) - 1:
                 x = torch.relu(x)
         return x

@@ -30,8 +30,10 @@ def aggregate(results: list[dict]) -> list[dict]:
 def print_summary(results: list[dict], protocol, console: Console | None = None) -> list[dict]:
     rows = aggregate(results)
     t = Table(title="final scores: mean ± std over seeds of each seed's last-10-evaluation mean")
-    for col in ("task", "algo", "seeds", "steps", "D4RL-normalised score", "return"):
-        t.add_column(col, justify="right" if col not in ("task", "algo") else "left")
+    t.add_column("task", no_wrap=True)
+    t.add_column("algo", no_wrap=True)
+    for col in ("seeds", "steps", "D4RL-normalised score", "return"):
+        t.add_column(col, justify="right", no_wrap=True)
     for r in rows:
         score = f"{r['score_mean']:.1f} ± {r['score_std']:.1f}" if r["normalized"] else "n/a (no reference scores)"
         steps = f"{r['steps']:,}" + (" *" if r["steps"] < 1_000_000 else "")

@@ -1,0 +1,168 @@
+"""Gradient steps/s of the backbone's updates against a straightforward reference, measured in
+the same run; and achieved GFLOP/s against this machine's measured fp32 matmul peak.
+
+Run: ``tox -e bench`` or ``pytest tests/benchmarks/bench_updates.py`` (not part of the tests).
+The reference is written the usual way: two separate ``nn.Sequential`` critics, plain Adam
+(``foreach=False``), one optimiser and one backward pass per loss, critic stepped before actor.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import pytest
+import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+
+from offline_rl_bench.algos import get_algo
+from offline_rl_bench.core.config import resolve
+from tests.benchmarks.conftest import record
+
+OBS, ACT, B, H = 17, 6, 256, 256  # walker2d / halfcheetah sizes, paper nets
+
+
+def batch():
+    g = torch.Generator().manual_seed(0)
+    return {"obs": torch.randn(B, OBS, generator=g), "act": torch.rand(B, ACT, generator=g) * 2 - 1,
+            "rew": torch.randn(B, generator=g), "next_obs": torch.randn(B, OBS, generator=g),
+            "done": torch.zeros(B)}
+
+
+def suite_agent(name):
+    cls = get_algo(name)
+    cfg, _ = resolve(cls.Config, name, "walker2d-medium-v2")
+    torch.manual_seed(0)
+    return cls(cfg, OBS, ACT)
+
+
+def mlp(i, o):
+    return nn.Sequential(nn.Linear(i, H), nn.ReLU(), nn.Linear(H, H), nn.ReLU(), nn.Linear(H, o))
+
+
+class RefSAC:
+    """SAC written the usual way (CORL / CleanRL shape)."""
+
+    def __init__(self):
+        torch.manual_seed(0)
+        self.actor = mlp(OBS, 2 * ACT)
+        self.q1, self.q2 = mlp(OBS + ACT, 1), mlp(OBS + ACT, 1)
+        self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        self.log_alpha = torch.zeros((), requires_grad=True)
+        self.opt_a = torch.optim.Adam(self.actor.parameters(), 3e-4, foreach=False)
+        self.opt_q = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], 3e-4, foreach=False)
+        self.opt_al = torch.optim.Adam([self.log_alpha], 3e-4, foreach=False)
+
+    def sample(self, obs):
+        mean, log_std = self.actor(obs).chunk(2, -1)
+        dist = torch.distributions.Normal(mean, log_std.clamp(-5, 2).exp())
+        u = dist.rsample()
+        a = torch.tanh(u)
+        return a, (dist.log_prob(u) - torch.log(1 - a.pow(2) + 1e-6)).sum(-1)
+
+    def update(self, b):
+        alpha = self.log_alpha.exp().detach()
+        with torch.no_grad():
+            na, nlp = self.sample(b["next_obs"])
+            x = torch.cat([b["next_obs"], na], -1)
+            qn = torch.min(self.q1_t(x), self.q2_t(x)).squeeze(-1) - alpha * nlp
+            y = b["rew"] + 0.99 * (1 - b["done"]) * qn
+        x = torch.cat([b["obs"], b["act"]], -1)
+        ql = ((self.q1(x).squeeze(-1) - y) ** 2).mean() + ((self.q2(x).squeeze(-1) - y) ** 2).mean()
+        self.opt_q.zero_grad()
+        ql.backward()
+        self.opt_q.step()
+        a, lp = self.sample(b["obs"])
+        x = torch.cat([b["obs"], a], -1)
+        al = (alpha * lp - torch.min(self.q1(x), self.q2(x)).squeeze(-1)).mean()
+        self.opt_a.zero_grad()
+        al.backward()
+        self.opt_a.step()
+        tl = -(self.log_alpha * (lp.detach() - ACT)).mean()
+        self.opt_al.zero_grad()
+        tl.backward()
+        self.opt_al.step()
+        with torch.no_grad():
+            for t, s in ((self.q1_t, self.q1), (self.q2_t, self.q2)):
+                for pt, ps in zip(t.parameters(), s.parameters(), strict=True):
+                    pt.mul_(0.995).add_(0.005 * ps)
+
+
+class RefTD3BC:
+    """TD3+BC as in the authors' TD3_BC.py: two critics, separate optimisers and backward passes."""
+
+    def __init__(self):
+        torch.manual_seed(0)
+        self.actor = mlp(OBS, ACT)
+        self.q1, self.q2 = mlp(OBS + ACT, 1), mlp(OBS + ACT, 1)
+        self.actor_t = copy.deepcopy(self.actor)
+        self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        self.opt_a = torch.optim.Adam(self.actor.parameters(), 3e-4, foreach=False)
+        self.opt_q = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], 3e-4, foreach=False)
+        self.it = 0
+
+    def update(self, b):
+        self.it += 1
+        with torch.no_grad():
+            noise = (torch.randn(B, ACT) * 0.2).clamp(-0.5, 0.5)
+            na = (torch.tanh(self.actor_t(b["next_obs"])) + noise).clamp(-1, 1)
+            x = torch.cat([b["next_obs"], na], -1)
+            y = b["rew"] + 0.99 * (1 - b["done"]) * torch.min(self.q1_t(x), self.q2_t(x)).squeeze(-1)
+        x = torch.cat([b["obs"], b["act"]], -1)
+        ql = ((self.q1(x).squeeze(-1) - y) ** 2).mean() + ((self.q2(x).squeeze(-1) - y) ** 2).mean()
+        self.opt_q.zero_grad()
+        ql.backward()
+        self.opt_q.step()
+        if self.it % 2 == 0:
+            pi = torch.tanh(self.actor(b["obs"]))
+            q = self.q1(torch.cat([b["obs"], pi], -1))
+            al = -2.5 / q.abs().mean().detach() * q.mean() + ((pi - b["act"]) ** 2).mean()
+            self.opt_a.zero_grad()
+            al.backward()
+            self.opt_a.step()
+            with torch.no_grad():
+                for t, s in ((self.q1_t, self.q1), (self.q2_t, self.q2), (self.actor_t, self.actor)):
+                    for pt, ps in zip(t.parameters(), s.parameters(), strict=True):
+                        pt.mul_(0.995).add_(0.005 * ps)
+
+
+def count_flops(fn, steps: int = 2) -> float:
+    with FlopCounterMode(display=False) as fc:
+        for _ in range(steps):
+            fn()
+    return fc.get_total_flops() / steps
+
+
+CASES = {
+    "sac_suite": lambda: suite_agent("sac").update,
+    "sac_reference": lambda: RefSAC().update,
+    "td3bc_suite": lambda: suite_agent("td3bc").update,
+    "td3bc_reference": lambda: RefTD3BC().update,
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_update_throughput(benchmark, name):
+    update = CASES[name]()
+    b = batch()
+    for _ in range(20):  # warm-up (allocator, Adam state)
+        update(b)
+    flops = count_flops(lambda: update(b))
+    benchmark.pedantic(update, args=(b,), rounds=300, iterations=1, warmup_rounds=10)
+    record(name, benchmark, flops)
+
+
+def test_peak_matmul(benchmark):
+    from tests.benchmarks.conftest import RESULTS
+
+    a, c = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    for _ in range(3):
+        a @ c
+    benchmark.pedantic(lambda: a @ c, rounds=20, iterations=1)
+    t0 = time.perf_counter()
+    n = 10
+    for _ in range(n):
+        a @ c
+    dt = (time.perf_counter() - t0) / n
+    RESULTS["peak_matmul"] = {"gflops": 2 * 2048**3 / min(dt, benchmark.stats.stats.min) / 1e9}

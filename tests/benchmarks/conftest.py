@@ -1,0 +1,47 @@
+"""Collects the benchmark rates and prints the ratios and GFLOP/s at the end of the session."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+
+RESULTS: dict[str, dict] = {}
+THREADS = int(os.environ.get("BENCH_THREADS", "1"))
+torch.set_num_threads(THREADS)
+
+
+def record(name: str, benchmark, flops_per_step: float | None = None) -> None:
+    # The median, not the mean: on a shared 2-core VM single rounds can stall for milliseconds.
+    median = benchmark.stats.stats.median
+    RESULTS[name] = {"steps_per_s": 1.0 / median, "flops_per_step": flops_per_step}
+
+
+def pytest_terminal_summary(terminalreporter):
+    if not RESULTS:
+        return
+    w = terminalreporter.write_line
+    peak = RESULTS.get("peak_matmul", {}).get("gflops")
+    w("")
+    w(f"offline-rl-bench update throughput (torch {torch.__version__}, {THREADS} thread(s))")
+    for name, r in RESULTS.items():
+        if name == "peak_matmul":
+            continue
+        line = f"  {name:<28} {r['steps_per_s']:8.1f} steps/s (median round)"
+        if r.get("flops_per_step"):
+            gf = r["flops_per_step"] * r["steps_per_s"] / 1e9
+            line += f"  {gf:6.1f} GFLOP/s" + (f" ({100 * gf / peak:4.1f}% of peak)" if peak else "")
+        w(line)
+    if peak:
+        w(f"  {'peak fp32 matmul (2048^2)':<28} {peak:8.1f} GFLOP/s")
+    for suite, ref in (("sac_suite", "sac_reference"), ("td3bc_suite", "td3bc_reference"),
+                       ("cql_suite", "cql_reference")):
+        if suite in RESULTS and ref in RESULTS:
+            ratio = RESULTS[suite]["steps_per_s"] / RESULTS[ref]["steps_per_s"]
+            w(f"  ratio {suite} / {ref}: {ratio:.2f}x")
+            RESULTS[f"ratio_{suite}"] = {"value": ratio}
+    out = Path(".benchmarks")
+    out.mkdir(exist_ok=True)
+    (out / "summary.json").write_text(json.dumps({"threads": THREADS, "torch": torch.__version__, **RESULTS}, indent=2))
