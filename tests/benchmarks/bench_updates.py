@@ -9,6 +9,7 @@ The reference is written the usual way: two separate ``nn.Sequential`` critics, 
 from __future__ import annotations
 
 import copy
+import statistics
 import time
 
 import pytest
@@ -18,6 +19,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.config import resolve
+from tests.benchmarks._results import RESULTS
 from tests.benchmarks.conftest import record
 
 OBS, ACT, B, H = 17, 6, 256, 256  # walker2d / halfcheetah sizes, paper nets
@@ -153,9 +155,32 @@ def test_update_throughput(benchmark, name):
     record(name, benchmark, flops)
 
 
-def test_peak_matmul(benchmark):
-    from tests.benchmarks.conftest import RESULTS
+PAIRS = {"sac": ("sac_suite", "sac_reference"), "td3bc": ("td3bc_suite", "td3bc_reference")}
 
+
+@pytest.mark.parametrize("pair", list(PAIRS))
+def test_paired_ratio(benchmark, pair):
+    """Suite and reference updates alternate within each round, so drifts in machine speed (a
+    shared VM) hit both alike; the ratio is of the medians of the interleaved timings."""
+    suite, ref = (CASES[n]() for n in PAIRS[pair])
+    b = batch()
+    for _ in range(20):
+        suite(b), ref(b)
+    times = {"suite": [], "ref": []}
+
+    def one_round():
+        for key, fn in (("suite", suite), ("ref", ref)):
+            t0 = time.perf_counter()
+            fn(b)
+            times[key].append(time.perf_counter() - t0)
+
+    benchmark.pedantic(one_round, rounds=400, iterations=1, warmup_rounds=5)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    RESULTS[f"paired_{pair}"] = {"suite_steps_per_s": 1 / med["suite"], "ref_steps_per_s": 1 / med["ref"],
+                                 "ratio": med["ref"] / med["suite"], "rounds": len(times["suite"])}
+
+
+def test_peak_matmul(benchmark):
     a, c = torch.randn(2048, 2048), torch.randn(2048, 2048)
     for _ in range(3):
         a @ c

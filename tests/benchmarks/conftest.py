@@ -8,8 +8,9 @@ from pathlib import Path
 
 import torch
 
-RESULTS: dict[str, dict] = {}
-THREADS = int(os.environ.get("BENCH_THREADS", "1"))
+from tests.benchmarks._results import RESULTS
+
+THREADS = int(os.environ.get("BENCH_THREADS", str(os.cpu_count() or 1)))
 torch.set_num_threads(THREADS)
 
 
@@ -27,7 +28,7 @@ def pytest_terminal_summary(terminalreporter):
     w("")
     w(f"offline-rl-bench update throughput (torch {torch.__version__}, {THREADS} thread(s))")
     for name, r in RESULTS.items():
-        if name == "peak_matmul":
+        if name == "peak_matmul" or name.startswith("paired_"):
             continue
         line = f"  {name:<28} {r['steps_per_s']:8.1f} steps/s (median round)"
         if r.get("flops_per_step"):
@@ -36,12 +37,10 @@ def pytest_terminal_summary(terminalreporter):
         w(line)
     if peak:
         w(f"  {'peak fp32 matmul (2048^2)':<28} {peak:8.1f} GFLOP/s")
-    for suite, ref in (("sac_suite", "sac_reference"), ("td3bc_suite", "td3bc_reference"),
-                       ("cql_suite", "cql_reference")):
-        if suite in RESULTS and ref in RESULTS:
-            ratio = RESULTS[suite]["steps_per_s"] / RESULTS[ref]["steps_per_s"]
-            w(f"  ratio {suite} / {ref}: {ratio:.2f}x")
-            RESULTS[f"ratio_{suite}"] = {"value": ratio}
+    for name, r in RESULTS.items():
+        if name.startswith("paired_"):
+            w(f"  {name[7:]:<8} suite {r['suite_steps_per_s']:6.1f} vs reference {r['ref_steps_per_s']:6.1f} steps/s "
+              f"(interleaved, median of {r['rounds']}): ratio {r['ratio']:.2f}x")
     out = Path(".benchmarks")
     out.mkdir(exist_ok=True)
     (out / "summary.json").write_text(json.dumps({"threads": THREADS, "torch": torch.__version__, **RESULTS}, indent=2))
