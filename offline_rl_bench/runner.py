@@ -36,6 +36,11 @@ from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, RunError
 from offline_rl_bench.eval import evaluate, final_score
 
+#: States used for the property metrics, and how many per-state action distances each
+#: evaluation record keeps for the Figure 1 histograms.
+DIAG_BATCH = 1024
+HIST_SAMPLES = 256
+
 #: Fields of config.json that must match for a folder to be resumed (steps may grow).
 _MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256")
 
@@ -194,6 +199,16 @@ class Run:
         def eval_policy(obs):
             return agent.act(obs)
 
+        # A fixed set of dataset states for the property metrics (Figure 1), drawn and used
+        # without touching the training RNG streams.
+        diag_idx = torch.randint(0, buffer.size, (DIAG_BATCH,), generator=torch.Generator().manual_seed(spec.seed + 1))
+        diag_batch = buffer.take(diag_idx.to(self.device))
+
+        def diagnostics(step: int) -> dict:
+            with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+                torch.manual_seed(spec.seed * 1_000_003 + step)
+                return agent.diagnostics(diag_batch)
+
         scores = [r["score_mean"] if r["score_mean"] is not None else r["return_mean"] for r in self.eval_records()]
         task_id = None
         if progress is not None:
@@ -210,16 +225,20 @@ class Run:
                 pre = main_step <= 0
                 if n % p.log_every == 0 or (pre and main_step == 0):
                     rate = (n - n0) / max(time.perf_counter() - t0, 1e-9)
+                    diag = {} if pre else diagnostics(n)
+                    diag.pop("policy/action_dist_values", None)
                     rec = {"type": "train", "step": max(main_step, 0), "update": n,
                            "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2),
-                           **{k: _jsonable(float(v)) for k, v in metrics.items()}}
+                           **{k: _jsonable(float(v)) for k, v in {**metrics, **diag}.items()}}
                     log.write(json.dumps(rec) + "\n")
                     log.flush()
                 if pre and main_step == 0:
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
                     ev = evaluate(eval_policy, spec.env_id, p.eval_episodes, obs_transform=normalizer)
-                    rec = {"type": "eval", "step": main_step, "update": n, **ev}
+                    hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
+                    rec = {"type": "eval", "step": main_step, "update": n, **ev,
+                           "action_dist_sample": [round(float(x), 5) for x in hist.cpu()]}
                     log.write(json.dumps(rec) + "\n")
                     log.flush()
                     scores.append(ev["score_mean"] if ev["score_mean"] is not None else ev["return_mean"])

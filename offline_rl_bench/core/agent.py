@@ -51,6 +51,35 @@ class Agent(nn.Module):
         """The deterministic evaluation action for (normalised) observations."""
         raise NotImplementedError
 
+    def sample_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """a_hat ~ pi(.|s) (the deterministic action for deterministic actors)."""
+        return self.policy(obs)
+
+    def q_value(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor | None:
+        """The Q the policy maximises, (..., B); None for agents without a critic."""
+        return None
+
+    @torch.no_grad()
+    def diagnostics(self, batch: dict[str, torch.Tensor], ood_samples: int = 10) -> dict[str, torch.Tensor]:
+        """The properties of PBRS paper sec. 5.3 (Figure 1), off the hot path:
+
+        - ``policy/action_dist``: E_(s,a)~D, a_hat~pi(.|s) ||a_hat - a||^2 (and its per-state
+          values, ``policy/action_dist_values``, for the histograms);
+        - ``q/value_gap``: E_(s,a)~D [Q(s, a) - E_a_ood Q(s, a_ood)], a_ood drawn half from
+          U(-1, 1) and half from pi.
+        """
+        obs, act = batch["obs"], batch["act"]
+        dist = ((self.sample_action(obs) - act) ** 2).sum(-1)
+        out = {"policy/action_dist": dist.mean(), "policy/action_dist_values": dist}
+        q_data = self.q_value(obs, act)
+        if q_data is not None:
+            half = ood_samples // 2
+            uni = torch.rand(half, *act.shape, device=act.device) * 2 - 1
+            pi = torch.stack([self.sample_action(obs) for _ in range(ood_samples - half)])
+            q_ood = self.q_value(obs.expand(ood_samples, *obs.shape), torch.cat([uni, pi]))
+            out["q/value_gap"] = (q_data - q_ood.mean(0)).mean()
+        return out
+
     # -- shared machinery --------------------------------------------------------------------
     @property
     def optimizer(self) -> torch.optim.Optimizer:

@@ -30,6 +30,8 @@ class TensorBuffer:
         self.generator.manual_seed(seed)
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
-        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=self.generator)
+        return self.take(torch.randint(0, self.size, (batch_size,), device=self.device, generator=self.generator))
+
+    def take(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         return {"obs": self.obs[idx], "act": self.act[idx], "rew": self.rew[idx],
                 "next_obs": self.next_obs[idx], "done": self.done[idx]}

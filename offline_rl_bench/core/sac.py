@@ -122,3 +122,9 @@ class SACAgent(Agent):
 
     def policy(self, obs):
         return self.actor(obs, deterministic=True)[0]
+
+    def sample_action(self, obs):
+        return self.actor(obs)[0]
+
+    def q_value(self, obs, act):
+        return self.critic(obs, act).min(0).values

@@ -50,12 +50,15 @@ class TD3Agent(Agent):
 
     @torch.no_grad()
     def critic_target(self, batch) -> torch.Tensor:
-        """y = r + gamma (1 - d) min_i Q'_i(s', clip(pi'(s') + clip(eps, -c, c), -1, 1)): (B,)."""
+        """y = r + gamma (1 - d) V'(s', a'), a' = clip(pi'(s') + clip(eps, -c, c), -1, 1): (B,)."""
         next_act = self.actor_targ(batch["next_obs"])[0]
         noise = (torch.randn_like(next_act) * self.cfg.policy_noise).clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
         next_act = (next_act + noise).clamp(-1.0, 1.0)
-        q_next = self.critic_targ(batch["next_obs"], next_act).min(0).values
-        return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * q_next
+        return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * self.next_value(batch["next_obs"], next_act)
+
+    def next_value(self, next_obs, next_act) -> torch.Tensor:
+        """The bootstrapped value of (s', a'): min_i Q'_i(s', a') for TD3."""
+        return self.critic_targ(next_obs, next_act).min(0).values
 
     def actor_objective(self, batch, pi_act: torch.Tensor):
         """TD3: -E[Q_1(s, pi(s))], critic weights detached."""
@@ -87,3 +90,6 @@ class TD3Agent(Agent):
 
     def policy(self, obs):
         return self.actor(obs)[0]
+
+    def q_value(self, obs, act):
+        return self.critic(obs, act).min(0).values

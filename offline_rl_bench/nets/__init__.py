@@ -2,10 +2,12 @@
 
 from offline_rl_bench.nets.actors import DeterministicActor, GaussianPolicy, TanhGaussianActor
 from offline_rl_bench.nets.critics import EnsembleCritic, ValueNet
+from offline_rl_bench.nets.cvae import CVAE
 from offline_rl_bench.nets.layers import MLP, EnsembleLinear, EnsembleMLP
 
 __all__ = [
     "MLP",
+    "CVAE",
     "EnsembleLinear",
     "EnsembleMLP",
     "EnsembleCritic",

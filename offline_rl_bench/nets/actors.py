@@ -61,7 +61,17 @@ class TanhGaussianActor(_GaussianHead):
 
 
 class GaussianPolicy(_GaussianHead):
-    """An unsquashed diagonal Gaussian; actions are clipped to [-1, 1] only when acting."""
+    """An unsquashed diagonal Gaussian; actions are clipped to [-1, 1] only when acting.
+
+    ``tanh_mean=True`` squashes the mean (not the samples) into [-1, 1], as IQL's policy does."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], tanh_mean: bool = False):
+        super().__init__(obs_dim, act_dim, hidden)
+        self.tanh_mean = tanh_mean
+
+    def dist_params(self, obs):
+        mean, log_std = super().dist_params(obs)
+        return (torch.tanh(mean) if self.tanh_mean else mean), log_std
 
     def forward(self, obs: torch.Tensor, deterministic: bool = False, n: int | None = None):
         mean, log_std = self.dist_params(obs)

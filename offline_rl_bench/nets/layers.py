@@ -47,11 +47,14 @@ class EnsembleLinear(nn.Module):
             w, b = w[members], b[members]
         if w.shape[0] == 1:  # one member: a plain addmm
             return torch.addmm(b[0], x.reshape(-1, self.in_dim), w[0]).unsqueeze(0)
+        # bmm then an in-place bias add: baddbmm would first copy the broadcast bias into the
+        # (E, B, out) output, a slow broadcast copy for the wide activations of CQL.
         if x.dim() == 2:
-            # (B, in) shared by all members: one matmul against the (in, E*out) stacked weight.
-            out = x @ w.permute(1, 0, 2).reshape(self.in_dim, -1)
-            return out.view(x.shape[0], w.shape[0], self.out_dim).transpose(0, 1) + b
-        return torch.baddbmm(b, x, w)
+            # (B, in) shared by all members. Copying it E times (it is narrow) keeps every
+            # activation contiguous (E, B, out): measured faster here than one (in, E*out) matmul
+            # whose transposed output makes bmm copy each wide activation in forward and backward.
+            x = x.expand(w.shape[0], *x.shape).contiguous()
+        return torch.bmm(x, w).add_(b)
 
     def extra_repr(self) -> str:
         return f"in={self.in_dim}, out={self.out_dim}, ensemble={self.ensemble}"
@@ -76,5 +79,5 @@ class EnsembleMLP(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x, detach_params, members)
             if i < len(self.layers) - 1:
-                x = torch.relu(x)
+                x = x.relu_()  # in place: baddbmm's backward needs its inputs, not its output
         return x

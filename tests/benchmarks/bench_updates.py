@@ -21,6 +21,7 @@ from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.config import resolve
 from tests.benchmarks._results import RESULTS
 from tests.benchmarks.conftest import record
+from tests.reference_cql import RefCQL
 
 OBS, ACT, B, H = 17, 6, 256, 256  # walker2d / halfcheetah sizes, paper nets
 
@@ -136,35 +137,55 @@ def count_flops(fn, steps: int = 2) -> float:
     return fc.get_total_flops() / steps
 
 
+def main_phase_agent(name):
+    """The suite's agent with any pretraining phase skipped, so the main update is timed."""
+    agent = suite_agent(name)
+    agent.num_updates = agent.cfg.pretrain_steps
+    return agent.update
+
+
+def ref_cql():
+    torch.manual_seed(0)
+    return RefCQL(OBS, ACT, [256, 256, 256]).update
+
+
+# name -> (make the update function, rounds). CQL-sized updates are ~40x slower: fewer rounds.
 CASES = {
-    "sac_suite": lambda: suite_agent("sac").update,
-    "sac_reference": lambda: RefSAC().update,
-    "td3bc_suite": lambda: suite_agent("td3bc").update,
-    "td3bc_reference": lambda: RefTD3BC().update,
+    "sac_suite": (lambda: suite_agent("sac").update, 300),
+    "sac_reference": (lambda: RefSAC().update, 300),
+    "td3bc_suite": (lambda: suite_agent("td3bc").update, 300),
+    "td3bc_reference": (lambda: RefTD3BC().update, 300),
+    "cql_suite": (lambda: suite_agent("cql").update, 30),
+    "cql_reference": (ref_cql, 30),
+    **{f"algo_{a}": ((lambda a=a: main_phase_agent(a)), 30 if a in ("cql", "brs", "pbrs") else 200)
+       for a in ("bc", "td3bc", "iql", "td3cvae", "cql", "brs", "pbrs")},
 }
 
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_update_throughput(benchmark, name):
-    update = CASES[name]()
+    make, rounds = CASES[name]
+    update = make()
     b = batch()
-    for _ in range(20):  # warm-up (allocator, Adam state)
+    for _ in range(5):  # warm-up (allocator, Adam state)
         update(b)
     flops = count_flops(lambda: update(b))
-    benchmark.pedantic(update, args=(b,), rounds=300, iterations=1, warmup_rounds=10)
+    benchmark.pedantic(update, args=(b,), rounds=rounds, iterations=1, warmup_rounds=2)
     record(name, benchmark, flops)
 
 
-PAIRS = {"sac": ("sac_suite", "sac_reference"), "td3bc": ("td3bc_suite", "td3bc_reference")}
+PAIRS = {"sac": ("sac_suite", "sac_reference", 400), "td3bc": ("td3bc_suite", "td3bc_reference", 400),
+         "cql": ("cql_suite", "cql_reference", 25)}
 
 
 @pytest.mark.parametrize("pair", list(PAIRS))
 def test_paired_ratio(benchmark, pair):
     """Suite and reference updates alternate within each round, so drifts in machine speed (a
     shared VM) hit both alike; the ratio is of the medians of the interleaved timings."""
-    suite, ref = (CASES[n]() for n in PAIRS[pair])
+    suite_name, ref_name, rounds = PAIRS[pair]
+    suite, ref = CASES[suite_name][0](), CASES[ref_name][0]()
     b = batch()
-    for _ in range(20):
+    for _ in range(5):
         suite(b), ref(b)
     times = {"suite": [], "ref": []}
 
@@ -174,7 +195,7 @@ def test_paired_ratio(benchmark, pair):
             fn(b)
             times[key].append(time.perf_counter() - t0)
 
-    benchmark.pedantic(one_round, rounds=400, iterations=1, warmup_rounds=5)
+    benchmark.pedantic(one_round, rounds=rounds, iterations=1, warmup_rounds=2)
     med = {k: statistics.median(v) for k, v in times.items()}
     RESULTS[f"paired_{pair}"] = {"suite_steps_per_s": 1 / med["suite"], "ref_steps_per_s": 1 / med["ref"],
                                  "ratio": med["ref"] / med["suite"], "rounds": len(times["suite"])}

@@ -1,0 +1,68 @@
+"""BRS: Bi-direction Reward Shifting (PBRS paper, sec. 4.1), on the SAC backbone.
+
+Two changed hooks. For dataset transitions the Bellman target is shifted up (Eq. 3):
+
+    T_in Q_k(s, a) = r(s, a) + b+ + gamma E_a'~pi Q_k(s', a')
+
+and for out-of-distribution actions a ~ pi(.|s) at dataset states the target is the current
+Q-value shifted down (Eq. 4, with b- < 0):
+
+    T_ood Q_k(s, a) = sg[Q_k(s, a)] + b-
+
+combined in the critic loss as in Eq. 9:
+
+    L(Q) = E_s~D, a~pi [(Q(s, a) - (sg[Q_k(s, a)] + b-))^2] + E_D [(Q(s, a) - (r + b+ + gamma Q_k(s', a')))^2]
+
+``sg`` is the detached *online* critic (sec. 4.3 needs that for the link to CQL); the OOD
+expectation averages ``n_ood_actions`` samples per state. ``shift()`` is the one place that
+says what b+ and b- are, so PBRS overrides only it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from offline_rl_bench.core.config import doc
+from offline_rl_bench.core.sac import SACAgent, SACConfig
+
+
+@dataclass
+class BRSConfig(SACConfig):
+    b_plus: float = doc("b+ > 0, added to the reward of dataset transitions (Eq. 3).")
+    b_minus: float = doc("b- < 0, added to sg[Q] for policy actions (Eq. 4).")
+    n_ood_actions: int = doc("Policy actions sampled per state for the OOD term of Eq. 9.")
+
+
+def ood_loss(q_ood: torch.Tensor, q_ood_target: torch.Tensor, b_minus, weights: torch.Tensor | None = None):
+    """sum over critics of E_s E_a [(Q(s,a) - (Q_target(s,a) + b-))^2]; q: (E, K, B), b-: scalar or (B,).
+
+    With ``weights`` (K, B) or (E, K, B) summing to 1 over K, the K samples of a state are
+    weighted instead of averaged (importance-corrected, as sec. 4.3 needs for CQL)."""
+    err = (q_ood - (q_ood_target + b_minus)) ** 2  # (E, K, B)
+    per_state = err.mean(1) if weights is None else (weights * err).sum(1)  # (E, B)
+    return per_state.mean(-1).sum()
+
+
+class BRS(SACAgent):
+    name = "brs"
+    Config = BRSConfig
+
+    def shift(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """(b+, b-) for the batch's states, each (B,): constants for BRS."""
+        b = batch["obs"].shape[0]
+        ones = torch.ones(b, device=batch["obs"].device)
+        return self.cfg.b_plus * ones, self.cfg.b_minus * ones
+
+    def critic_target(self, batch):
+        self._b_plus, self._b_minus = self.shift(batch)  # computed once a step, used by both terms
+        return super().critic_target(batch) + self._b_plus  # Eq. 3
+
+    def critic_regulariser(self, batch, q_data, pi_act, pi_logp):
+        with torch.no_grad():
+            a_ood, _ = self.actor(batch["obs"], n=self.cfg.n_ood_actions)  # (K, B, A), a ~ pi
+        q_ood = self.critic(batch["obs"], a_ood)  # (E, K, B)
+        loss = ood_loss(q_ood, q_ood.detach(), self._b_minus)  # Eq. 4 in Eq. 9
+        return loss, {"critic/ood_loss": loss, "q/ood_mean": q_ood.mean(),
+                      "shift/mean": self._b_plus.mean(), "shift/std": self._b_plus.std(unbiased=False)}

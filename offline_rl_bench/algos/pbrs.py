@@ -1,0 +1,103 @@
+"""PBRS: Proximity-based Bi-direction Reward Shifting (PBRS paper, sec. 4.2 and 4.4,
+Algorithm 1), on the SAC backbone: BRS whose shifts adapt per state.
+
+    b_k(s) = c * g( clip( D_KL[pi_k(.|s) || pi_beta(.|s)], 0, u ) )                  (Eq. 5)
+    b+ = b_k(s),   b- = -b_k(s)                                                       (Eq. 6)
+
+- pi_beta is a Gaussian behaviour policy, pretrained by maximum likelihood for
+  ``pretrain_steps`` updates (Eq. 11, Algorithm 1 lines 2-5), optionally with the entropy term
+  ``behavior_entropy * H(pi_beta(.|s))``; it is frozen afterwards.
+- The critic loss is Eq. 9 (BRS's, with b_k); the actor loss is SAC's, Eq. 10.
+- b_k(s) is computed without gradient.
+- An optional BC warm-up (sec. 5.3: "the warmup of behavior cloning"): for the first
+  ``bc_warmup_steps`` main-phase updates the actor maximises alpha H + log pi(a|s) on dataset
+  actions, as the CQL authors' code does (``policy_eval_start``).
+
+DEVIATION: the paper prints the KL estimator as (1/N) sum_i log pi(a_i|s) / log pi_beta(a_i|s),
+a ratio of logs. That is not a KL estimate (its sign and scale depend on the densities' units).
+This file uses the Monte Carlo KL, (1/N) sum_i [log pi(a_i|s) - log pi_beta(a_i|s)], a_i ~ pi(.|s),
+then clips it to [0, u] as the paper does.
+
+Unstated in the paper, chosen here from the closest published settings (the CQL reproduction of
+CORL): N = 10 samples for the KL (CQL's ``n_actions``), 10 OOD actions per state, 3x256 actor,
+critics and behaviour policy, policy lr 3e-5, critic lr 3e-4, rewards scaled by 1000 / return
+range; 100k behaviour-pretraining updates (a choice: the MLE fit converges well within it on
+1M-transition datasets); BC warm-up 0 by default. c is per task (paper: {0.3, 0.5, 0.7, 0.9},
+low for medium data, high for expert data; Figure 2): see ``algorithms/pbrs.toml``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from offline_rl_bench.algos.brs import BRS, BRSConfig
+from offline_rl_bench.core.config import doc
+from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.nets import GaussianPolicy
+
+
+@dataclass
+class PBRSConfig(BRSConfig):
+    c: float = doc("Scale c of the adaptive shift (Eq. 5); the paper tunes it per task in {0.3, 0.5, 0.7, 0.9}.")
+    g: str = doc("Monotone g of Eq. 5: softplus (the paper's main text) or identity (its appendix).")
+    kl_clip: float = doc("u: the KL estimate is clipped to [0, u] (paper: 10).")
+    kl_samples: int = doc("N: actions a_i ~ pi(.|s) in the Monte Carlo KL estimate.")
+    behavior_lr: float = doc("Learning rate of the behaviour policy (MLE, Eq. 11).")
+    behavior_entropy: float = doc("tau of the optional entropy term added to Eq. 11 (0: plain MLE).")
+    bc_warmup_steps: int = doc("Main-phase updates whose actor loss is BC (sec. 5.3), before Eq. 10.")
+
+
+G = {"softplus": F.softplus, "identity": lambda x: x}
+
+
+class PBRS(BRS):
+    name = "pbrs"
+    Config = PBRSConfig
+
+    def __init__(self, cfg: PBRSConfig, obs_dim: int, act_dim: int):
+        if cfg.g not in G:
+            raise ConfigError(f"pbrs: g = '{cfg.g}' is unknown; choose softplus or identity")
+        super().__init__(cfg, obs_dim, act_dim)
+        self.behavior = GaussianPolicy(obs_dim, act_dim, cfg.hidden)
+
+    def extra_owners(self):
+        return {"behavior": (list(self.behavior.parameters()), self.cfg.behavior_lr)}
+
+    def pretrain_losses(self, batch):
+        # Eq. 11: max E_D log pi_beta(a|s)  (+ tau H(pi_beta), estimated with one sample)
+        logp = self.behavior.log_prob(batch["obs"], batch["act"])
+        loss = -logp.mean()
+        if self.cfg.behavior_entropy:
+            _, logp_own = self.behavior(batch["obs"])
+            loss = loss + self.cfg.behavior_entropy * logp_own.mean()
+        return {"behavior": loss}, {"behavior/nll": -logp.mean(), "behavior/loss": loss}
+
+    @torch.no_grad()
+    def kl_estimate(self, obs: torch.Tensor) -> torch.Tensor:
+        """(1/N) sum_i log pi(a_i|s) - log pi_beta(a_i|s), a_i ~ pi(.|s): (B,)."""
+        a, logp = self.actor(obs, n=self.cfg.kl_samples)  # (N, B, A), (N, B)
+        logb = self.behavior.log_prob(obs.expand(self.cfg.kl_samples, *obs.shape), a)
+        return (logp - logb).mean(0)
+
+    def shift(self, batch):
+        kl = self.kl_estimate(batch["obs"])
+        self._kl = kl
+        b = self.cfg.c * G[self.cfg.g](kl.clamp(0.0, self.cfg.kl_clip))  # Eq. 5
+        return b, -b  # Eq. 6
+
+    def critic_regulariser(self, batch, q_data, pi_act, pi_logp):
+        loss, m = super().critic_regulariser(batch, q_data, pi_act, pi_logp)
+        return loss, {**m, "shift/kl_mean": self._kl.mean()}
+
+    @property
+    def in_bc_warmup(self) -> bool:
+        return self.num_updates - self.cfg.pretrain_steps < self.cfg.bc_warmup_steps
+
+    def actor_objective(self, batch, pi_act, pi_logp):
+        if self.in_bc_warmup:
+            bc = self.actor.log_prob(batch["obs"], batch["act"])
+            return (self.alpha * pi_logp - bc).mean(), {"actor/bc_logp": bc.mean()}
+        return super().actor_objective(batch, pi_act, pi_logp)  # Eq. 10

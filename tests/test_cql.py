@@ -1,0 +1,52 @@
+"""The suite's batched CQL computes the same critic loss (and gradients) as the straightforward
+one, given the same networks, batch, targets and sampled actions."""
+
+import pytest
+import torch
+
+import offline_rl_bench.algos.cql as cql_mod
+from offline_rl_bench.algos.cql import CQL, CQLConfig
+from offline_rl_bench.core.config import resolve
+from tests.conftest import ACT, OBS
+from tests.reference_cql import critic_loss, mlp
+
+
+def _copy_member(ens_critic, member: int, hidden) -> torch.nn.Sequential:
+    q = mlp(OBS + ACT, 1, hidden)
+    linears = [m for m in q if isinstance(m, torch.nn.Linear)]
+    with torch.no_grad():
+        for lin, layer in zip(linears, ens_critic.net.layers, strict=True):
+            lin.weight.copy_(layer.weight[member].T)
+            lin.bias.copy_(layer.bias[member, 0])
+    return q
+
+
+@pytest.mark.parametrize("lagrange", [False, True])
+def test_batched_cql_matches_one_forward_per_action_set(monkeypatch, lagrange):
+    hidden = [32, 32, 32]
+    cfg, _ = resolve(CQLConfig, "cql", "t", {"hidden": hidden, "batch_size": 16, "lagrange": lagrange})
+    torch.manual_seed(0)
+    agent = CQL(cfg, OBS, ACT)
+    g = torch.Generator().manual_seed(1)
+    n, b = cfg.n_actions, 16
+    batch = {"obs": torch.randn(b, OBS, generator=g), "act": torch.rand(b, ACT, generator=g) * 2 - 1,
+             "next_obs": torch.randn(b, OBS, generator=g)}
+    y = torch.randn(b, generator=g)
+    sets = [(torch.rand(n, b, ACT, generator=g) * 2 - 1, torch.randn(n, b, generator=g)) for _ in range(3)]
+    monkeypatch.setattr(cql_mod, "sample_action_sets",
+                        lambda *a, **k: (torch.cat([s[0] for s in sets]), torch.cat([s[1] for s in sets])))
+    q_data = agent.critic(batch["obs"], batch["act"])
+    td = ((q_data - y) ** 2).mean(-1).sum()
+    penalty, _ = agent.critic_regulariser(batch, q_data, None, None)
+    suite = td + penalty
+    q1, q2 = _copy_member(agent.critic, 0, hidden), _copy_member(agent.critic, 1, hidden)
+    ref = critic_loss(q1, q2, batch["obs"], batch["act"], y, sets, alpha=cfg.cql_alpha)
+    if lagrange:  # alpha' starts at 1; the Lagrange penalty is alpha alpha' (gap - tau) per critic
+        ref = ref - 2 * cfg.cql_alpha * cfg.target_action_gap
+    torch.testing.assert_close(suite, ref, rtol=1e-5, atol=1e-4)
+    suite.backward()
+    ref.backward()
+    for member, q in ((0, q1), (1, q2)):
+        lin = [m for m in q if isinstance(m, torch.nn.Linear)]
+        for l_ref, layer in zip(lin, agent.critic.net.layers, strict=True):
+            torch.testing.assert_close(layer.weight.grad[member], l_ref.weight.grad.T, rtol=1e-4, atol=1e-4)
