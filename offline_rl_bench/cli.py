@@ -90,8 +90,10 @@ def cmd_run(args) -> int:
         console.print(f"  the file has no next_observations: {ds.meta['dropped_transitions']} timeout "
                       f"transitions without a successor state were dropped")
     prov = dataset_provenance(ds)
+    budget = preset.get("overrides", {})
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
-                        runs_dir=Path(args.runs_dir), device=args.device, overrides=overrides[a]), prov)
+                        runs_dir=Path(args.runs_dir), device=args.device, overrides=overrides[a],
+                        preset=args.preset, preset_overrides=budget.get(a, {})), prov)
             for a in algos for s in seeds]
     results = []
     with progress_bar(not args.no_progress, "score") as prog:
@@ -168,6 +170,16 @@ def cmd_data_random(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    if args.claim == "cql-brs":
+        from offline_rl_bench.verify.cql_brs import main as verify_cql_brs
+
+        return verify_cql_brs(seed=args.seed)
+    from offline_rl_bench.verify.theorem1 import main as verify_theorem1
+
+    return verify_theorem1(out=args.out)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bench", description="offline-rl-bench: train, evaluate and compare offline RL algorithms.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -194,6 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
     ls = sub.add_parser("list", help="algorithms, tasks (and which files are present), presets")
     ls.add_argument("--fields", metavar="ALGO", help="list one algorithm's hyperparameter fields")
     ls.set_defaults(func=cmd_list)
+
+    v = sub.add_parser("verify", help="check the PBRS paper's claims numerically (exit 1 if a check fails)")
+    v.add_argument("claim", choices=["cql-brs", "theorem1"],
+                   help="cql-brs: CQL's critic gradient equals BRS's (sec. 4.3); theorem1: tabular demo of Theorem 1")
+    v.add_argument("--seed", type=int, default=0, help="seed of the networks and batch (cql-brs)")
+    v.add_argument("--out", default="reports/theorem1", help="where theorem1 writes its plot (default: reports/theorem1)")
+    v.set_defaults(func=cmd_verify)
 
     d = sub.add_parser("data", help="make datasets")
     dsub = d.add_subparsers(dest="data_command", required=True)

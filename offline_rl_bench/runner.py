@@ -64,6 +64,8 @@ class RunSpec:
     runs_dir: Path = Path("runs")
     device: str = "cpu"
     overrides: dict = field(default_factory=dict)
+    preset: str = ""
+    preset_overrides: dict = field(default_factory=dict)
 
     @property
     def out(self) -> Path:
@@ -115,7 +117,8 @@ class Run:
     def __init__(self, spec: RunSpec, provenance: dict | None = None):
         self.spec = spec
         self.Algo = get_algo(spec.algo)
-        self.cfg, self.sources = resolve(self.Algo.Config, spec.algo, spec.task, spec.overrides)
+        layers = [(f"preset {spec.preset}", spec.preset_overrides)] if spec.preset_overrides else []
+        self.cfg, self.sources = resolve(self.Algo.Config, spec.algo, spec.task, spec.overrides, layers=layers)
         self.device = resolve_device(spec.device)
         self.out = spec.out
         prov = provenance or dataset_provenance(spec.dataset)
@@ -129,6 +132,7 @@ class Run:
             "eval_every": p.eval_every,
             "eval_episodes": p.eval_episodes,
             "log_every": p.log_every,
+            "preset": spec.preset,
             "hparams": dataclasses.asdict(self.cfg),
             "hparam_sources": self.sources,
             "dataset": prov,

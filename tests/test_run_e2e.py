@@ -25,7 +25,7 @@ def test_bench_run_prints_table_and_writes_run_folder(tmp_path, tiny_file, capsy
                "--no-progress", *TINY])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "final scores" in out and "td3bc" in out and "hopper_medium-v2" in out
+    assert "final D4RL-normalised scores" in out and "td3bc" in out and "hopper_medium-v2" in out
     folder = runs / "hopper_medium-v2" / "td3bc" / "seed1"
     cfg = json.loads((folder / "config.json").read_text())
     assert cfg["dataset"]["sha256"] and len(cfg["dataset"]["sha256"]) == 64
@@ -130,3 +130,27 @@ def test_minari_dataset_trains_and_evaluates(tmp_path, isolated_paths, capsys):
     assert [r["step"] for r in recs if r["type"] == "eval"] == [50, 100]
     cfg = json.loads((tmp_path / "runs/hopper-tiny-v0/bc/seed0/config.json").read_text())
     assert cfg["dataset_kind"] == "minari"
+
+
+def test_every_algorithm_runs_end_to_end_and_logs_the_property_metrics(tmp_path, tiny_file, capsys):
+    algos = ["cql", "iql", "td3cvae", "brs", "pbrs", "td3bc", "bc"]
+    rc = main(["run", "--algo", ",".join(algos), "--dataset", str(tiny_file), "--preset", "smoke",
+               "--steps", "100", "--eval-every", "50", "--log-every", "50", "--runs-dir", str(tmp_path / "runs"),
+               "--no-progress", *TINY, "--set", "td3cvae.vae_hidden=[32]", "--set", "cql.n_actions=3"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    for a in algos:
+        assert f" {a} " in out
+        recs = read_records(tmp_path / f"runs/hopper_medium-v2/{a}/seed0/metrics.jsonl")
+        main_train = [r for r in recs if r["type"] == "train" and r["phase"] == "main"]
+        evals = [r for r in recs if r["type"] == "eval"]
+        assert [e["step"] for e in evals] == [50, 100]
+        assert len(evals[-1]["action_dist_sample"]) == 256
+        assert "policy/action_dist" in main_train[-1]
+        if a in ("cql", "brs", "pbrs"):  # the Figure 1 metrics, same keys for every SAC-based algorithm
+            assert {"shift/mean", "shift/std", "q/value_gap"} <= main_train[-1].keys()
+    pre = [r for r in read_records(tmp_path / "runs/hopper_medium-v2/pbrs/seed0/metrics.jsonl")
+           if r.get("phase") == "pretrain"]
+    assert pre and "behavior/nll" in pre[-1]  # smoke preset: 50 behaviour-pretraining updates
+    cfg = json.loads((tmp_path / "runs/hopper_medium-v2/pbrs/seed0/config.json").read_text())
+    assert cfg["hparams"]["pretrain_steps"] == 50 and cfg["hparam_sources"]["pretrain_steps"] == "preset smoke"

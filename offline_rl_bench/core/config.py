@@ -5,7 +5,9 @@ Resolution order, later wins:
 1. ``[defaults]`` of ``algorithms/<algo>.toml`` (the paper's settings, cited there);
 2. every ``[tasks."<pattern>"]`` table whose pattern matches the task id (``fnmatch``: an exact
    id such as ``"hopper-medium-v2"`` or a glob such as ``"*-expert-v2"``), in file order;
-3. command-line overrides, ``--set key=value`` (the value is a TOML literal).
+3. the preset's budget overrides for this algorithm (``[<preset>.overrides.<algo>]`` in
+   ``algorithms/presets.toml``; only the short presets have any);
+4. command-line overrides, ``--set key=value`` (the value is a TOML literal).
 
 Every field must be given by the TOML file: there are no hidden code defaults.
 """
@@ -74,7 +76,8 @@ def _coerce(cls, name: str, value, source: str):
     return value
 
 
-def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_path: Path | None = None):
+def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_path: Path | None = None,
+            layers: list[tuple[str, dict]] | None = None):
     """Build ``cls`` from the TOML defaults, the matching task overrides and ``overrides``.
 
     Returns ``(config, sources)`` where ``sources`` names where each field's value came from."""
@@ -103,6 +106,8 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
     for pattern, table in data.get("tasks", {}).items():
         if fnmatch.fnmatchcase(task_id, pattern):
             apply(table, f'{path} [tasks."{pattern}"]')
+    for where, table in layers or []:
+        apply(table, where)
     apply(overrides or {}, "--set")
     missing = sorted(names - values.keys())
     if missing:

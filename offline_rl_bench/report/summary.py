@@ -3,6 +3,7 @@ seeds, where a seed's score is the mean of its last 10 evaluations (PBRS paper s
 
 from __future__ import annotations
 
+import sys
 from collections import defaultdict
 
 import numpy as np
@@ -29,16 +30,17 @@ def aggregate(results: list[dict]) -> list[dict]:
 
 def print_summary(results: list[dict], protocol, console: Console | None = None) -> list[dict]:
     rows = aggregate(results)
-    t = Table(title="final scores: mean ± std over seeds of each seed's last-10-evaluation mean")
+    t = Table(title="final D4RL-normalised scores (x100): mean ± std over seeds of each seed's mean of its last 10 evaluations")
     t.add_column("task", no_wrap=True)
     t.add_column("algo", no_wrap=True)
-    for col in ("seeds", "steps", "D4RL-normalised score", "return"):
+    for col in ("seeds", "steps", "score", "return"):
         t.add_column(col, justify="right", no_wrap=True)
     for r in rows:
         score = f"{r['score_mean']:.1f} ± {r['score_std']:.1f}" if r["normalized"] else "n/a (no reference scores)"
         steps = f"{r['steps']:,}" + (" *" if r["steps"] < 1_000_000 else "")
         t.add_row(r["task"], r["algo"], str(r["seeds"]), steps, score, f"{r['return_mean']:.1f} ± {r['return_std']:.1f}")
-    (console or Console()).print(t)
+    console = console or Console(width=None if sys.stdout.isatty() else 120)
+    console.print(t)
     if any(r["steps"] < 1_000_000 for r in rows):
-        (console or Console()).print("* fewer steps than the paper's protocol (1M): not comparable to published scores")
+        console.print("* fewer steps than the paper's protocol (1M): not comparable to published scores")
     return rows

@@ -1,0 +1,158 @@
+"""``bench verify cql-brs``: the critic gradient of CQL(H) equals that of BRS with b+ = alpha,
+b- = -alpha (PBRS paper, sec. 4.3, Eq. 7-8), and where that equality breaks.
+
+Both losses are built on the same networks (float64), the same batch and the same sampled
+actions, and their gradients with respect to every critic parameter are compared.
+
+    J_CQL = 1/2 E_D (Q - y)^2 + alpha ( E_s LSE_j [Q(s, a_j) - log p(a_j)] - E_D Q(s, a) )
+    J_BRS = 1/2 E_D (Q - (y + b+))^2 + E_s sum_j w_j 1/2 (Q(s, a_j) - (sg[Q(s, a_j)] + b-))^2
+
+with w = softmax_j(sg[Q(s, a_j)] - log p(a_j)), the weights the importance-sampled log-sum-exp
+induces. Since d LSE = sum_j w_j dQ(s, a_j) and (Q - sg[Q] - b-) = alpha at Q = Q_k, the two
+gradients are equal term by term; the loss values are not.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from offline_rl_bench.algos.brs import ood_loss
+from offline_rl_bench.algos.cql import cql_logsumexp
+from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor
+
+CONDITIONS = [
+    "the Bellman targets y are detached (no gradient through the target);",
+    "the OOD target is the detached ONLINE critic sg[Q_k(s, a)] shifted by b- (not the target network);",
+    "each OOD squared error is weighted by the detached softmax weights that CQL's importance-sampled "
+    "log-sum-exp induces, over the same sampled actions;",
+    "the scale conventions match: with 1/2 squared error b+ = alpha, b- = -alpha; with mean((Q - y)^2), "
+    "as CQL code writes it, b+ = alpha/2, b- = -alpha/2.",
+]
+
+
+@dataclass
+class Setup:
+    critic: EnsembleCritic
+    target: EnsembleCritic
+    obs: torch.Tensor
+    act: torch.Tensor
+    y: torch.Tensor
+    acts: torch.Tensor  # (K, B, A) uniform, pi(.|s), pi(.|s') actions
+    logp: torch.Tensor  # (K, B) their log densities
+    alpha: float
+
+
+def make_setup(seed: int = 0, batch: int = 64, obs_dim: int = 11, act_dim: int = 3, n_actions: int = 10,
+               hidden=(64, 64), alpha: float = 5.0) -> Setup:
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    critic = EnsembleCritic(obs_dim, act_dim, list(hidden), 2).double()
+    target = EnsembleCritic(obs_dim, act_dim, list(hidden), 2).double()  # a (different) target network
+    actor = TanhGaussianActor(obs_dim, act_dim, list(hidden)).double()
+    obs = torch.randn(batch, obs_dim, generator=g, dtype=torch.float64)
+    next_obs = torch.randn(batch, obs_dim, generator=g, dtype=torch.float64)
+    act = torch.rand(batch, act_dim, generator=g, dtype=torch.float64) * 2 - 1
+    rew = torch.randn(batch, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        na, _ = actor(next_obs)
+        y = rew + 0.99 * target(next_obs, na).min(0).values  # detached Bellman target
+        uni = torch.rand(n_actions, batch, act_dim, generator=g, dtype=torch.float64) * 2 - 1
+        cur, cur_lp = actor(obs, n=n_actions)
+        nxt, nxt_lp = actor(next_obs, n=n_actions)
+    acts = torch.cat([uni, cur, nxt])
+    logp = torch.cat([torch.full((n_actions, batch), act_dim * math.log(0.5), dtype=torch.float64), cur_lp, nxt_lp])
+    return Setup(critic, target, obs, act, y, acts, logp, alpha)
+
+
+def _grads(loss, critic) -> torch.Tensor:
+    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, list(critic.parameters()))])
+
+
+def cql_loss(s: Setup, half: bool = True) -> torch.Tensor:
+    q = s.critic(s.obs, s.act)  # (E, B)
+    td = ((q - s.y) ** 2).mean(-1).sum() * (0.5 if half else 1.0)
+    lse = cql_logsumexp(s.critic(s.obs, s.acts), s.logp, 1.0)  # (E, B)
+    return td + s.alpha * (lse.mean(-1) - q.mean(-1)).sum()
+
+
+def brs_loss(s: Setup, b_plus: float, b_minus: float, half: bool = True, ood_target: str = "online",
+             weighting: str = "softmax", generator: torch.Generator | None = None, draws: int = 1) -> torch.Tensor:
+    scale = 0.5 if half else 1.0
+    q = s.critic(s.obs, s.act)
+    td = scale * ((q - (s.y + b_plus)) ** 2).mean(-1).sum()
+    q_ood = s.critic(s.obs, s.acts)  # (E, K, B)
+    with torch.no_grad():
+        tgt = q_ood if ood_target == "online" else s.target(s.obs, s.acts)
+        w = torch.softmax(q_ood - s.logp, dim=1)  # (E, K, B)
+        if weighting == "sample":  # `draws` samples a_j ~ mu = w per state, averaged (unbiased, inexact)
+            k, b = w.shape[1], w.shape[2]
+            flat = w.permute(0, 2, 1).reshape(-1, k)
+            idx = torch.multinomial(flat, draws, replacement=True, generator=generator)
+            counts = torch.zeros_like(flat).scatter_add_(1, idx, torch.ones_like(idx, dtype=flat.dtype))
+            w = (counts / draws).view(w.shape[0], b, k).permute(0, 2, 1)
+    return td + scale * ood_loss(q_ood, tgt.detach(), b_minus, weights=w)
+
+
+def run(seed: int = 0) -> dict:
+    s = make_setup(seed)
+    a = s.alpha
+    g_cql = _grads(cql_loss(s), s.critic)
+    g_cql_mean = _grads(cql_loss(s, half=False), s.critic)
+    scale = float(g_cql.abs().max())
+    gen = torch.Generator().manual_seed(seed + 1)
+
+    def gap(g):
+        return float((g - g_cql).abs().max())
+
+    rows = [
+        ("equal case: 1/2 squared error, b+ = alpha, b- = -alpha, softmax weights, online OOD target",
+         gap(_grads(brs_loss(s, a, -a), s.critic)), True),
+        ("mean((Q-y)^2) convention, b+ = alpha/2, b- = -alpha/2 (against CQL in the same convention)",
+         float((_grads(brs_loss(s, a / 2, -a / 2, half=False), s.critic) - g_cql_mean).abs().max()), True),
+        ("breaks: OOD target from the target network instead of sg[online Q]",
+         gap(_grads(brs_loss(s, a, -a, ood_target="target"), s.critic)), False),
+        ("breaks: one sample a_j ~ mu per state instead of the softmax weights",
+         gap(_grads(brs_loss(s, a, -a, weighting="sample", generator=gen), s.critic)), False),
+        ("  (unbiased: the same with 1000 samples per state, averaged)",
+         gap(_grads(brs_loss(s, a, -a, weighting="sample", generator=gen, draws=1000), s.critic)), False),
+        ("breaks: conventions mixed, mean((Q-y)^2) with b+ = alpha, b- = -alpha",
+         float((_grads(brs_loss(s, a, -a, half=False), s.critic) - g_cql_mean).abs().max()), False),
+        ("breaks: uniform 1/K weights over the sampled actions (plain BRS averaging)",
+         gap(_grads(_uniform(s, a), s.critic)), False),
+    ]
+    with torch.no_grad():
+        loss_gap = float((cql_loss(s) - brs_loss(s, a, -a)).abs())
+    tol = 1e-10 * max(1.0, scale)
+    return {"rows": rows, "grad_scale": scale, "tolerance": tol, "loss_value_gap": loss_gap,
+            "n_params": int(g_cql.numel()), "alpha": a,
+            "ok": rows[0][1] <= tol and rows[1][1] <= tol}
+
+
+def _uniform(s: Setup, a: float) -> torch.Tensor:
+    q = s.critic(s.obs, s.act)
+    td = 0.5 * ((q - (s.y + a)) ** 2).mean(-1).sum()
+    q_ood = s.critic(s.obs, s.acts)
+    return td + 0.5 * ood_loss(q_ood, q_ood.detach(), -a)
+
+
+def main(seed: int = 0) -> int:
+    r = run(seed)
+    print("CQL(H) = BRS (PBRS paper sec. 4.3): critic gradients compared, float64")
+    print(f"  {r['n_params']} critic parameters (2 critics), batch 64, 3 x 10 sampled actions, alpha = {r['alpha']}")
+    print("  convention: 1/2 squared error (the paper's Eq. 7-8): b+ = alpha, b- = -alpha")
+    print(f"  largest |gradient| component: {r['grad_scale']:.3e}; equality tolerance {r['tolerance']:.1e}")
+    print()
+    print(f"  {'case':<96} max |grad diff|")
+    for name, diff, must_be_equal in r["rows"]:
+        mark = ("equal" if diff <= r["tolerance"] else "NOT EQUAL") if must_be_equal else ""
+        print(f"  {name:<96} {diff:.3e} {mark}")
+    print()
+    print(f"  loss values differ (only gradients are equal): |J_CQL - J_BRS| = {r['loss_value_gap']:.4f}")
+    print("  equality holds when:")
+    for c in CONDITIONS:
+        print(f"    - {c}")
+    print("PASS" if r["ok"] else "FAIL: the equal case is not equal to float64 precision")
+    return 0 if r["ok"] else 1
