@@ -170,6 +170,78 @@ def cmd_data_random(args) -> int:
     return 0
 
 
+def _replica_path(family: str, kind: str, version: str) -> Path:
+    from offline_rl_bench.data.registry import get_task
+    from offline_rl_bench.paths import cache_dir
+
+    if version == "v4":
+        return get_task(f"{family}-{kind}-replica").path
+    return cache_dir() / "replicas" / f"{family}_{kind.replace('-', '_')}-{version}-replica.hdf5"
+
+
+def _make_one(family: str, args) -> dict:
+    import torch
+
+    from offline_rl_bench.data.make import PRESETS, make_all
+    from offline_rl_bench.data.policies import made_dir
+    from offline_rl_bench.data.registry import env_families
+
+    if args.jobs > 1:
+        torch.set_num_threads(1)
+    budget = PRESETS[args.preset]
+    gym_id = env_families()[family].replace("-v4", f"-{args.env_version}")
+    return make_all(family, gym_id, train_steps=args.train_steps or budget["train_steps"],
+                    size=args.size or budget["size"], checkpoint_every=args.checkpoint_every or budget["checkpoint_every"],
+                    seed=args.seed, device=args.device, progress=args.jobs == 1 and not args.no_progress,
+                    dataset_path=lambda kind: _replica_path(family, kind, args.env_version),
+                    out_dir=made_dir(family if args.env_version == "v4" else f"{family}-{args.env_version}", args.seed))
+
+
+def cmd_data_make(args) -> int:
+    from offline_rl_bench.data.make import PRESETS
+    from offline_rl_bench.data.registry import env_families
+
+    families = _csv(args.env)
+    for f in families:
+        if f not in env_families():
+            raise ConfigError(f"--env {f}: unknown env family; choose from {', '.join(env_families())}")
+    if args.preset not in PRESETS:
+        raise ConfigError(f"--preset {args.preset}: choose from {', '.join(PRESETS)}")
+    if args.jobs > 1:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
+            results = dict(zip(families, pool.map(_make_one, families, [args] * len(families)), strict=True))
+    else:
+        results = {f: _make_one(f, args) for f in families}
+    for fam, r in results.items():
+        m, fin, ref = r["medium_checkpoint"], r["final_checkpoint"], r["references"]
+        print(f"{fam}: medium policy = step {m['step']:,} (return {m['return_mean']:.1f}), final policy = step "
+              f"{fin['step']:,} (return {fin['return_mean']:.1f}); own references: random "
+              f"{ref['random_return_mean']:.1f}, expert {ref['expert_return_mean']:.1f}")
+        for kind, path in r["files"].items():
+            print(f"  {kind:<14} {path}")
+    return 0
+
+
+def cmd_data_export(args) -> int:
+    from offline_rl_bench.data.minari import write_minari
+    from offline_rl_bench.data.registry import get_task, load_path, load_task
+
+    if args.dataset:
+        ds, env_id = load_path(args.dataset, args.env)
+        default_id = f"offline-rl-bench/{Path(args.dataset).name.removesuffix('.hdf5').replace('_', '-')}-v0"
+    else:
+        task = get_task(args.task)
+        ds, env_id = load_task(task), task.gym_id
+        default_id = f"offline-rl-bench/{task.env}/{task.dataset}-replica-v0" if task.suite == "replica" else \
+            f"offline-rl-bench/{task.env}/{task.dataset}-v0"
+    path = write_minari(ds, args.id or default_id, env_id=env_id)
+    print(f"wrote Minari dataset {args.id or default_id} at {path} (minari.load_dataset reads it)")
+    return 0
+
+
 def cmd_verify(args) -> int:
     if args.claim == "cql-brs":
         from offline_rl_bench.verify.cql_brs import main as verify_cql_brs
@@ -223,6 +295,27 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--out", help="output file (default: the replica task's cache path)")
     dr.add_argument("--no-progress", action="store_true")
     dr.set_defaults(func=cmd_data_random)
+
+    dm = dsub.add_parser("make", help="train the behaviour SAC online and write the five replicas with dataset cards")
+    dm.add_argument("--env", default="hopper", help="env families, comma-separated (hopper,halfcheetah,walker2d)")
+    dm.add_argument("--preset", default="d4rl", help="budget: d4rl (1M SAC steps, 1M transitions), small, tiny")
+    dm.add_argument("--train-steps", type=int, help="online SAC steps (overrides the preset)")
+    dm.add_argument("--size", type=int, help="transitions per rollout dataset (overrides the preset)")
+    dm.add_argument("--checkpoint-every", type=int, help="save, evaluate and checkpoint every N steps")
+    dm.add_argument("--env-version", default="v4", choices=["v4", "v5"], help="gymnasium MuJoCo version (v4 matches D4RL)")
+    dm.add_argument("--seed", type=int, default=0)
+    dm.add_argument("--device", default="cpu")
+    dm.add_argument("--jobs", type=int, default=1, help="envs generated in parallel processes (1 torch thread each)")
+    dm.add_argument("--no-progress", action="store_true")
+    dm.set_defaults(func=cmd_data_make)
+
+    de = dsub.add_parser("export", help="write a dataset as a local Minari dataset")
+    de.add_argument("--minari", action="store_true", required=True, help="export format (Minari, hdf5 storage)")
+    de.add_argument("--task", default="hopper-medium-replica", help="task to export")
+    de.add_argument("--dataset", help="a D4RL-layout file to export instead of --task")
+    de.add_argument("--env", help="env for --dataset")
+    de.add_argument("--id", help="Minari dataset id (default offline-rl-bench/<env>/<dataset>-v0)")
+    de.set_defaults(func=cmd_data_export)
     return p
 
 

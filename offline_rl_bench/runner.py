@@ -116,6 +116,10 @@ def dataset_provenance(ds: Dataset) -> dict:
 class Run:
     def __init__(self, spec: RunSpec, provenance: dict | None = None):
         self.spec = spec
+        attrs = spec.dataset.meta.get("attrs", {})
+        lo, hi = attrs.get("ref_random_return"), attrs.get("ref_expert_return")
+        #: A replica's own measured reference returns (random, expert), when its file has them.
+        self.own_refs = (float(lo), float(hi)) if lo is not None and hi is not None and hi > lo else None
         self.Algo = get_algo(spec.algo)
         layers = [(f"preset {spec.preset}", spec.preset_overrides)] if spec.preset_overrides else []
         self.cfg, self.sources = resolve(self.Algo.Config, spec.algo, spec.task, spec.overrides, layers=layers)
@@ -138,6 +142,7 @@ class Run:
             "dataset": prov,
             "dataset_sha256": prov["sha256"],
             "dataset_kind": prov["kind"],
+            "own_reference_returns": self.own_refs,
             "device": str(self.device),
             "versions": {
                 "offline_rl_bench": __version__, "torch": torch.__version__, "numpy": np.__version__,
@@ -239,7 +244,8 @@ class Run:
                 if pre and main_step == 0:
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
-                    ev = evaluate(eval_policy, spec.env_id, p.eval_episodes, obs_transform=normalizer)
+                    ev = evaluate(eval_policy, spec.env_id, p.eval_episodes, obs_transform=normalizer,
+                                  own_refs=self.own_refs)
                     hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
                     rec = {"type": "eval", "step": main_step, "update": n, **ev,
                            "action_dist_sample": [round(float(x), 5) for x in hist.cpu()]}
@@ -279,6 +285,9 @@ class Run:
             "final_score": final_score([e[score_key] for e in evals]) if evals else float("nan"),
             "final_return": final_score([e["return_mean"] for e in evals]) if evals else float("nan"),
             "normalized": score_key == "score_mean",
+            "final_score_own": final_score([e["score_own_mean"] for e in evals])
+            if evals and "score_own_mean" in evals[-1] else None,
+            "kind": self.config["dataset_kind"],
             "out": str(self.out),
         }
 

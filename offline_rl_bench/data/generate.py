@@ -1,95 +1,208 @@
-"""Datasets the suite makes itself, written in the exact D4RL -v2 layout and named as replicas.
+"""Datasets the suite makes itself by D4RL's recipe (Fu et al. 2020), written in the exact D4RL
+-v2 layout and always named as replicas (``<env>_<dataset>-replica.hdf5``).
 
-For now: ``random`` (D4RL recipe, Fu et al. 2020: uniform actions, episodes cut at 1000 steps
-and marked ``timeouts``). The learned-policy replicas come with ``bench data make``.
+- ``random``: uniform actions in [-1, 1].
+- ``medium``: the behaviour SAC's policy early-stopped near a third of its final return.
+- ``medium-replay``: the behaviour SAC's replay buffer up to that checkpoint.
+- ``expert``: the fully trained policy.
+- ``medium-expert``: medium and expert concatenated.
+
+Policies act stochastically (actions sampled from the tanh-Gaussian), as D4RL's did. Rollouts
+run in ``num_envs`` vector envs; each env's stream is written contiguously, so every episode is
+one contiguous block, and the last, cut episode of each stream is marked as a timeout (the 1000
+step limit is one too).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from offline_rl_bench.data.d4rl import write_d4rl
-from offline_rl_bench.envs import make_env
+from offline_rl_bench.envs import make_env, make_vec_env
 from offline_rl_bench.progress import progress_bar
 
 #: D4RL's dataset size: 1M transitions.
 D4RL_SIZE = 1_000_000
+KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
 
 
-def rollout_arrays(env_id: str, policy, size: int, seed: int, progress: bool = True, label: str = "") -> dict:
-    """Collect ``size`` transitions with ``policy(obs, rng) -> action`` in one env.
+def uniform_policy(act_dim: int):
+    logp = -act_dim * np.log(2.0)
 
-    Returns the D4RL top-level arrays plus ``infos/qpos``, ``infos/qvel``."""
-    env = make_env(env_id)
+    def policy(obs, rng):
+        return rng.uniform(-1.0, 1.0, size=(obs.shape[0], act_dim)).astype(np.float32), np.full(obs.shape[0], logp)
+
+    return policy
+
+
+def actor_policy(agent, device="cpu"):
+    """Sample from a SAC actor (tanh-Gaussian) with its log-probabilities."""
+
+    def policy(obs, rng):
+        with torch.no_grad():
+            a, lp = agent.actor(torch.as_tensor(obs, dtype=torch.float32, device=device))
+        return a.cpu().numpy(), lp.cpu().numpy()
+
+    return policy
+
+
+def rollout_arrays(env_id: str, policy, size: int, seed: int, num_envs: int = 8, progress: bool = True,
+                   label: str = "") -> dict:
+    """``size`` transitions of ``policy(obs (n, d), rng) -> (actions, log_probs)`` in D4RL layout,
+    plus ``infos/qpos``, ``infos/qvel``, ``infos/action_log_probs``. The same seed gives the same
+    data: the envs, ``rng`` and torch's sampling noise are all seeded from it."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return _rollout(env_id, policy, size, seed, num_envs, progress, label)
+
+
+def _rollout(env_id, policy, size, seed, num_envs, progress, label) -> dict:
+    num_envs = max(1, min(num_envs, size))
+    per_env = [size // num_envs + (1 if i < size % num_envs else 0) for i in range(num_envs)]
+    env = make_vec_env(env_id, num_envs)
     rng = np.random.default_rng(seed)
-    env.action_space.seed(seed)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    out = {
-        "observations": np.empty((size, obs_dim), np.float32),
-        "next_observations": np.empty((size, obs_dim), np.float32),
-        "actions": np.empty((size, act_dim), np.float32),
-        "rewards": np.empty(size, np.float32),
-        "terminals": np.zeros(size, bool),
-        "timeouts": np.zeros(size, bool),
-    }
-    data = env.unwrapped.data
-    qpos = np.empty((size, data.qpos.shape[0]), np.float32)
-    qvel = np.empty((size, data.qvel.shape[0]), np.float32)
-    episode = 0
-    obs, _ = env.reset(seed=seed)
+    streams = [{k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals",
+                                "timeouts", "qpos", "qvel", "logp")} for _ in range(num_envs)]
+    obs, _ = env.reset(seed=[seed + i for i in range(num_envs)])
+    skip = np.zeros(num_envs, bool)  # next-step autoreset: the step after an episode end only resets
+    counts = np.zeros(num_envs, int)
     with progress_bar(progress) as bar:
-        t = bar.add_task(label or f"collecting {env_id}", total=size)
-        for i in range(size):
-            qpos[i], qvel[i] = data.qpos, data.qvel
-            act = policy(obs, rng)
+        task = bar.add_task(label or f"collecting {env_id}", total=size)
+        while (counts < per_env).any():
+            datas = [e.unwrapped.data for e in env.envs]
+            qpos = np.stack([d.qpos.copy() for d in datas])
+            qvel = np.stack([d.qvel.copy() for d in datas])
+            act, logp = policy(obs.astype(np.float32), rng)
             nxt, rew, term, trunc, _ = env.step(act)
-            out["observations"][i], out["actions"][i], out["rewards"][i] = obs, act, rew
-            out["next_observations"][i] = nxt
-            out["terminals"][i], out["timeouts"][i] = term, trunc and not term
-            if term or trunc:
-                episode += 1
-                obs, _ = env.reset()  # the env RNG seeded at the first reset carries on
-            else:
-                obs = nxt
-            if i % 2000 == 0:
-                bar.update(t, completed=i)
-        bar.update(t, completed=size)
-    # The last transition of the file ends its (cut) episode: mark it a timeout, as D4RL does.
-    out["timeouts"][-1] |= not out["terminals"][-1]
+            for i in range(num_envs):
+                if skip[i] or counts[i] >= per_env[i]:
+                    continue
+                s = streams[i]
+                s["observations"].append(obs[i])
+                s["actions"].append(act[i])
+                s["rewards"].append(rew[i])
+                s["next_observations"].append(nxt[i])
+                s["terminals"].append(bool(term[i]))
+                s["timeouts"].append(bool(trunc[i] and not term[i]))
+                s["qpos"].append(qpos[i])
+                s["qvel"].append(qvel[i])
+                s["logp"].append(logp[i])
+                counts[i] += 1
+            skip = term | trunc
+            obs = nxt
+            bar.update(task, completed=int(counts.sum()))
     env.close()
-    return {**out, "infos/qpos": qpos, "infos/qvel": qvel}
+    for s in streams:  # the cut last episode of each stream ends as a timeout
+        if s["terminals"] and not s["terminals"][-1]:
+            s["timeouts"][-1] = True
+    cat = {k: np.concatenate([np.asarray(s[k]) for s in streams]) for k in streams[0]}
+    return {
+        "observations": cat["observations"].astype(np.float32),
+        "actions": cat["actions"].astype(np.float32),
+        "rewards": cat["rewards"].astype(np.float32),
+        "next_observations": cat["next_observations"].astype(np.float32),
+        "terminals": cat["terminals"].astype(bool),
+        "timeouts": cat["timeouts"].astype(bool),
+        "infos/qpos": cat["qpos"].astype(np.float32),
+        "infos/qvel": cat["qvel"].astype(np.float32),
+        "infos/action_log_probs": cat["logp"].astype(np.float32),
+    }
 
 
-def make_random(env_id: str, path: Path, size: int = D4RL_SIZE, seed: int = 0, progress: bool = True) -> Path:
-    def uniform(obs, rng):
-        return rng.uniform(-1.0, 1.0, size=act_dim).astype(np.float32)
+def episode_returns(arrays: dict) -> np.ndarray:
+    ends = np.flatnonzero(arrays["terminals"] | arrays["timeouts"]) + 1
+    csum = np.concatenate([[0.0], np.cumsum(arrays["rewards"], dtype=np.float64)])
+    starts = np.concatenate([[0], ends[:-1]])
+    return csum[ends] - csum[starts]
 
-    act_dim = make_env(env_id).action_space.shape[0]
-    arrays = rollout_arrays(env_id, uniform, size, seed, progress, label=f"random {env_id}")
-    infos = {k.split("/")[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("infos/")]}
+
+def write_replica(path: Path, arrays: dict, attrs: dict, policy_state: dict | None = None) -> Path:
+    """Write a replica in D4RL layout (policy weights under ``metadata/policy/*``) and its card."""
     import gymnasium
     import mujoco
 
-    return write_d4rl(
-        path,
-        arrays,
-        infos=infos,
-        attrs={
-            "env_id": env_id,
-            "dataset_kind": "replica",
-            "replica_of": "random",
-            "policy": "uniform random actions in [-1, 1]",
-            "seed": seed,
-            "gymnasium_version": gymnasium.__version__,
-            "mujoco_version": mujoco.__version__,
-            "generator": "offline-rl-bench",
-        },
-    )
+    arrays = dict(arrays)
+    infos = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("infos/")]}
+    meta = {f"policy/{k}": v.detach().cpu().numpy() for k, v in (policy_state or {}).items()}
+    attrs = {"dataset_kind": "replica", "generator": "offline-rl-bench", "gymnasium_version": gymnasium.__version__,
+             "mujoco_version": mujoco.__version__, **attrs}
+    write_d4rl(path, arrays, infos=infos, metadata=meta, attrs={k: v for k, v in attrs.items() if v is not None})
+    write_card(path, arrays, attrs)
+    return path
+
+
+def card_paths(path: Path) -> tuple[Path, Path]:
+    stem = path.name.removesuffix(".hdf5")
+    return path.with_name(stem + ".card.json"), path.with_name(stem + ".card.md")
+
+
+def write_card(path: Path, arrays: dict, attrs: dict) -> dict:
+    rets = episode_returns(arrays)
+    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    card = {
+        "name": path.name.removesuffix(".hdf5"),
+        "kind": "replica (generated by offline-rl-bench by D4RL's recipe; NOT a D4RL dataset)",
+        "file": path.name,
+        "sha256": sha,
+        "transitions": int(len(arrays["rewards"])),
+        "episodes": int(len(rets)),
+        "dataset_episode_return_mean": float(rets.mean()),
+        "dataset_episode_return_std": float(rets.std()),
+        **{k: (v.item() if isinstance(v, np.generic) else v) for k, v in attrs.items()},
+    }
+    jpath, mpath = card_paths(path)
+    jpath.write_text(json.dumps(card, indent=2, sort_keys=True))
+    lines = [f"# {card['name']}", "", f"A **replica** dataset: generated by offline-rl-bench on gymnasium "
+             f"`{card.get('env_id')}` by D4RL's recipe. It is not a D4RL dataset.", ""]
+    for k in sorted(card):
+        if k not in ("name",):
+            lines.append(f"- **{k}**: {card[k]}")
+    mpath.write_text("\n".join(lines) + "\n")
+    return card
+
+
+def make_random(env_id: str, path: Path, size: int = D4RL_SIZE, seed: int = 0, progress: bool = True,
+                extra_attrs: dict | None = None) -> Path:
+    act_dim = make_env(env_id).action_space.shape[0]
+    arrays = rollout_arrays(env_id, uniform_policy(act_dim), size, seed, progress=progress, label=f"random {env_id}")
+    return write_replica(path, arrays, {"env_id": env_id, "replica_of": "random", "seed": seed,
+                                        "policy": "uniform random actions in [-1, 1]", **(extra_attrs or {})})
+
+
+def make_from_policy(env_id: str, path: Path, policy_path: Path, kind: str, size: int = D4RL_SIZE, seed: int = 0,
+                     progress: bool = True, extra_attrs: dict | None = None) -> Path:
+    from offline_rl_bench.data.behavior import load_actor
+
+    agent, ckpt = load_actor(policy_path)
+    arrays = rollout_arrays(env_id, actor_policy(agent), size, seed, progress=progress,
+                            label=f"{kind} {env_id}")
+    return write_replica(path, arrays, {
+        "env_id": env_id, "replica_of": kind, "seed": seed, "policy": f"behaviour SAC checkpoint {policy_path.name}",
+        "policy_train_steps": ckpt["step"], "policy_seed": ckpt["seed"],
+        "policy_return_mean": ckpt["return_mean"], "policy_return_std": ckpt["return_std"], **(extra_attrs or {}),
+    }, policy_state=agent.actor.state_dict())
 
 
 def make_replica(task, path: Path, progress: bool = True, size: int | None = None, seed: int = 0) -> Path:
+    """Generate a replica task's file on first use, when the suite can: ``random`` always;
+    ``medium`` / ``expert`` / ``medium-expert`` from behaviour policies shipped in
+    ``datasets/policies/<env>/`` or made by ``bench data make``."""
+    from offline_rl_bench.data.policies import find_policies, reference_attrs
+    from offline_rl_bench.errors import DatasetError
+
+    size = size or D4RL_SIZE
     if task.dataset == "random":
-        return make_random(task.gym_id, path, size=size or D4RL_SIZE, seed=seed, progress=progress)
-    raise NotImplementedError(f"replica '{task.dataset}' needs `bench data make` (not built yet)")
+        return make_random(task.gym_id, path, size=size, seed=seed, progress=progress)
+    pols = find_policies(task.env)
+    if task.dataset in ("medium", "expert") and task.dataset in pols:
+        return make_from_policy(task.gym_id, path, pols[task.dataset], task.dataset, size=size, seed=seed,
+                                progress=progress, extra_attrs=reference_attrs(task.env))
+    raise DatasetError(
+        f"task {task.id}: replica not found at {path}, and no behaviour policy to make it from. "
+        f"Run `bench data make --env {task.env}` (trains the behaviour SAC and writes all five replicas)."
+    )

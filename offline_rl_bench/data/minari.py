@@ -131,3 +131,60 @@ def read_minari(id_or_path: str | Path) -> Dataset:
             "ref_max_score": metadata.get("ref_max_score"),
         },
     )
+
+
+def write_minari(ds: Dataset, dataset_id: str, root: Path | None = None, env_id: str | None = None,
+                 extra_metadata: dict | None = None) -> Path:
+    """Write ``ds`` as a local Minari dataset (hdf5 storage) that ``minari.load_dataset`` reads.
+
+    Written with h5py directly (Minari's own writer needs its collector and jax)."""
+    import gymnasium as gym
+    import h5py
+
+    from offline_rl_bench.envs import make_env
+
+    if not re.fullmatch(r"([\w.-]+/)*[\w.-]+-v\d+", dataset_id):
+        raise DatasetError(f"Minari id '{dataset_id}' must look like namespace/name-v0")
+    env_id = env_id or ds.env_id
+    if not env_id:
+        raise DatasetError(f"{ds.source}: no env id to write into the Minari metadata; pass one")
+    data_dir = (root or minari_dir()) / dataset_id / "data"
+    if (data_dir / "metadata.json").exists():
+        raise DatasetError(f"{data_dir}: a Minari dataset already exists there; it is not overwritten")
+    data_dir.mkdir(parents=True, exist_ok=True)
+    env = make_env(env_id)
+    ends = ds.episode_ends
+    starts = ds.episode_starts
+    tmp = data_dir / "main_data.hdf5.tmp"
+    with h5py.File(tmp, "w") as f:
+        for i, (s, e) in enumerate(zip(starts, ends, strict=True)):
+            g = f.create_group(f"episode_{i}")
+            g.attrs["id"] = i
+            g.attrs["total_steps"] = int(e - s)
+            g.create_dataset("observations", data=np.concatenate([ds.observations[s:e], ds.next_observations[e - 1:e]]))
+            g.create_dataset("actions", data=ds.actions[s:e])
+            g.create_dataset("rewards", data=ds.rewards[s:e].astype(np.float64))
+            g.create_dataset("terminations", data=ds.terminals[s:e])
+            g.create_dataset("truncations", data=ds.timeouts[s:e] | ((np.arange(s, e) == e - 1) & ~ds.terminals[s:e]))
+    tmp.rename(data_dir / "main_data.hdf5")
+
+    def box(space):
+        return json.dumps({"type": "Box", "dtype": str(space.dtype), "shape": list(space.shape),
+                           "low": space.low.tolist(), "high": space.high.tolist()})
+
+    try:
+        import minari
+
+        version = minari.__version__
+    except ImportError:
+        version = "0.5.4"
+    meta = {
+        "dataset_id": dataset_id, "total_episodes": int(len(ends)), "total_steps": int(len(ds)),
+        "data_format": "hdf5", "minari_version": version, "env_spec": gym.spec(env_id).to_json(),
+        "observation_space": box(env.observation_space), "action_space": box(env.action_space),
+        "author": ["offline-rl-bench"], "algorithm_name": ds.meta.get("attrs", {}).get("policy", "unknown"),
+        "code_permalink": "", "author_email": [], "requirements": [], **(extra_metadata or {}),
+    }
+    env.close()
+    (data_dir / "metadata.json").write_text(json.dumps(meta))
+    return data_dir

@@ -12,7 +12,7 @@ from collections.abc import Callable
 import numpy as np
 
 from offline_rl_bench.envs import make_vec_env
-from offline_rl_bench.eval.scores import normalized_score
+from offline_rl_bench.eval.scores import normalize, normalized_score
 
 #: Evaluation seeds start here, far from training seeds.
 EVAL_SEED = 10_000
@@ -25,9 +25,12 @@ def evaluate(
     seed: int = EVAL_SEED,
     obs_transform: Callable[[np.ndarray], np.ndarray] | None = None,
     max_envs: int = 10,
+    own_refs: tuple[float, float] | None = None,
 ) -> dict:
     """Returns ``{"returns", "lengths", "return_mean", "return_std", "score_mean", "score_std"}``
-    (scores are D4RL-normalised x 100, None when the env has no reference scores)."""
+    (scores are D4RL-normalised x 100, None when the env has no reference scores). With
+    ``own_refs`` (a replica's own measured random and expert returns) also
+    ``score_own_mean`` / ``score_own_std``, normalised against those."""
     returns, lengths = [], []
     done_eps = 0
     while done_eps < episodes:
@@ -51,6 +54,10 @@ def evaluate(
         lengths += length.tolist()
         done_eps += n
     scores = normalized_score(env_id, returns)
+    own = {}
+    if own_refs is not None:
+        o = normalize(returns, *own_refs)
+        own = {"score_own_mean": float(np.mean(o)), "score_own_std": float(np.std(o))}
     return {
         "returns": returns,
         "lengths": lengths,
@@ -58,4 +65,5 @@ def evaluate(
         "return_std": float(np.std(returns)),
         "score_mean": None if scores is None else float(np.mean(scores)),
         "score_std": None if scores is None else float(np.std(scores)),
+        **own,
     }

@@ -1,0 +1,113 @@
+"""`bench data make` on a tiny budget: five replicas in D4RL layout with cards, determinism, and
+the Minari round trip."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from offline_rl_bench.cli import main
+from offline_rl_bench.data.d4rl import read_d4rl
+from offline_rl_bench.data.generate import card_paths, make_from_policy, make_random, rollout_arrays, uniform_policy
+from offline_rl_bench.data.make import pick_medium
+from offline_rl_bench.data.minari import read_minari
+from offline_rl_bench.data.registry import get_task
+
+KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """One tiny `bench data make --env hopper` for the whole module."""
+    import os
+
+    root = tmp_path_factory.mktemp("make")
+    old = os.environ.get("OFFLINE_RL_BENCH_CACHE")
+    os.environ["OFFLINE_RL_BENCH_CACHE"] = str(root / "cache")
+    try:
+        assert main(["data", "make", "--env", "hopper", "--preset", "tiny", "--no-progress"]) == 0
+    finally:
+        if old is None:
+            os.environ.pop("OFFLINE_RL_BENCH_CACHE")
+        else:
+            os.environ["OFFLINE_RL_BENCH_CACHE"] = old
+    return root / "cache"
+
+
+def test_make_writes_five_replicas_in_d4rl_layout(made):
+    for kind in KINDS:
+        path = made / "replicas" / f"hopper_{kind.replace('-', '_')}-replica.hdf5"
+        assert path.exists(), kind
+        with h5py.File(path) as f:  # plain h5py sees D4RL's keys
+            for key in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts",
+                        "infos/qpos", "infos/qvel", "infos/action_log_probs"):
+                assert key in f, (kind, key)
+            n = f["observations"].shape[0]
+            assert f["infos/qpos"].shape == (n, 6) and f["infos/action_log_probs"].shape == (n,)
+            assert f["metadata"].attrs["dataset_kind"] == "replica"
+            assert f["metadata"].attrs["replica_of"] == kind
+            if kind in ("medium", "expert"):
+                assert any(k.startswith("policy") for k in f["metadata"].keys())  # the behaviour policy's weights
+        ds = read_d4rl(path)
+        assert ds.kind == "replica" and ds.env_id == "Hopper-v4"
+        assert len(ds) == (4000 if kind == "medium-expert" else (2000 if kind != "medium-replay" else len(ds)))
+
+
+def test_cards_hold_provenance_and_references(made):
+    for kind in KINDS:
+        path = made / "replicas" / f"hopper_{kind.replace('-', '_')}-replica.hdf5"
+        jpath, mpath = card_paths(path)
+        card = json.loads(jpath.read_text())
+        assert card["env_id"] == "Hopper-v4" and card["gymnasium_version"] and card["mujoco_version"]
+        assert isinstance(card["seed"], int) and card["transitions"] == len(read_d4rl(path))
+        assert card["episodes"] >= 1 and len(card["sha256"]) == 64
+        assert "ref_random_return" in card and "ref_expert_return" in card
+        assert "NOT a D4RL dataset" in card["kind"] and "replica" in mpath.read_text()
+        if kind in ("medium", "expert"):
+            assert card["policy_train_steps"] > 0 and "policy_return_mean" in card and card["policy_seed"] == 0
+    refs = json.loads((made / "behavior" / "hopper_seed0" / "references.json").read_text())
+    assert refs["episodes"] >= 10
+
+
+def test_medium_is_the_checkpoint_nearest_a_third_of_final():
+    log = [{"step": s, "return_mean": r} for s, r in [(1, 100.0), (2, 900.0), (3, 1500.0), (4, 3000.0)]]
+    assert pick_medium(log)["step"] == 2
+
+
+def test_rollouts_are_deterministic_and_contiguous(tmp_path, made):
+    a = make_random("Hopper-v4", tmp_path / "a.hdf5", size=900, seed=4, progress=False)
+    b = make_random("Hopper-v4", tmp_path / "b.hdf5", size=900, seed=4, progress=False)
+    da, db = read_d4rl(a), read_d4rl(b)
+    np.testing.assert_array_equal(da.observations, db.observations)
+    pol = made / "behavior" / "hopper_seed0" / "medium.pt"
+    m1 = read_d4rl(make_from_policy("Hopper-v4", tmp_path / "m1.hdf5", pol, "medium", size=700, seed=1, progress=False))
+    m2 = read_d4rl(make_from_policy("Hopper-v4", tmp_path / "m2.hdf5", pol, "medium", size=700, seed=1, progress=False))
+    np.testing.assert_array_equal(m1.actions, m2.actions)
+    ends = set((m1.episode_ends - 1).tolist())
+    inner = [i for i in range(len(m1) - 1) if i not in ends]
+    np.testing.assert_array_equal(m1.next_observations[inner], m1.observations[np.array(inner) + 1])
+
+
+def test_timeouts_at_1000_steps():
+    arrays = rollout_arrays("HalfCheetah-v4", uniform_policy(6), 2100, seed=0, num_envs=1, progress=False)
+    assert np.flatnonzero(arrays["timeouts"]).tolist() == [999, 1999, 2099]  # the last: the file's cut
+    assert not arrays["terminals"].any()
+
+
+def test_minari_export_round_trip(made, tmp_path, monkeypatch):
+    import minari  # a dev dependency (pyproject [dev])
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.setenv("OFFLINE_RL_BENCH_CACHE", str(made))
+    assert main(["data", "export", "--minari", "--task", "hopper-medium-replica"]) == 0
+    dataset_id = "offline-rl-bench/hopper/medium-replica-v0"
+    md = minari.load_dataset(dataset_id)
+    src = read_d4rl(get_task("hopper-medium-replica").path)
+    assert md.total_steps == len(src) and md.total_episodes == len(src.episode_ends)
+    eps = list(md.iterate_episodes())
+    np.testing.assert_allclose(np.concatenate([e.actions for e in eps]), src.actions)
+    back = read_minari(dataset_id)
+    np.testing.assert_array_equal(back.observations, src.observations)
+    np.testing.assert_array_equal(back.next_observations, src.next_observations)
+    np.testing.assert_array_equal(back.terminals, src.terminals)
+    assert md.recover_environment().spec.id == "Hopper-v4"
