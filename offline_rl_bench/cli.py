@@ -91,16 +91,45 @@ def cmd_run(args) -> int:
                       f"transitions without a successor state were dropped")
     prov = dataset_provenance(ds)
     budget = preset.get("overrides", {})
+    variants = sweep_variants(args.sweep, algos, overrides)
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
-                        runs_dir=Path(args.runs_dir), device=args.device, overrides=overrides[a],
-                        preset=args.preset, preset_overrides=budget.get(a, {})), prov)
-            for a in algos for s in seeds]
+                        runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
+                        preset=args.preset, preset_overrides=budget.get(a, {}), label=label), prov)
+            for a, label, over in variants for s in seeds]
     results = []
     with progress_bar(not args.no_progress, "score") as prog:
         for run in runs:
             results.append(run.execute(progress=prog))
     print_summary(results, protocol)
+    if args.report:
+        from offline_rl_bench.report.build import build_report
+
+        res = build_report([args.runs_dir], Path("reports") / Path(args.runs_dir).resolve().name)
+        print(f"report: {res['out'] / 'index.html'}")
     return 0
+
+
+def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list[tuple[str, str, dict]]:
+    """(algo, label, overrides) per run variant. ``--sweep c=0.3,0.5`` makes one variant per value
+    for each selected algorithm that has the field (label ``pbrs c=0.3``)."""
+    import dataclasses
+
+    from offline_rl_bench.algos import get_algo
+    from offline_rl_bench.core.config import parse_override
+
+    if not sweep:
+        return [(a, "", overrides[a]) for a in algos]
+    if "=" not in sweep:
+        raise ConfigError(f"--sweep {sweep}: expected field=v1,v2,...")
+    key, values = sweep.split("=", 1)
+    out = []
+    for a in algos:
+        if key not in {f.name for f in dataclasses.fields(get_algo(a).Config)}:
+            raise ConfigError(f"--sweep {sweep}: algorithm '{a}' has no field '{key}'")
+        for raw in _csv(values):
+            _, v = parse_override(f"{key}={raw}")
+            out.append((a, f"{a} {key}={raw}", {**overrides[a], key: v}))
+    return out
 
 
 def cmd_list(args) -> int:
@@ -242,6 +271,18 @@ def cmd_data_export(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from offline_rl_bench.report.build import build_report
+
+    out = args.out or str(Path("reports") / Path(args.runs[0]).resolve().name)
+    res = build_report(args.runs, out)
+    print(res["markdown"])
+    for a, (p, lo, hi) in res["prob_improvement"].items():
+        print(f"P(PBRS > {a}) = {p:.2f} [{lo:.2f}, {hi:.2f}]")
+    print(f"report: {res['out'] / 'index.html'} ({', '.join(res['figures']) or 'no figures'})")
+    return 0
+
+
 def cmd_verify(args) -> int:
     if args.claim == "cql-brs":
         from offline_rl_bench.verify.cql_brs import main as verify_cql_brs
@@ -271,6 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set alpha=2.5 or --set td3bc.actor_lr=1e-4 (repeatable)")
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
+    r.add_argument("--sweep", metavar="FIELD=V1,V2", help="one run per value, e.g. --sweep c=0.3,0.5,0.7,0.9 (Figure 2)")
+    r.add_argument("--report", action="store_true", help="write `bench report` of --runs-dir at the end")
     r.add_argument("--threads", type=int, help="torch CPU threads (use 1 when running several processes)")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
@@ -278,6 +321,11 @@ def build_parser() -> argparse.ArgumentParser:
     ls = sub.add_parser("list", help="algorithms, tasks (and which files are present), presets")
     ls.add_argument("--fields", metavar="ALGO", help="list one algorithm's hyperparameter fields")
     ls.set_defaults(func=cmd_list)
+
+    rp = sub.add_parser("report", help="Table 1, aggregates and figures from run folders")
+    rp.add_argument("runs", nargs="+", help="run directories (searched recursively for config.json)")
+    rp.add_argument("--out", help="output folder (default: reports/<name of the first runs dir>)")
+    rp.set_defaults(func=cmd_report)
 
     v = sub.add_parser("verify", help="check the PBRS paper's claims numerically (exit 1 if a check fails)")
     v.add_argument("claim", choices=["cql-brs", "theorem1"],

@@ -66,10 +66,13 @@ class RunSpec:
     overrides: dict = field(default_factory=dict)
     preset: str = ""
     preset_overrides: dict = field(default_factory=dict)
+    label: str = ""
+    """Column name in reports for a sweep member, e.g. ``pbrs c=0.3`` (folder ``pbrs-c0.3``)."""
 
     @property
     def out(self) -> Path:
-        return Path(self.runs_dir) / self.task / self.algo / f"seed{self.seed}"
+        folder = self.label.replace(" ", "-").replace("=", "") if self.label else self.algo
+        return Path(self.runs_dir) / self.task / folder / f"seed{self.seed}"
 
 
 def resolve_device(device: str) -> torch.device:
@@ -129,6 +132,7 @@ class Run:
         p = spec.protocol
         self.config = {
             "algo": spec.algo,
+            "label": spec.label or spec.algo,
             "task": spec.task,
             "seed": spec.seed,
             "env_id": spec.env_id,
@@ -280,7 +284,7 @@ class Run:
         evals = self.eval_records()
         score_key = "score_mean" if evals and evals[-1].get("score_mean") is not None else "return_mean"
         return {
-            "algo": self.spec.algo, "task": self.spec.task, "seed": self.spec.seed,
+            "algo": self.spec.label or self.spec.algo, "task": self.spec.task, "seed": self.spec.seed,
             "steps": evals[-1]["step"] if evals else 0,
             "final_score": final_score([e[score_key] for e in evals]) if evals else float("nan"),
             "final_return": final_score([e["return_mean"] for e in evals]) if evals else float("nan"),

@@ -154,3 +154,16 @@ def test_every_algorithm_runs_end_to_end_and_logs_the_property_metrics(tmp_path,
     assert pre and "behavior/nll" in pre[-1]  # smoke preset: 50 behaviour-pretraining updates
     cfg = json.loads((tmp_path / "runs/hopper_medium-v2/pbrs/seed0/config.json").read_text())
     assert cfg["hparams"]["pretrain_steps"] == 50 and cfg["hparam_sources"]["pretrain_steps"] == "preset smoke"
+
+
+def test_sweep_makes_one_labelled_run_per_value_and_report(tmp_path, tiny_file, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc = main(["run", "--algo", "pbrs", "--dataset", str(tiny_file), "--preset", "smoke", "--steps", "20",
+               "--eval-every", "10", "--log-every", "10", "--sweep", "c=0.3,0.9", "--runs-dir", "runs",
+               "--no-progress", "--report", *TINY, "--set", "pretrain_steps=5", "--set", "n_ood_actions=2"])
+    assert rc == 0
+    for v in ("0.3", "0.9"):
+        cfg = json.loads((tmp_path / f"runs/hopper_medium-v2/pbrs-c{v}/seed0/config.json").read_text())
+        assert cfg["hparams"]["c"] == float(v) and cfg["label"] == f"pbrs c={v}"
+    assert (tmp_path / "reports/runs/figure2.png").exists()
+    assert main(["run", "--algo", "bc", "--sweep", "c=1", "--dataset", str(tiny_file)]) == 2

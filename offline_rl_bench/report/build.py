@@ -1,0 +1,120 @@
+"""``bench report RUNS_DIR... --out reports/<name>``: tables, aggregates and figures in one folder."""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+import numpy as np
+
+from offline_rl_bench.errors import BenchError
+from offline_rl_bench.report import plots, stats
+from offline_rl_bench.report.runs import load_runs
+from offline_rl_bench.report.table import (
+    _reported,
+    _reported_total,
+    build_table,
+    fmt_cell,
+    header,
+    row_label,
+    seeds_steps,
+    write_tables,
+)
+
+
+def per_algo_scores(runs) -> dict[str, dict[str, np.ndarray]]:
+    """algo -> task -> final scores of its complete seeds (the input of the aggregates)."""
+    out: dict = {}
+    for r in runs:
+        if r.status == "complete" and r.final() is not None and " " not in r.algo:
+            out.setdefault(r.algo, {}).setdefault(r.task, []).append(r.final())
+    return {a: {t: np.array(v) for t, v in d.items()} for a, d in out.items()}
+
+
+def build_report(roots: list[str], out: str | Path) -> dict:
+    runs = load_runs(roots)
+    if not runs:
+        raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    main_runs = [r for r in runs if " " not in r.algo]  # sweeps ("pbrs c=0.3") go to Figure 2 only
+    tab = build_table(main_runs)
+    write_tables(tab, out)
+    figures = []
+    if plots.learning_curves(main_runs, out / "learning_curves.png"):
+        figures.append(("learning_curves.png", "Learning curves: D4RL-normalised score against gradient steps, "
+                                               "one panel per task, mean ± std band over seeds."))
+    if plots.figure1(main_runs, out / "figure1.png"):
+        figures.append(("figure1.png", "Figure 1 (PBRS paper): CQL vs PBRS on the same task. Top rows: mean and "
+                                       "std of the shift b_k(s) over training (CQL: its equivalent constant alpha/2). "
+                                       "Third row: histograms of ||a_hat - a||^2 at the last evaluation. Bottom: the "
+                                       "value gap E[Q(s,a) - E Q(s,a_ood)], a_ood half uniform, half policy."))
+    if plots.figure2(runs, out / "figure2.png"):
+        figures.append(("figure2.png", "Figure 2 (PBRS paper): PBRS's final score for each c of the sweep, per task."))
+    agg = {}
+    pi = {}
+    scores = per_algo_scores(main_runs)
+    # Aggregates need every algorithm on the same tasks: keep the tasks all of them have.
+    common = set.intersection(*(set(v) for v in scores.values())) if scores else set()
+    scores = {a: {t: v[t] for t in common} for a, v in scores.items()} if common else {}
+    if scores:
+        agg = plots.aggregates(scores, out / "aggregates.png", out / "performance_profile.png")
+        figures.append(("aggregates.png", "IQM, mean and optimality gap over all tasks and seeds with 95% "
+                                          "stratified-bootstrap confidence intervals (Agarwal et al. 2021)."))
+        figures.append(("performance_profile.png", "Performance profile: fraction of runs above each score."))
+        if "pbrs" in scores:
+            for a in scores:
+                if a != "pbrs":
+                    pi[a] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores["pbrs"], scores[a])
+    (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), roots))
+    return {"table": tab, "aggregates": agg, "prob_improvement": pi, "figures": [f for f, _ in figures], "out": out,
+            "markdown": (out / "table.md").read_text()}
+
+
+def _html(tab, agg, pi, figures, common_tasks, roots) -> str:
+    e = html.escape
+    head = "".join(f"<th>{e(c)}</th>" for c in header(tab) + ["seeds, steps"])
+    rows = []
+    for t in tab.tasks:
+        cells = [fmt_cell(tab.cells[(t, a)], bold=lambda s: f"<b>{s}</b>") for a in tab.algos]
+        cells = [c if "<b>" in c else e(c) for c in cells]
+        cls = ["" if tab.cells[(t, a)].status == "ok" else ' class="gap"' for a in tab.algos]
+        rep = [e(_reported(tab, t, s, a)) for s, a in tab.reported_cols]
+        rows.append(f"<tr><td>{e(row_label(tab, t))}</td>" + "".join(f"<td{k}>{c}</td>" for k, c in zip(cls, cells, strict=True))
+                    + "".join(f'<td class="rep">{c}</td>' for c in rep) + f"<td>{e(seeds_steps(tab, t))}</td></tr>")
+    total = "".join(f"<td>{tab.totals[a].mean:.1f}</td>" if tab.totals[a].status == "ok" else "<td class='gap'>incomplete</td>"
+                    for a in tab.algos) + "".join(f'<td class="rep">{e(_reported_total(tab, s, a))}</td>'
+                                                 for s, a in tab.reported_cols)
+    rows.append(f"<tr class='total'><td><b>Total</b></td>{total}<td></td></tr>")
+    notes = "".join(f"<li>{e(n)}</li>" for n in tab.notes)
+    agg_rows = "".join(
+        f"<tr><td>{e(a)}</td>" + "".join(f"<td>{p:.1f} [{lo:.1f}, {hi:.1f}]</td>" for p, lo, hi in v.values()) + "</tr>"
+        for a, v in agg.items())
+    pi_rows = "".join(f"<tr><td>P(PBRS &gt; {e(a)})</td><td>{p:.2f} [{lo:.2f}, {hi:.2f}]</td></tr>"
+                      for a, (p, lo, hi) in pi.items())
+    figs = "".join(f'<figure><img src="{f}" alt="{e(c)}"><figcaption>{e(c)}</figcaption></figure>' for f, c in figures)
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>offline-rl-bench report</title>
+<style>
+body {{ font-family: sans-serif; margin: 2em; max-width: 1400px; }}
+table {{ border-collapse: collapse; margin: 1em 0; font-size: 13px; }}
+th, td {{ border: 1px solid #ccc; padding: 4px 8px; text-align: right; }} td {{ white-space: nowrap; }}
+th {{ background: #f3f3f3; }} td:first-child {{ text-align: left; white-space: nowrap; }}
+td.gap {{ color: #a33; font-style: italic; }} td.rep {{ color: #555; background: #fafafa; }}
+tr.total td {{ border-top: 2px solid #888; }}
+figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #eee; }}
+figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
+</style></head><body>
+<h1>offline-rl-bench report</h1>
+<p>Runs from: {e(', '.join(map(str, roots)))}. A cell is the mean ± std over seeds of each seed's final score
+(the mean of its last 10 evaluations), D4RL-normalised (x100). Bold: the best cell of its row.
+Grey columns are published numbers ("reported"), not results of this suite.</p>
+<h2>Table 1</h2>
+<table><tr>{head}</tr>{''.join(rows)}</table>
+<ul>{notes}</ul>
+<h2>Aggregates</h2>
+<p>Over the tasks every algorithm has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.</p>
+<table><tr><th>algorithm</th><th>IQM [95% CI]</th><th>mean [95% CI]</th><th>optimality gap [95% CI]</th></tr>{agg_rows}</table>
+<table><tr><th>probability of improvement</th><th>estimate [95% CI]</th></tr>{pi_rows}</table>
+<h2>Figures</h2>{figs}
+</body></html>
+"""

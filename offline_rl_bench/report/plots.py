@@ -1,0 +1,200 @@
+"""The report's figures (matplotlib, Agg): learning curves, the PBRS paper's Figure 1 (CQL vs
+PBRS properties) and Figure 2 (the ablation over c), and rliable-style aggregates."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from offline_rl_bench.report import stats
+from offline_rl_bench.report.runs import RunData
+from offline_rl_bench.report.table import _algo_key, _task_key
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _grid(n: int, ncols: int = 3):
+    ncols = max(1, min(ncols, n))
+    return (n + ncols - 1) // ncols, ncols
+
+
+def _series(runs: list[RunData], key: str, source: str = "evals"):
+    """(steps, mean, std) over seeds of a per-step metric, on the steps all seeds have."""
+    per = []
+    for r in runs:
+        recs = r.evals if source == "evals" else [x for x in r.train if x.get("phase") == "main"]
+        per.append({x["step"]: x[key] for x in recs if isinstance(x.get(key), (int, float))})
+    common = sorted(set.intersection(*(set(p) for p in per))) if per else []
+    if not common:
+        return np.array([]), np.array([]), np.array([])
+    m = np.array([[p[s] for s in common] for p in per], dtype=float)
+    return np.array(common), m.mean(0), m.std(0)
+
+
+def learning_curves(runs: list[RunData], path: Path) -> bool:
+    plt = _plt()
+    by_task = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        by_task[r.task][r.algo].append(r)
+    tasks = sorted(by_task, key=_task_key)
+    if not tasks:
+        return False
+    nr, nc = _grid(len(tasks))
+    fig, axes = plt.subplots(nr, nc, figsize=(5.2 * nc, 3.6 * nr), squeeze=False)
+    for ax, task in zip(axes.flat, tasks, strict=False):
+        for algo in sorted(by_task[task], key=_algo_key):
+            x, m, s = _series(by_task[task][algo], "score_mean")
+            if len(x):
+                n = len(by_task[task][algo])
+                ax.plot(x, m, label=f"{algo} ({n} seed{'s' if n > 1 else ''})", color=_color(algo))
+                ax.fill_between(x, m - s, m + s, alpha=0.2, color=_color(algo))
+        ax.set_title(task, fontsize=10)
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel("D4RL-normalised score")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    seen = {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            seen.setdefault(lab.split(" (")[0], h)
+    fig.legend(list(seen.values()), list(seen), loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False,
+               title="algorithm")
+    fig.suptitle("Learning curves: mean ± std over seeds", fontsize=11)
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return True
+
+
+def _color(algo: str) -> str:
+    from offline_rl_bench.report.table import ALGO_ORDER
+
+    base = algo.split()[0]
+    return f"C{ALGO_ORDER.index(base) % 10}" if base in ALGO_ORDER else "C9"
+
+
+def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs") -> bool:
+    """PBRS paper Figure 1: shift b_k(s) mean and std (top), action-distance histograms (middle),
+    value gap between in-distribution and OOD actions (bottom), CQL vs PBRS, one column per task."""
+    plt = _plt()
+    groups = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        if r.algo in (a, b):
+            groups[r.task][r.algo].append(r)
+    tasks = [t for t in sorted(groups, key=_task_key) if a in groups[t] and b in groups[t]]
+    if not tasks:
+        return False
+    fig, axes = plt.subplots(4, len(tasks), figsize=(max(7.0, 5.2 * len(tasks)), 12.5), squeeze=False)
+    colors = {a: _color(a), b: _color(b)}
+    for j, task in enumerate(tasks):
+        for algo in (a, b):
+            rs = groups[task][algo]
+            for i, (key, ylabel) in enumerate((("shift/mean", "mean of b_k(s)"), ("shift/std", "std of b_k(s)"))):
+                x, m, s = _series(rs, key, "train")
+                if len(x):
+                    axes[i, j].plot(x, m, color=colors[algo], label=algo)
+                    axes[i, j].fill_between(x, m - s, m + s, color=colors[algo], alpha=0.2)
+                axes[i, j].set_ylabel(ylabel)
+            d = np.concatenate([r.evals[-1].get("action_dist_sample", []) for r in rs if r.evals])
+            if len(d):
+                axes[2, j].hist(d, bins=40, alpha=0.55, color=colors[algo], label=f"{algo} (last evaluation)",
+                                density=True)
+            x, m, s = _series(rs, "q/value_gap", "train")
+            if len(x):
+                axes[3, j].plot(x, m, color=colors[algo], label=algo)
+                axes[3, j].fill_between(x, m - s, m + s, color=colors[algo], alpha=0.2)
+        axes[0, j].set_title(task, fontsize=10)
+        axes[2, j].set_xlabel("||a_hat - a||^2, a_hat ~ pi(.|s), (s, a) ~ D")
+        axes[2, j].set_ylabel("density")
+        axes[3, j].set_ylabel("E[Q(s,a) - E Q(s,a_ood)]")
+        for i in (0, 1, 3):
+            axes[i, j].set_xlabel("gradient steps")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8, loc="best")
+    fig.suptitle("Figure 1: CQL vs PBRS\nrows: shift mean, shift std (CQL: its constant alpha/2), "
+                 "action distance, value gap", fontsize=11)
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def figure2(runs: list[RunData], path: Path, algo: str = "pbrs", param: str = "c") -> bool:
+    """PBRS paper Figure 2: final score for each c of a sweep, grouped bars per task."""
+    plt = _plt()
+    sweep = [r for r in runs if r.algo.startswith(f"{algo} {param}=")]
+    if not sweep:
+        return False
+    by = defaultdict(lambda: defaultdict(list))
+    for r in sweep:
+        if r.status == "complete" and r.final() is not None:
+            by[r.task][r.algo].append(r.final())
+    tasks = sorted(by, key=_task_key)
+    vals = sorted({r.algo for r in sweep}, key=lambda s: float(s.split("=")[1]))
+    if not tasks:
+        return False
+    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(tasks) * len(vals) / 2), 4))
+    width = 0.8 / len(vals)
+    cmap = plt.get_cmap("coolwarm")
+    for k, v in enumerate(vals):
+        means = [np.mean(by[t][v]) if by[t][v] else np.nan for t in tasks]
+        stds = [np.std(by[t][v]) if by[t][v] else 0 for t in tasks]
+        ax.bar(np.arange(len(tasks)) + (k - (len(vals) - 1) / 2) * width, means, width, yerr=stds, capsize=2,
+               label=v.split(" ", 1)[1], color=cmap(k / max(1, len(vals) - 1)))
+    ax.set_xticks(np.arange(len(tasks)), tasks, rotation=20, ha="right", fontsize=9)
+    ax.set_ylabel("D4RL-normalised score")
+    ax.set_title(f"Figure 2: {algo.upper()} ablation over {param} (mean ± std over seeds)", fontsize=11)
+    ax.legend(title=param, fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path_profile: Path) -> dict:
+    """IQM, mean and optimality gap with 95% stratified-bootstrap CIs; the performance profile."""
+    plt = _plt()
+    algos = sorted(per_algo, key=_algo_key)
+    res = {a: {name: stats.stratified_bootstrap_ci(fn, per_algo[a]) for name, fn in
+               (("IQM", stats.iqm), ("Mean", stats.mean), ("Optimality gap", stats.optimality_gap))}
+           for a in algos}
+    fig, axes = plt.subplots(1, 3, figsize=(13, 0.5 * len(algos) + 1.8), squeeze=False)
+    for ax, name in zip(axes[0], ("IQM", "Mean", "Optimality gap"), strict=True):
+        for i, a in enumerate(algos):
+            p, lo, hi = res[a][name]
+            ax.plot([lo, hi], [i, i], color=_color(a), lw=6, alpha=0.6, solid_capstyle="butt")
+            ax.plot([p], [i], "|", color="k", ms=14)
+        ax.set_yticks(range(len(algos)), algos)
+        ax.set_title(name + (" (lower is better)" if name == "Optimality gap" else ""), fontsize=10)
+        ax.set_xlabel("D4RL-normalised score")
+        ax.grid(axis="x", alpha=0.3)
+    fig.suptitle("Aggregates over all tasks and seeds, 95% stratified-bootstrap CIs", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path_bars, dpi=110)
+    plt.close(fig)
+    allv = np.concatenate([np.concatenate(list(v.values())) for v in per_algo.values()])
+    taus = np.linspace(min(0.0, allv.min()), max(100.0, allv.max()), 101)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for a in algos:
+        ax.plot(taus, stats.performance_profile(per_algo[a], taus), label=a, color=_color(a))
+    ax.set_xlabel("D4RL-normalised score tau")
+    ax.set_ylabel("fraction of runs with score > tau")
+    ax.set_title("Performance profile (all tasks and seeds)", fontsize=11)
+    ax.legend(fontsize=8, loc="upper right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path_profile, dpi=110)
+    plt.close(fig)
+    return res

@@ -1,0 +1,66 @@
+"""Aggregate statistics in the style of rliable (Agarwal et al. 2021, "Deep RL at the Edge of the
+Statistical Precipice"), written here (the ``rliable`` package pins old numpy/arch releases).
+
+Scores are D4RL-normalised x 100, so the "optimal" threshold of the optimality gap is 100.
+Each estimator takes ``scores``: {task: 1-D array of per-seed scores} for one algorithm.
+Confidence intervals are 95% percentile intervals of the stratified bootstrap: seeds are
+resampled with replacement within each task, and the statistic recomputed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _flat(scores: dict[str, np.ndarray]) -> np.ndarray:
+    return np.concatenate([np.asarray(v, dtype=float) for v in scores.values()])
+
+
+def mean(scores) -> float:
+    return float(_flat(scores).mean())
+
+
+def iqm(scores) -> float:
+    """Interquartile mean: the mean of the middle 50% of all runs (25% trimmed from each end),
+    with fractional weights at the cut points, as scipy.stats.trim_mean would for N divisible by 4."""
+    x = np.sort(_flat(scores))
+    n = len(x)
+    lo, hi = 0.25 * n, 0.75 * n
+    idx = np.arange(n)
+    w = np.clip(np.minimum(idx + 1, hi) - np.maximum(idx, lo), 0.0, 1.0)
+    return float((w * x).sum() / w.sum())
+
+
+def optimality_gap(scores, threshold: float = 100.0) -> float:
+    """E[max(0, threshold - score)]: how far below 'optimal' (100 = D4RL expert) on average."""
+    return float(np.maximum(0.0, threshold - _flat(scores)).mean())
+
+
+def probability_of_improvement(x: dict, y: dict) -> float:
+    """P(X > Y): for each task the Mann-Whitney probability that a run of X beats a run of Y
+    (ties count 1/2), averaged over the tasks both have."""
+    probs = []
+    for task in sorted(set(x) & set(y)):
+        a, b = np.asarray(x[task], float)[:, None], np.asarray(y[task], float)[None, :]
+        probs.append(float(((a > b) + 0.5 * (a == b)).mean()))
+    return float(np.mean(probs)) if probs else float("nan")
+
+
+def stratified_bootstrap_ci(stat, *samples: dict, reps: int = 2000, seed: int = 0, level: float = 0.95):
+    """(point, low, high) of ``stat(*samples)`` with a stratified bootstrap over seeds per task."""
+    rng = np.random.default_rng(seed)
+    point = stat(*samples)
+    draws = []
+    for _ in range(reps):
+        res = []
+        for s in samples:
+            res.append({t: np.asarray(v, float)[rng.integers(0, len(v), len(v))] for t, v in s.items()})
+        draws.append(stat(*res))
+    lo, hi = np.percentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
+    return float(point), float(lo), float(hi)
+
+
+def performance_profile(scores, taus: np.ndarray) -> np.ndarray:
+    """Fraction of runs with score > tau, for each tau (run-score distribution)."""
+    x = _flat(scores)
+    return np.array([(x > t).mean() for t in taus])

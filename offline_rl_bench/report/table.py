@@ -1,0 +1,256 @@
+"""Table 1 style: rows are tasks, columns algorithms; reported columns beside them.
+
+A cell is mean ± std over seeds (population std) of each seed's final score, the mean of its
+last 10 evaluations. Missing data is labelled, never a number: ``no run``, ``running (k/n
+steps)``, ``diverged``. A cell with fewer steps than the paper's 1M is marked ``†``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from offline_rl_bench.paths import DATASETS_DIR
+from offline_rl_bench.report.runs import PAPER_STEPS, RunData
+
+ALGO_ORDER = ["bc", "td3bc", "cql", "iql", "td3cvae", "brs", "pbrs", "sac"]
+#: suite algorithm -> name in the published tables
+PUBLISHED_NAME = {"bc": "BC", "td3bc": "TD3+BC", "cql": "CQL", "iql": "IQL", "td3cvae": "TD3-CVAE", "pbrs": "PBRS"}
+SOURCES = {"pbrs_paper_table1": "PBRS paper Table 1", "corl_last": "CORL (last)"}
+ENV_ORDER = ["halfcheetah", "hopper", "walker2d"]
+DATA_ORDER = ["random", "medium", "medium-replay", "medium-expert", "expert"]
+
+
+@dataclass
+class Cell:
+    status: str  # "ok", "no run", "running", "diverged", "no evaluations"
+    mean: float | None = None
+    std: float | None = None
+    own_mean: float | None = None
+    own_std: float | None = None
+    seeds: int = 0
+    steps: int = 0
+    detail: str = ""
+    best: bool = False
+
+    @property
+    def short(self) -> bool:
+        return self.status == "ok" and self.steps < PAPER_STEPS
+
+
+@dataclass
+class Table:
+    tasks: list[str]
+    algos: list[str]
+    cells: dict[tuple[str, str], Cell]
+    kinds: dict[str, str]
+    reported: dict[tuple[str, str, str], tuple[float, float]] = field(default_factory=dict)  # (task, source, algo)
+    reported_cols: list[tuple[str, str]] = field(default_factory=list)  # (source, algo)
+    totals: dict[str, Cell] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+def _task_key(task: str):
+    parts = task.split("-")
+    env = parts[0]
+    rest = "-".join(parts[1:]).rsplit("-", 1)[0]
+    return (ENV_ORDER.index(env) if env in ENV_ORDER else 99, env,
+            DATA_ORDER.index(rest) if rest in DATA_ORDER else 99, task)
+
+
+def _algo_key(a: str):
+    base = a.split()[0].split("[")[0]
+    return (ALGO_ORDER.index(base) if base in ALGO_ORDER else 99, a)
+
+
+def d4rl_task_of(task: str) -> str | None:
+    return task if task.endswith("-v2") else None
+
+
+def load_published() -> dict[tuple[str, str, str], tuple[float, float]]:
+    out = {}
+    for src in SOURCES:
+        with open(DATASETS_DIR / "published" / f"{src}.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                out[(r["task"], src, r["algo"])] = (float(r["mean"]), float(r["std"]) if r["std"] else float("nan"))
+    return out
+
+
+def make_cell(runs: list[RunData]) -> Cell:
+    if not runs:
+        return Cell("no run")
+    bad = [r for r in runs if r.status == "diverged"]
+    if bad:
+        return Cell("diverged", seeds=len(runs), detail=f"{len(bad)}/{len(runs)} seeds diverged (NaN)")
+    going = [r for r in runs if r.status == "running"]
+    if going:
+        r = going[0]
+        return Cell("running", seeds=len(runs), detail=f"running ({r.steps_done:,}/{r.target_steps:,} steps)")
+    if any(r.status == "no evaluations" for r in runs):
+        return Cell("no evaluations", seeds=len(runs), detail="no evaluation yet")
+    finals = np.array([r.final() for r in runs], dtype=float)
+    own = [r.final("score_own_mean") for r in runs]
+    own = np.array(own, dtype=float) if all(o is not None for o in own) else None
+    return Cell("ok", float(finals.mean()), float(finals.std()),
+                None if own is None else float(own.mean()), None if own is None else float(own.std()),
+                seeds=len(runs), steps=min(r.steps_done for r in runs))
+
+
+def build_table(runs: list[RunData], published: bool = True) -> Table:
+    groups: dict = defaultdict(list)
+    kinds = {}
+    for r in runs:
+        groups[(r.task, r.algo)].append(r)
+        kinds[r.task] = r.kind
+    tasks = sorted({r.task for r in runs}, key=_task_key)
+    algos = sorted({r.algo for r in runs}, key=_algo_key)
+    cells = {(t, a): make_cell(groups.get((t, a), [])) for t in tasks for a in algos}
+    for t in tasks:
+        vals = [cells[(t, a)].mean for a in algos if cells[(t, a)].status == "ok"]
+        if vals:
+            best = max(vals)
+            for a in algos:
+                c = cells[(t, a)]
+                c.best = c.status == "ok" and c.mean == best
+    tab = Table(tasks, algos, cells, kinds)
+    for a in algos:
+        col = [cells[(t, a)] for t in tasks]
+        if all(c.status == "ok" for c in col):
+            tab.totals[a] = Cell("ok", float(sum(c.mean for c in col)), seeds=min(c.seeds for c in col),
+                                 steps=min(c.steps for c in col))
+        else:
+            tab.totals[a] = Cell("incomplete", detail="incomplete")
+    steps = {c.steps for c in cells.values() if c.status == "ok"}
+    if len(steps) > 1:
+        tab.notes.append(f"cells ran different numbers of steps ({', '.join(f'{s:,}' for s in sorted(steps))})")
+    if any(c.short for c in cells.values()):
+        tab.notes.append(f"† fewer steps than the paper's protocol ({PAPER_STEPS:,}): not comparable to published scores")
+    if any(k == "replica" for k in kinds.values()):
+        tab.notes.append("replica rows are datasets generated by this suite by D4RL's recipe, not D4RL's files: "
+                         "scores are normalised with D4RL's reference returns, and 'own' with the replica's own "
+                         "measured random and expert returns; reported numbers are for D4RL's data and are not "
+                         "comparable (n/c)")
+    if published:
+        pub = load_published()
+        for src in SOURCES:
+            for a in algos:
+                name = PUBLISHED_NAME.get(a.split()[0])
+                if name and any((task, src, name) in pub for (task, s, _n) in pub if s == src):
+                    tab.reported_cols.append((src, a))
+                    for t in tasks:
+                        d = d4rl_task_of(t)
+                        if d and (d, src, name) in pub:
+                            tab.reported[(t, src, a)] = pub[(d, src, name)]
+        if tab.reported_cols:
+            tab.notes.append("reported: " + "; ".join(f"{SOURCES[s]} (datasets/published/{s}.csv)" for s in SOURCES))
+    return tab
+
+
+# -- rendering ---------------------------------------------------------------------------------
+def fmt_cell(c: Cell, bold=lambda s: f"**{s}**", own: bool = True) -> str:
+    if c.status != "ok":
+        return c.detail or c.status
+    s = f"{c.mean:.1f} ± {c.std:.1f}"
+    if c.best:
+        s = bold(s)
+    if own and c.own_mean is not None:
+        s += f" (own {c.own_mean:.1f} ± {c.own_std:.1f})"
+    return s + (" †" if c.short else "")
+
+
+def _reported(tab: Table, t: str, src: str, a: str) -> str:
+    if tab.kinds.get(t) == "replica":
+        return "n/c"
+    v = tab.reported.get((t, src, a))
+    return "—" if v is None else f"{v[0]:.1f} ± {v[1]:.1f}"
+
+
+def header(tab: Table) -> list[str]:
+    cols = ["task"] + [f"{a}" for a in tab.algos]
+    cols += [f"{PUBLISHED_NAME[a.split()[0]]} (reported, {SOURCES[s]})" for s, a in tab.reported_cols]
+    return cols
+
+
+def row_label(tab: Table, t: str) -> str:
+    return f"{t} (replica)" if tab.kinds.get(t) == "replica" else t
+
+
+def seeds_steps(tab: Table, t: str) -> str:
+    cs = [tab.cells[(t, a)] for a in tab.algos if tab.cells[(t, a)].status == "ok"]
+    if not cs:
+        return ""
+    seeds = sorted({c.seeds for c in cs})
+    steps = sorted({c.steps for c in cs})
+    return f"{'/'.join(map(str, seeds))} seeds, {'/'.join(f'{s:,}' for s in steps)} steps"
+
+
+def to_markdown(tab: Table) -> str:
+    cols = header(tab) + ["seeds, steps"]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for t in tab.tasks:
+        row = [row_label(tab, t)] + [fmt_cell(tab.cells[(t, a)]) for a in tab.algos]
+        row += [_reported(tab, t, s, a) for s, a in tab.reported_cols]
+        lines.append("| " + " | ".join(row + [seeds_steps(tab, t)]) + " |")
+    total = ["**Total**"] + [f"{c.mean:.1f}" if c.status == "ok" else c.detail for c in (tab.totals[a] for a in tab.algos)]
+    total += [_reported_total(tab, s, a) for s, a in tab.reported_cols]
+    lines.append("| " + " | ".join(total + [""]) + " |")
+    return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in tab.notes) + "\n"
+
+
+def _reported_total(tab: Table, src: str, a: str) -> str:
+    vals = [tab.reported.get((t, src, a)) for t in tab.tasks]
+    if any(tab.kinds.get(t) == "replica" for t in tab.tasks) or any(v is None for v in vals):
+        return "—"
+    return f"{sum(v[0] for v in vals):.1f}"
+
+
+def to_latex(tab: Table) -> str:
+    def esc(s: str) -> str:
+        return s.replace("±", r"$\pm$").replace("_", r"\_").replace("†", r"$^\dagger$").replace("%", r"\%")
+
+    cols = header(tab)
+    out = [r"\begin{tabular}{l" + "r" * (len(cols) - 1) + "}", r"\toprule",
+           " & ".join(esc(c) for c in cols) + r" \\", r"\midrule"]
+    for t in tab.tasks:
+        row = [row_label(tab, t)] + [fmt_cell(tab.cells[(t, a)], bold=lambda s: r"\textbf{" + s + "}")
+                                     for a in tab.algos]
+        row += [_reported(tab, t, s, a) for s, a in tab.reported_cols]
+        out.append(" & ".join(esc(c) for c in row) + r" \\")
+    out.append(r"\midrule")
+    total = ["Total"] + [f"{c.mean:.1f}" if c.status == "ok" else c.detail for c in (tab.totals[a] for a in tab.algos)]
+    total += [_reported_total(tab, s, a) for s, a in tab.reported_cols]
+    out += [" & ".join(esc(c) for c in total) + r" \\", r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(out) + "\n" + "\n".join("% " + esc(n) for n in tab.notes) + "\n"
+
+
+def to_csv(tab: Table) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["task", "kind", "algo", "source", "status", "mean", "std", "own_mean", "own_std", "seeds", "steps",
+                "best", "fewer_steps_than_paper"])
+    for t in tab.tasks:
+        for a in tab.algos:
+            c = tab.cells[(t, a)]
+            w.writerow([t, tab.kinds.get(t, ""), a, "this suite", c.detail or c.status, _n(c.mean), _n(c.std),
+                        _n(c.own_mean), _n(c.own_std), c.seeds, c.steps, int(c.best), int(c.short)])
+        for s, a in tab.reported_cols:
+            v = tab.reported.get((t, s, a))
+            if v and tab.kinds.get(t) != "replica":
+                w.writerow([t, tab.kinds.get(t, ""), a, f"reported: {SOURCES[s]}", "reported", v[0], v[1], "", "",
+                            "", "", "", ""])
+    return buf.getvalue()
+
+
+def _n(x):
+    return "" if x is None else f"{x:.4f}"
+
+
+def write_tables(tab: Table, out: Path) -> None:
+    (out / "table.md").write_text(to_markdown(tab))
+    (out / "table.tex").write_text(to_latex(tab))
+    (out / "table.csv").write_text(to_csv(tab))

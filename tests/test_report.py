@@ -1,0 +1,126 @@
+"""`bench report`: the table numbers against hand-computed values from synthetic run folders."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from offline_rl_bench.cli import main
+from offline_rl_bench.report.build import build_report
+from offline_rl_bench.report.runs import load_runs
+from offline_rl_bench.report.table import build_table, to_csv, to_latex, to_markdown
+
+
+def write_run(root, task, algo, seed, scores, steps=None, every=1000, kind="d4rl", nan=False, label=None, own=None):
+    d = root / task / (label or algo).replace(" ", "-").replace("=", "") / f"seed{seed}"
+    d.mkdir(parents=True)
+    total = steps if steps is not None else every * len(scores)
+    cfg = {"algo": algo, "task": task, "seed": seed, "steps": total, "dataset_kind": kind}
+    if label:
+        cfg["label"] = label
+    (d / "config.json").write_text(json.dumps(cfg))
+    lines = []
+    for i, s in enumerate(scores):
+        step = every * (i + 1)
+        lines.append({"type": "train", "step": step, "update": step, "phase": "main",
+                      "critic/loss": float("nan") if nan and i == len(scores) - 1 else 1.0,
+                      "shift/mean": 0.5, "shift/std": 0.1, "q/value_gap": 1.0})
+        rec = {"type": "eval", "step": step, "update": step, "return_mean": 10.0 * s, "score_mean": s,
+               "action_dist_sample": [0.1, 0.2, 0.3]}
+        if own is not None:
+            rec["score_own_mean"] = s + own
+        lines.append(rec)
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r, allow_nan=True) + "\n" for r in lines))
+    return d
+
+
+@pytest.fixture
+def runs(tmp_path):
+    r = tmp_path / "runs"
+    t = "hopper-medium-v2"
+    # cql: 12 evaluations per seed; the final score is the mean of the last 10
+    write_run(r, t, "cql", 0, [0, 0] + [50.0] * 10)
+    write_run(r, t, "cql", 1, [100, 100] + [70.0] * 10)
+    write_run(r, t, "pbrs", 0, [80.0] * 12)
+    write_run(r, t, "pbrs", 1, [60.0] * 12)
+    write_run(r, "walker2d-medium-v2", "cql", 0, [30.0] * 12)
+    write_run(r, "walker2d-medium-v2", "pbrs", 0, [40.0] * 5, steps=12000)  # still running
+    write_run(r, "halfcheetah-medium-v2", "cql", 0, [20.0] * 12, nan=True)  # diverged
+    # no pbrs run at all on halfcheetah-medium-v2
+    return r
+
+
+def test_cells_last_10_mean_std_bold_total_and_labelled_gaps(runs):
+    tab = build_table(load_runs([runs]))
+    c = tab.cells[("hopper-medium-v2", "cql")]
+    assert c.status == "ok" and c.mean == pytest.approx(60.0) and c.std == pytest.approx(10.0)  # (50+70)/2, pop. std
+    p = tab.cells[("hopper-medium-v2", "pbrs")]
+    assert p.mean == pytest.approx(70.0) and p.std == pytest.approx(10.0) and p.best and not c.best
+    assert c.seeds == 2 and c.steps == 12000 and c.short  # fewer than 1M steps: marked
+    assert tab.cells[("walker2d-medium-v2", "pbrs")].status == "running"
+    assert tab.cells[("walker2d-medium-v2", "pbrs")].detail == "running (5,000/12,000 steps)"
+    assert tab.cells[("walker2d-medium-v2", "cql")].best  # the only number in its row
+    assert tab.cells[("halfcheetah-medium-v2", "cql")].status == "diverged"
+    assert tab.cells[("halfcheetah-medium-v2", "pbrs")].status == "no run"
+    assert tab.totals["cql"].status == "incomplete"  # a diverged cell: no total
+    md = to_markdown(tab)
+    assert "**70.0 ± 10.0** †" in md and "60.0 ± 10.0 †" in md
+    assert "running (5,000/12,000 steps)" in md and "no run" in md and "1/1 seeds diverged (NaN)" in md
+    assert "†" in md and "fewer steps than the paper's protocol" in md
+    # reported columns from the PBRS paper, with the source
+    assert "CQL (reported, PBRS paper Table 1)" in md and "67.5 ± 2.4" in md and "75.4 ± 1.8" in md
+    tex = to_latex(tab)
+    assert r"\textbf{70.0 $\pm$ 10.0}" in tex
+    rows = [ln.split(",") for ln in to_csv(tab).splitlines()[1:]]
+    hop = [r for r in rows if r[0] == "hopper-medium-v2" and r[3] == "this suite" and r[2] == "cql"][0]
+    assert float(hop[5]) == 60.0 and float(hop[6]) == 10.0
+
+
+def test_total_row_by_hand(tmp_path):
+    r = tmp_path / "runs"
+    for task, (a, b) in {"hopper-medium-v2": (10, 20), "walker2d-medium-v2": (30, 5)}.items():
+        write_run(r, task, "cql", 0, [a] * 10)
+        write_run(r, task, "pbrs", 0, [b] * 10)
+    tab = build_table(load_runs([r]))
+    assert tab.totals["cql"].mean == 40.0 and tab.totals["pbrs"].mean == 25.0
+    assert "| **Total** | 40.0 | 25.0 |" in to_markdown(tab)
+
+
+def test_different_step_counts_are_noted_and_replicas_labelled(tmp_path):
+    r = tmp_path / "runs"
+    write_run(r, "hopper-medium-replica", "cql", 0, [10.0] * 10, kind="replica", own=5.0)
+    write_run(r, "hopper-medium-replica", "pbrs", 0, [10.0] * 20, every=500, kind="replica", own=5.0)
+    write_run(r, "hopper-medium-replica", "bc", 0, [12.0] * 3, every=1000, kind="replica", own=5.0)
+    tab = build_table(load_runs([r]))
+    md = to_markdown(tab)
+    assert "different numbers of steps" in md
+    assert "hopper-medium-replica (replica)" in md and "(own 15.0 ± 0.0)" in md and "n/c" in md
+
+
+def test_bench_report_writes_the_folder(runs, tmp_path, capsys):
+    write_run(runs, "hopper-medium-v2", "pbrs", 0, [50.0] * 10, label="pbrs c=0.3")
+    write_run(runs, "hopper-medium-v2", "pbrs", 0, [55.0] * 10, label="pbrs c=0.9")
+    out = tmp_path / "rep"
+    assert main(["report", str(runs), "--out", str(out)]) == 0
+    for f in ("index.html", "table.md", "table.tex", "table.csv", "learning_curves.png", "figure1.png",
+              "figure2.png", "aggregates.png", "performance_profile.png"):
+        assert (out / f).exists() and (out / f).stat().st_size > 0, f
+    html = (out / "index.html").read_text()
+    assert "<b>70.0 ± 10.0</b>" in html and "P(PBRS &gt; cql)" in html
+    printed = capsys.readouterr().out
+    assert "| hopper-medium-v2 |" in printed and "P(PBRS > cql)" in printed
+
+
+def test_report_on_nothing_is_a_clear_error(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    assert "no run folders" in capsys.readouterr().err
+
+
+def test_prob_improvement_from_report(runs, tmp_path):
+    res = build_report([runs], tmp_path / "r")
+    p, lo, hi = res["prob_improvement"]["cql"]
+    # common tasks with complete runs for both: hopper only: pbrs {80, 60} vs cql {50, 70}: 3 of 4 pairs
+    assert p == pytest.approx(0.75) and lo <= p <= hi
+    assert not math.isnan(res["aggregates"]["pbrs"]["IQM"][0])
+    assert np.isclose(res["aggregates"]["cql"]["Mean"][0], 60.0)

@@ -1,0 +1,42 @@
+"""The rliable-style estimators against hand-computed values."""
+
+import numpy as np
+import pytest
+
+from offline_rl_bench.report import stats
+
+
+def test_iqm_by_hand():
+    s = {"a": np.array([0.0, 10.0, 20.0, 30.0]), "b": np.array([40.0, 50.0, 60.0, 1000.0])}
+    # 8 runs sorted: 0 10 20 30 40 50 60 1000; middle 50% = 20 30 40 50
+    assert stats.iqm(s) == pytest.approx(35.0)
+    assert stats.mean(s) == pytest.approx(1210 / 8)
+    # n = 6: cut points at 1.5 and 4.5 -> weights .5 1 1 .5 on sorted[1:5]
+    assert stats.iqm({"t": np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])}) == pytest.approx((1 + 3 + 4 + 2.5) / 3)
+
+
+def test_optimality_gap_by_hand():
+    s = {"a": np.array([90.0, 110.0]), "b": np.array([50.0, 100.0])}
+    assert stats.optimality_gap(s) == pytest.approx((10 + 0 + 50 + 0) / 4)
+
+
+def test_probability_of_improvement_by_hand():
+    x = {"t1": np.array([3.0, 1.0]), "t2": np.array([5.0])}
+    y = {"t1": np.array([2.0, 1.0]), "t2": np.array([6.0])}
+    # t1 pairs: 3>2, 3>1, 1<2, 1=1 (half) -> 2.5/4; t2: 0 -> mean 0.3125
+    assert stats.probability_of_improvement(x, y) == pytest.approx((2.5 / 4 + 0.0) / 2)
+
+
+def test_bootstrap_ci_brackets_the_point_and_is_stratified():
+    rng = np.random.default_rng(0)
+    s = {"a": rng.normal(50, 5, 10), "b": rng.normal(80, 5, 10)}
+    point, lo, hi = stats.stratified_bootstrap_ci(stats.mean, s, reps=500)
+    assert lo < point < hi and hi - lo < 10
+    # a task with a single seed contributes no bootstrap variance
+    p, lo1, hi1 = stats.stratified_bootstrap_ci(stats.mean, {"a": np.array([7.0])}, reps=50)
+    assert p == lo1 == hi1 == 7.0
+
+
+def test_performance_profile():
+    prof = stats.performance_profile({"a": np.array([10.0, 20.0, 30.0, 40.0])}, np.array([0, 15, 35, 50]))
+    np.testing.assert_allclose(prof, [1.0, 0.75, 0.25, 0.0])
