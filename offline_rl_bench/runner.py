@@ -218,7 +218,7 @@ class Run:
         diag_batch = buffer.take(diag_idx.to(self.device))
 
         def diagnostics(step: int) -> dict:
-            with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+            with torch.random.fork_rng(devices=[self.device.index or 0] if self.device.type == "cuda" else []):
                 torch.manual_seed(spec.seed * 1_000_003 + step)
                 return agent.diagnostics(diag_batch)
 

@@ -20,6 +20,15 @@ def mlp(i: int, o: int, hidden: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers, nn.Linear(d, o))
 
 
+def tanh_gaussian_sample(actor: nn.Module, obs: torch.Tensor):
+    """a = tanh(u), u ~ N(mean, std) from an MLP emitting (mean, log_std); with log pi(a|s)."""
+    mean, log_std = actor(obs).chunk(2, -1)
+    dist = torch.distributions.Normal(mean, log_std.clamp(-5, 2).exp())
+    u = dist.rsample()
+    a = torch.tanh(u)
+    return a, (dist.log_prob(u) - torch.log(1 - a.pow(2) + 1e-6)).sum(-1)
+
+
 def critic_loss(q1, q2, obs, act, y, sets, alpha: float, temp: float = 1.0):
     """TD + CQL(H) penalty, one critic and one action set at a time.
 
@@ -53,11 +62,7 @@ class RefCQL:
         self.n, self.alpha, self.act_dim = n_actions, alpha, act_dim
 
     def sample(self, obs):
-        mean, log_std = self.actor(obs).chunk(2, -1)
-        dist = torch.distributions.Normal(mean, log_std.clamp(-5, 2).exp())
-        u = dist.rsample()
-        a = torch.tanh(u)
-        return a, (dist.log_prob(u) - torch.log(1 - a.pow(2) + 1e-6)).sum(-1)
+        return tanh_gaussian_sample(self.actor, obs)
 
     def update(self, b):
         obs, n = b["obs"], self.n

@@ -21,7 +21,7 @@ from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.config import resolve
 from tests.benchmarks._results import RESULTS
 from tests.benchmarks.conftest import record
-from tests.reference_cql import RefCQL
+from tests.reference_cql import RefCQL, tanh_gaussian_sample
 
 OBS, ACT, B, H = 17, 6, 256, 256  # walker2d / halfcheetah sizes, paper nets
 
@@ -58,11 +58,7 @@ class RefSAC:
         self.opt_al = torch.optim.Adam([self.log_alpha], 3e-4, foreach=False)
 
     def sample(self, obs):
-        mean, log_std = self.actor(obs).chunk(2, -1)
-        dist = torch.distributions.Normal(mean, log_std.clamp(-5, 2).exp())
-        u = dist.rsample()
-        a = torch.tanh(u)
-        return a, (dist.log_prob(u) - torch.log(1 - a.pow(2) + 1e-6)).sum(-1)
+        return tanh_gaussian_sample(self.actor, obs)
 
     def update(self, b):
         alpha = self.log_alpha.exp().detach()
