@@ -110,10 +110,16 @@ def test_dimensions_that_do_not_fit_the_env(tmp_path):
         load_path(path)  # env inferred from the D4RL file name
 
 
-def test_env_from_flag_overrides_file_name(tmp_path):
-    path = write_h5(tmp_path / "walker2d_medium-v2.hdf5", synthetic_arrays())
-    ds, env = load_path(path, env="hopper")
-    assert env == "Hopper-v4" and len(ds) == 300
+def test_env_flag_must_agree_with_the_file(tmp_path):
+    path = write_h5(tmp_path / "hopper_medium-v2.hdf5", synthetic_arrays())
+    ds, env = load_path(path, env="Hopper-v5")  # same family, another version: allowed
+    assert env == "Hopper-v5" and len(ds) == 300
+    wrong = write_h5(tmp_path / "walker2d_medium-v2.hdf5", synthetic_arrays(obs_dim=17, act_dim=6))
+    with pytest.raises(DatasetError, match=r"walker2d_medium-v2\.hdf5: the file is for Walker2d-v4 .* but --env is HalfCheetah-v4"):
+        load_path(wrong, env="halfcheetah")  # same sizes: only the name tells them apart
+    tagged = write_h5(tmp_path / "x.hdf5", synthetic_arrays(), env_id="Hopper-v4")
+    with pytest.raises(DatasetError, match="its metadata says so"):
+        load_path(tagged, env="walker2d")
 
 
 def test_unknown_env_needs_flag(tmp_path):

@@ -116,9 +116,19 @@ def load_task(task: Task, generate: bool = True, progress: bool = True) -> Datas
 
 
 def resolve_env(dataset: Dataset, env: str | None) -> str:
-    """The gymnasium env for a dataset given by path: ``--env`` wins, then what the file says."""
+    """The gymnasium env for a dataset given by path: ``--env``, else what the file says. A file
+    that names another env family than ``--env`` is refused (walker2d and halfcheetah data have
+    the same sizes, so only the name can tell them apart)."""
+    declared = dataset.env_id or env_families().get(env_from_filename(dataset.source) or "", None)
     if env:
-        return env_families().get(env, env)  # `hopper` -> Hopper-v4; a gymnasium id as given
+        env_id = env_families().get(env, env)  # `hopper` -> Hopper-v4; a gymnasium id as given
+        if declared and family_of(declared) and family_of(env_id) and family_of(declared) != family_of(env_id):
+            raise DatasetError(
+                f"{dataset.source}: the file is for {declared} (its "
+                f"{'metadata' if dataset.env_id else 'D4RL file name'} says so) but --env is {env_id}. "
+                f"Pass the matching --env, or rename the file if its name is wrong."
+            )
+        return env_id
     if dataset.env_id:
         return dataset.env_id
     fam = env_from_filename(dataset.source)
