@@ -51,7 +51,7 @@ def actor_policy(agent, device="cpu"):
     return policy
 
 
-def rollout_arrays(env_id: str, policy, size: int, seed: int, num_envs: int = 8, progress: bool = True,
+def rollout_arrays(env_id: str, policy, size: int, seed: int, num_envs: int = 16, progress: bool = True,
                    label: str = "") -> dict:
     """``size`` transitions of ``policy(obs (n, d), rng) -> (actions, log_probs)`` in D4RL layout,
     plus ``infos/qpos``, ``infos/qvel``, ``infos/action_log_probs``. The same seed gives the same
