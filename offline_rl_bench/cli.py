@@ -138,10 +138,11 @@ def cmd_list(args) -> int:
 
     from offline_rl_bench.algos import ALGORITHMS, get_algo
     from offline_rl_bench.core.config import describe
+    from offline_rl_bench.data.policies import find_policies
     from offline_rl_bench.data.registry import all_tasks, default_task
     from offline_rl_bench.paths import cache_dir, d4rl_dir
 
-    out = Console()
+    out = Console(width=None if sys.stdout.isatty() else 120)
     if args.fields:
         t = Table(title=f"{args.fields} hyperparameters (algorithms/{args.fields}.toml)")
         for col in ("field", "type", "meaning"):
@@ -164,8 +165,14 @@ def cmd_list(args) -> int:
     t.add_column("env", no_wrap=True)
     t.add_column("file present", no_wrap=True)
     for task in all_tasks():
-        present = task.path.exists()
-        how = "yes" if present else ("no: made on use" if task.suite == "replica" else "no")
+        if task.path.exists():
+            how = "yes"
+        elif task.suite != "replica":
+            how = "no"
+        elif task.dataset == "random" or task.dataset in find_policies(task.env):
+            how = "no: made on use"
+        else:
+            how = "no: bench data make"
         t.add_row(task.id, task.kind, task.gym_id, how)
     out.print(t)
     out.print(f"D4RL files are looked for in {d4rl_dir()} (set D4RL_DATASET_DIR), named like "

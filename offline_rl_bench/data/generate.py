@@ -29,6 +29,8 @@ from offline_rl_bench.progress import progress_bar
 #: D4RL's dataset size: 1M transitions.
 D4RL_SIZE = 1_000_000
 KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
+#: Episodes over which a card reports its policy's return.
+POLICY_EVAL_EPISODES = 10
 
 
 def uniform_policy(act_dim: int):
@@ -178,13 +180,19 @@ def make_from_policy(env_id: str, path: Path, policy_path: Path, kind: str, size
                      progress: bool = True, extra_attrs: dict | None = None) -> Path:
     from offline_rl_bench.data.behavior import load_actor
 
+    from offline_rl_bench.eval import evaluate
+
     agent, ckpt = load_actor(policy_path)
     arrays = rollout_arrays(env_id, actor_policy(agent), size, seed, progress=progress,
                             label=f"{kind} {env_id}")
+    ev = evaluate(agent.act, env_id, POLICY_EVAL_EPISODES)  # deterministic, fixed eval seeds
     return write_replica(path, arrays, {
         "env_id": env_id, "replica_of": kind, "seed": seed, "policy": f"behaviour SAC checkpoint {policy_path.name}",
         "policy_train_steps": ckpt["step"], "policy_seed": ckpt["seed"],
-        "policy_return_mean": ckpt["return_mean"], "policy_return_std": ckpt["return_std"], **(extra_attrs or {}),
+        "policy_return_mean": ev["return_mean"], "policy_return_std": ev["return_std"],
+        "policy_eval_episodes": POLICY_EVAL_EPISODES,
+        "policy_eval": "deterministic (mean action), fixed evaluation seeds; the data itself samples actions",
+        **(extra_attrs or {}),
     }, policy_state=agent.actor.state_dict())
 
 

@@ -185,7 +185,8 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
     fig.savefig(path_bars, dpi=110)
     plt.close(fig)
     allv = np.concatenate([np.concatenate(list(v.values())) for v in per_algo.values()])
-    taus = np.linspace(min(0.0, allv.min()), max(100.0, allv.max()), 101)
+    pad = max(1.0, 0.05 * float(allv.max() - allv.min()))
+    taus = np.linspace(float(allv.min()) - pad, float(allv.max()) + pad, 201)
     fig, ax = plt.subplots(figsize=(6, 4))
     for a in algos:
         ax.plot(taus, stats.performance_profile(per_algo[a], taus), label=a, color=_color(a))
