@@ -179,7 +179,6 @@ def make_random(env_id: str, path: Path, size: int = D4RL_SIZE, seed: int = 0, p
 def make_from_policy(env_id: str, path: Path, policy_path: Path, kind: str, size: int = D4RL_SIZE, seed: int = 0,
                      progress: bool = True, extra_attrs: dict | None = None) -> Path:
     from offline_rl_bench.data.behavior import load_actor
-
     from offline_rl_bench.eval import evaluate
 
     agent, ckpt = load_actor(policy_path)
