@@ -111,3 +111,15 @@ def test_minari_export_round_trip(made, tmp_path, monkeypatch):
     np.testing.assert_array_equal(back.next_observations, src.next_observations)
     np.testing.assert_array_equal(back.terminals, src.terminals)
     assert md.recover_environment().spec.id == "Hopper-v4"
+
+
+def test_behaviour_training_resumes_from_its_checkpoint(tmp_path):
+    from offline_rl_bench.data.behavior import train_behavior
+
+    log = train_behavior("Hopper-v4", tmp_path, steps=400, checkpoint_every=200, start_steps=100,
+                         eval_episodes=1, progress=False, overrides={"hidden": [32, 32], "batch_size": 32})
+    assert [e["step"] for e in log] == [200, 400]
+    longer = train_behavior("Hopper-v4", tmp_path, steps=600, checkpoint_every=200, start_steps=100,
+                            eval_episodes=1, progress=False, overrides={"hidden": [32, 32], "batch_size": 32})
+    assert [e["step"] for e in longer] == [200, 400, 600]  # continued, the first two kept
+    assert (tmp_path / "policy_00000600.pt").exists()

@@ -197,14 +197,15 @@ def make_from_policy(env_id: str, path: Path, policy_path: Path, kind: str, size
 
 def make_replica(task, path: Path, progress: bool = True, size: int | None = None, seed: int = 0) -> Path:
     """Generate a replica task's file on first use, when the suite can: ``random`` always;
-    ``medium`` / ``expert`` / ``medium-expert`` from behaviour policies shipped in
-    ``datasets/policies/<env>/`` or made by ``bench data make``."""
+    ``medium`` / ``expert`` from behaviour policies shipped in ``datasets/policies/<env>/`` or
+    made by ``bench data make`` (medium-replay and medium-expert need ``bench data make``)."""
     from offline_rl_bench.data.policies import find_policies, reference_attrs
     from offline_rl_bench.errors import DatasetError
 
     size = size or D4RL_SIZE
     if task.dataset == "random":
-        return make_random(task.gym_id, path, size=size, seed=seed, progress=progress)
+        return make_random(task.gym_id, path, size=size, seed=seed, progress=progress,
+                           extra_attrs=reference_attrs(task.env))
     pols = find_policies(task.env)
     if task.dataset in ("medium", "expert") and task.dataset in pols:
         return make_from_policy(task.gym_id, path, pols[task.dataset], task.dataset, size=size, seed=seed,
