@@ -77,7 +77,7 @@ def _html(tab, agg, pi, figures, common_tasks, roots) -> str:
     rows = []
     for t in tab.tasks:
         cells = [fmt_cell(tab.cells[(t, a)], bold=lambda s: f"<b>{s}</b>") for a in tab.algos]
-        cells = [c if "<b>" in c else e(c) for c in cells]
+        cells = [(c if "<b>" in c else e(c)).replace(" (own ", "<br>(own ") for c in cells]
         cls = ["" if tab.cells[(t, a)].status == "ok" else ' class="gap"' for a in tab.algos]
         rep = [e(_reported(tab, t, s, a)) for s, a in tab.reported_cols]
         rows.append(f"<tr><td>{e(row_label(tab, t))}</td>" + "".join(f"<td{k}>{c}</td>" for k, c in zip(cls, cells, strict=True))
@@ -109,7 +109,7 @@ figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
 (the mean of its last 10 evaluations), D4RL-normalised (x100). Bold: the best cell of its row.
 Grey columns are published numbers ("reported"), not results of this suite.</p>
 <h2>Table 1</h2>
-<table><tr>{head}</tr>{''.join(rows)}</table>
+<div style="overflow-x:auto"><table><tr>{head}</tr>{''.join(rows)}</table></div>
 <ul>{notes}</ul>
 <h2>Aggregates</h2>
 <p>Over the tasks every algorithm has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.</p>

@@ -155,10 +155,10 @@ def figure2(runs: list[RunData], path: Path, algo: str = "pbrs", param: str = "c
     ax.set_xticks(np.arange(len(tasks)), tasks, rotation=20, ha="right", fontsize=9)
     ax.set_ylabel("D4RL-normalised score")
     ax.set_title(f"Figure 2: {algo.upper()} ablation over {param} (mean ± std over seeds)", fontsize=11)
-    ax.legend(title=param, fontsize=8)
+    ax.legend(title=param, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return True
 

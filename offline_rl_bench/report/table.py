@@ -135,7 +135,7 @@ def build_table(runs: list[RunData], published: bool = True) -> Table:
                          "scores are normalised with D4RL's reference returns, and 'own' with the replica's own "
                          "measured random and expert returns; reported numbers are for D4RL's data and are not "
                          "comparable (n/c)")
-    if published:
+    if published and any(d4rl_task_of(t) for t in tasks):  # replica rows alone: nothing comparable
         pub = load_published()
         for src in SOURCES:
             for a in algos:
@@ -186,7 +186,8 @@ def seeds_steps(tab: Table, t: str) -> str:
         return ""
     seeds = sorted({c.seeds for c in cs})
     steps = sorted({c.steps for c in cs})
-    return f"{'/'.join(map(str, seeds))} seeds, {'/'.join(f'{s:,}' for s in steps)} steps"
+    plural = "" if seeds == [1] else "s"
+    return f"{'/'.join(map(str, seeds))} seed{plural}, {'/'.join(f'{s:,}' for s in steps)} steps"
 
 
 def to_markdown(tab: Table) -> str:
