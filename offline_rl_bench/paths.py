@@ -10,6 +10,13 @@ ROOT = Path(__file__).resolve().parent.parent
 ALGORITHMS_DIR = ROOT / "algorithms"
 DATASETS_DIR = ROOT / "datasets"
 
+if not (ALGORITHMS_DIR.is_dir() and DATASETS_DIR.is_dir()):  # pragma: no cover - an install problem
+    raise ImportError(
+        f"offline-rl-bench reads its hyperparameters (algorithms/) and task registry (datasets/) from "
+        f"its source checkout, and found none at {ROOT}. Install it editable from a clone: "
+        f"`pip install -e .` (see README)."
+    )
+
 
 def d4rl_dir() -> Path:
     """D4RL's own convention: ``$D4RL_DATASET_DIR`` or ``~/.d4rl/datasets``."""

@@ -11,11 +11,11 @@ from offline_rl_bench.errors import BenchError
 from offline_rl_bench.report import plots, stats
 from offline_rl_bench.report.runs import load_runs
 from offline_rl_bench.report.table import (
-    _reported,
-    _reported_total,
     build_table,
     fmt_cell,
     header,
+    reported_cell,
+    reported_total,
     row_label,
     seeds_steps,
     write_tables,
@@ -79,11 +79,11 @@ def _html(tab, agg, pi, figures, common_tasks, roots) -> str:
         cells = [fmt_cell(tab.cells[(t, a)], bold=lambda s: f"<b>{s}</b>") for a in tab.algos]
         cells = [(c if "<b>" in c else e(c)).replace(" (own ", "<br>(own ") for c in cells]
         cls = ["" if tab.cells[(t, a)].status == "ok" else ' class="gap"' for a in tab.algos]
-        rep = [e(_reported(tab, t, s, a)) for s, a in tab.reported_cols]
+        rep = [e(reported_cell(tab, t, s, a)) for s, a in tab.reported_cols]
         rows.append(f"<tr><td>{e(row_label(tab, t))}</td>" + "".join(f"<td{k}>{c}</td>" for k, c in zip(cls, cells, strict=True))
                     + "".join(f'<td class="rep">{c}</td>' for c in rep) + f"<td>{e(seeds_steps(tab, t))}</td></tr>")
     total = "".join(f"<td>{tab.totals[a].mean:.1f}</td>" if tab.totals[a].status == "ok" else "<td class='gap'>incomplete</td>"
-                    for a in tab.algos) + "".join(f'<td class="rep">{e(_reported_total(tab, s, a))}</td>'
+                    for a in tab.algos) + "".join(f'<td class="rep">{e(reported_total(tab, s, a))}</td>'
                                                  for s, a in tab.reported_cols)
     rows.append(f"<tr class='total'><td><b>Total</b></td>{total}<td></td></tr>")
     notes = "".join(f"<li>{e(n)}</li>" for n in tab.notes)

@@ -163,7 +163,7 @@ def fmt_cell(c: Cell, bold=lambda s: f"**{s}**", own: bool = True) -> str:
     return s + (" †" if c.short else "")
 
 
-def _reported(tab: Table, t: str, src: str, a: str) -> str:
+def reported_cell(tab: Table, t: str, src: str, a: str) -> str:
     if tab.kinds.get(t) == "replica":
         return "n/c"
     v = tab.reported.get((t, src, a))
@@ -195,15 +195,15 @@ def to_markdown(tab: Table) -> str:
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for t in tab.tasks:
         row = [row_label(tab, t)] + [fmt_cell(tab.cells[(t, a)]) for a in tab.algos]
-        row += [_reported(tab, t, s, a) for s, a in tab.reported_cols]
+        row += [reported_cell(tab, t, s, a) for s, a in tab.reported_cols]
         lines.append("| " + " | ".join(row + [seeds_steps(tab, t)]) + " |")
     total = ["**Total**"] + [f"{c.mean:.1f}" if c.status == "ok" else c.detail for c in (tab.totals[a] for a in tab.algos)]
-    total += [_reported_total(tab, s, a) for s, a in tab.reported_cols]
+    total += [reported_total(tab, s, a) for s, a in tab.reported_cols]
     lines.append("| " + " | ".join(total + [""]) + " |")
     return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in tab.notes) + "\n"
 
 
-def _reported_total(tab: Table, src: str, a: str) -> str:
+def reported_total(tab: Table, src: str, a: str) -> str:
     vals = [tab.reported.get((t, src, a)) for t in tab.tasks]
     if any(tab.kinds.get(t) == "replica" for t in tab.tasks) or any(v is None for v in vals):
         return "—"
@@ -220,11 +220,11 @@ def to_latex(tab: Table) -> str:
     for t in tab.tasks:
         row = [row_label(tab, t)] + [fmt_cell(tab.cells[(t, a)], bold=lambda s: r"\textbf{" + s + "}")
                                      for a in tab.algos]
-        row += [_reported(tab, t, s, a) for s, a in tab.reported_cols]
+        row += [reported_cell(tab, t, s, a) for s, a in tab.reported_cols]
         out.append(" & ".join(esc(c) for c in row) + r" \\")
     out.append(r"\midrule")
     total = ["Total"] + [f"{c.mean:.1f}" if c.status == "ok" else c.detail for c in (tab.totals[a] for a in tab.algos)]
-    total += [_reported_total(tab, s, a) for s, a in tab.reported_cols]
+    total += [reported_total(tab, s, a) for s, a in tab.reported_cols]
     out += [" & ".join(esc(c) for c in total) + r" \\", r"\bottomrule", r"\end{tabular}"]
     return "\n".join(out) + "\n" + "\n".join("% " + esc(n) for n in tab.notes) + "\n"
 
