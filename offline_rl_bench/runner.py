@@ -35,6 +35,7 @@ from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, RunError
 from offline_rl_bench.eval import evaluate, final_score
+from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json
 
 #: States used for the property metrics, and how many per-state action distances each
 #: evaluation record keeps for the Figure 1 histograms.
@@ -103,12 +104,6 @@ def _jsonable(v):
     if isinstance(v, float) and not math.isfinite(v):
         return None if math.isnan(v) else str(v)
     return v
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-    os.replace(tmp, path)
 
 
 def dataset_provenance(ds: Dataset) -> dict:
@@ -205,9 +200,10 @@ class Run:
             os.replace(tmp, self.metrics_path)
         elif self.metrics_path.exists():
             self.metrics_path.unlink()  # records without a checkpoint cannot be continued
-        _write_json_atomic(self.out / "config.json", self.config)
-        _write_json_atomic(self.out / "transforms.json",
-                           {"state_normalizer": normalizer.to_dict(), "reward_transform": reward.to_dict()})
+        atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
+        atomic_write_json(self.out / "transforms.json",
+                          {"state_normalizer": normalizer.to_dict(), "reward_transform": reward.to_dict()},
+                          indent=2, sort_keys=True)
 
         def eval_policy(obs):
             return agent.act(obs)
@@ -276,9 +272,7 @@ class Run:
             "cuda_rng": torch.cuda.get_rng_state() if self.device.type == "cuda" else None,
             "main_step": main_step,
         }
-        tmp = self.ckpt_path.with_name("checkpoint.pt.tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, self.ckpt_path)
+        atomic_torch_save(state, self.ckpt_path)
 
     def result(self) -> dict:
         evals = self.eval_records()

@@ -11,7 +11,6 @@ resumes where it stopped.
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from offline_rl_bench.core.config import resolve
 from offline_rl_bench.core.sac import SACConfig
 from offline_rl_bench.envs import make_env
 from offline_rl_bench.eval import evaluate
+from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json
 from offline_rl_bench.progress import progress_bar
 
 
@@ -135,7 +135,7 @@ def train_behavior(env_id: str, out_dir: Path, steps: int, seed: int = 0, start_
                 save_actor(agent, path, env_id, step, ev, seed)
                 log.append({"step": step, "return_mean": ev["return_mean"], "return_std": ev["return_std"],
                             "path": path.name, "wall_s": round(time.perf_counter() - t0, 1)})
-                _atomic_json(log_path, log)
+                atomic_write_json(log_path, log, indent=1)
                 # Cut the replay at the last finished episode for the resumable state.
                 _save_state(state_path, agent, replay, step, episode, rng, ep_len)
                 bar.update(task, ret=f"return {ev['return_mean']:.0f}")
@@ -151,21 +151,11 @@ def save_actor(agent: SACAgent, path: Path, env_id: str, step: int, ev: dict, se
     state = {"actor": agent.actor.state_dict(), "config": dataclasses.asdict(agent.cfg), "obs_dim": agent.obs_dim,
              "act_dim": agent.act_dim, "env_id": env_id, "step": step, "seed": seed,
              "return_mean": ev["return_mean"], "return_std": ev["return_std"]}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    atomic_torch_save(state, path)
 
 
 def _save_state(path: Path, agent, replay: Replay, step: int, episode: int, rng, ep_len: int) -> None:
     size = replay.size - ep_len  # the replay up to the last finished episode
     state = {"agent": agent.full_state(), "replay": replay.head(size), "size": size, "step": step - ep_len,
              "episode": episode, "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    atomic_torch_save(state, path)
