@@ -191,7 +191,7 @@ def cmd_list(args) -> int:
 
 def cmd_data_random(args) -> int:
     from offline_rl_bench.data.generate import make_random
-    from offline_rl_bench.data.registry import env_families, get_task
+    from offline_rl_bench.data.registry import env_families
 
     env_id = env_families().get(args.env, args.env)
     if args.out:
@@ -200,7 +200,7 @@ def cmd_data_random(args) -> int:
         family = next((f for f, g in env_families().items() if g == env_id), None)
         if family is None:
             raise ConfigError(f"--env {args.env}: give --out for an env outside the registry")
-        path = get_task(f"{family}-random-replica").path
+        path = _replica_path(family, "random", "v4")
     make_random(env_id, path, size=args.size, seed=args.seed, progress=not args.no_progress)
     print(path)
     return 0

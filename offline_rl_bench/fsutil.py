@@ -8,10 +8,14 @@ import os
 from pathlib import Path
 
 
-def atomic_write_json(path: Path, obj, **kw) -> None:
+def atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, **kw))
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, obj, **kw) -> None:
+    atomic_write_text(path, json.dumps(obj, **kw))
 
 
 def atomic_torch_save(obj, path: Path) -> None:

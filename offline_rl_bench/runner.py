@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -35,7 +34,7 @@ from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, RunError
 from offline_rl_bench.eval import evaluate, final_score
-from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json
+from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text
 
 #: States used for the property metrics, and how many per-state action distances each
 #: evaluation record keeps for the Figure 1 histograms.
@@ -174,7 +173,7 @@ class Run:
         return [r for r in read_records(self.metrics_path) if r.get("type") == "eval"]
 
     # -- training ----------------------------------------------------------------------------
-    def execute(self, progress=None, on_eval=None) -> dict:
+    def execute(self, progress=None) -> dict:
         spec, cfg, p = self.spec, self.cfg, self.spec.protocol
         self.out.mkdir(parents=True, exist_ok=True)
         self._check_existing()
@@ -195,18 +194,13 @@ class Run:
             if self.device.type == "cuda" and ckpt.get("cuda_rng") is not None:
                 torch.cuda.set_rng_state(ckpt["cuda_rng"])
             keep = [r for r in read_records(self.metrics_path) if r["update"] <= agent.num_updates]
-            tmp = self.metrics_path.with_name("metrics.jsonl.tmp")
-            tmp.write_text("".join(json.dumps(r) + "\n" for r in keep))
-            os.replace(tmp, self.metrics_path)
+            atomic_write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in keep))
         elif self.metrics_path.exists():
             self.metrics_path.unlink()  # records without a checkpoint cannot be continued
         atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
         atomic_write_json(self.out / "transforms.json",
                           {"state_normalizer": normalizer.to_dict(), "reward_transform": reward.to_dict()},
                           indent=2, sort_keys=True)
-
-        def eval_policy(obs):
-            return agent.act(obs)
 
         # A fixed set of dataset states for the property metrics (Figure 1), drawn and used
         # without touching the training RNG streams.
@@ -218,7 +212,7 @@ class Run:
                 torch.manual_seed(spec.seed * 1_000_003 + step)
                 return agent.diagnostics(diag_batch)
 
-        scores = [r["score_mean"] if r["score_mean"] is not None else r["return_mean"] for r in self.eval_records()]
+        scores = [_shown_score(r) for r in self.eval_records()]
         task_id = None
         if progress is not None:
             task_id = progress.add_task(f"{spec.algo} {spec.task} s{spec.seed}", total=total,
@@ -244,24 +238,20 @@ class Run:
                 if pre and main_step == 0:
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
-                    ev = evaluate(eval_policy, spec.env_id, p.eval_episodes, obs_transform=normalizer,
+                    ev = evaluate(agent.act, spec.env_id, p.eval_episodes, obs_transform=normalizer,
                                   own_refs=self.own_refs)
                     hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
                     rec = {"type": "eval", "step": main_step, "update": n, **ev,
                            "action_dist_sample": [round(float(x), 5) for x in hist.cpu()]}
                     log.write(json.dumps(rec) + "\n")
                     log.flush()
-                    scores.append(ev["score_mean"] if ev["score_mean"] is not None else ev["return_mean"])
+                    scores.append(_shown_score(ev))
                     self._checkpoint(agent, buffer, main_step)
-                    if on_eval:
-                        on_eval(self, rec)
                 if task_id is not None:
                     progress.update(task_id, completed=n,
                                     score=f"score {scores[-1]:.1f}" if scores else "score --")
         finally:
             log.close()
-            if task_id is not None:
-                progress.update(task_id, visible=True)
         return self.result()
 
     def _checkpoint(self, agent, buffer, main_step: int) -> None:
@@ -288,6 +278,11 @@ class Run:
             "kind": self.config["dataset_kind"],
             "out": str(self.out),
         }
+
+
+def _shown_score(rec: dict) -> float:
+    """The progress bar's number: the normalised score, or the raw return without references."""
+    return rec["score_mean"] if rec["score_mean"] is not None else rec["return_mean"]
 
 
 def _lib_versions() -> dict:

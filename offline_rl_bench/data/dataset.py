@@ -56,10 +56,7 @@ class Dataset:
     @property
     def episode_ends(self) -> np.ndarray:
         """Index one past the last transition of each episode."""
-        ends = np.flatnonzero(self.terminals | self.timeouts) + 1
-        if len(ends) == 0 or ends[-1] != len(self):
-            ends = np.append(ends, len(self))
-        return ends
+        return episode_ends(self.terminals, self.timeouts)
 
     @property
     def episode_starts(self) -> np.ndarray:
@@ -67,8 +64,7 @@ class Dataset:
 
     def episode_returns(self) -> np.ndarray:
         """Undiscounted return of each episode (the last one may be cut by the file's end)."""
-        csum = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
-        return csum[self.episode_ends] - csum[self.episode_starts]
+        return episode_returns(self.rewards, self.terminals, self.timeouts)
 
     def summary(self) -> dict:
         rets = self.episode_returns()
@@ -83,6 +79,22 @@ class Dataset:
             "terminals": int(self.terminals.sum()),
             "timeouts": int(self.timeouts.sum()),
         }
+
+
+def episode_ends(terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:
+    """Index one past the last transition of each episode: every terminal or timeout, and the
+    end of the arrays."""
+    ends = np.flatnonzero(terminals | timeouts) + 1
+    if len(ends) == 0 or ends[-1] != len(terminals):
+        ends = np.append(ends, len(terminals))
+    return ends
+
+
+def episode_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:
+    """Undiscounted return of each episode delimited as in :func:`episode_ends`."""
+    ends = episode_ends(terminals, timeouts)
+    csum = np.concatenate([[0.0], np.cumsum(rewards, dtype=np.float64)])
+    return csum[ends] - csum[np.concatenate([[0], ends[:-1]])]
 
 
 def validate_arrays(arrays: dict[str, np.ndarray], source: str) -> None:
