@@ -24,3 +24,23 @@ def atomic_torch_save(obj, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+def safe_load(path: Path, map_location="cpu"):
+    """``torch.load`` with ``weights_only=True``: tensors, numbers, strings and containers only, so
+    a crafted file cannot run code. A damaged or foreign file raises a :class:`DatasetError` that
+    names it."""
+    import pickle
+
+    import torch
+
+    from offline_rl_bench.errors import DatasetError
+
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise DatasetError(f"{path}: refused to load: it holds objects other than tensors and plain values "
+                        f"(only weights are loaded, never code): {str(e).splitlines()[0]}") from None
+    except (RuntimeError, EOFError, OSError) as e:
+        raise DatasetError(f"{path}: cannot be read as a checkpoint (damaged or cut short?): "
+                        f"{str(e).splitlines()[0]}") from None

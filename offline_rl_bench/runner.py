@@ -33,7 +33,7 @@ from offline_rl_bench.core.config import resolve
 from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, RunError
-from offline_rl_bench.eval import evaluate, final_score
+from offline_rl_bench.eval import evaluate, final_score, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text
 
 #: States used for the property metrics, and how many per-state action distances each
@@ -42,7 +42,8 @@ DIAG_BATCH = 1024
 HIST_SAMPLES = 256
 
 #: Fields of config.json that must match for a folder to be resumed (steps may grow).
-_MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256")
+_MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
+               "eval_seed")
 
 
 @dataclass
@@ -135,6 +136,7 @@ class Run:
             "eval_episodes": p.eval_episodes,
             "log_every": p.log_every,
             "preset": spec.preset,
+            "eval_seed": run_eval_seed(spec.seed),
             "hparams": dataclasses.asdict(self.cfg),
             "hparam_sources": self.sources,
             "dataset": prov,
@@ -183,6 +185,7 @@ class Run:
         normalizer = StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states)
         reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
         agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
+        agent.horizon = p.steps  # learning-rate schedules run over the main phase
         buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed)
         total = cfg.pretrain_steps + p.steps
 
@@ -238,8 +241,8 @@ class Run:
                 if pre and main_step == 0:
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
-                    ev = evaluate(agent.act, spec.env_id, p.eval_episodes, obs_transform=normalizer,
-                                  own_refs=self.own_refs)
+                    ev = evaluate(agent.act, spec.env_id, p.eval_episodes, seed=run_eval_seed(spec.seed),
+                                  obs_transform=normalizer, own_refs=self.own_refs)
                     hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
                     rec = {"type": "eval", "step": main_step, "update": n, **ev,
                            "action_dist_sample": [round(float(x), 5) for x in hist.cpu()]}

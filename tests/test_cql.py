@@ -1,6 +1,8 @@
 """The suite's batched CQL computes the same critic loss (and gradients) as the straightforward
 one, given the same networks, batch, targets and sampled actions."""
 
+import math
+
 import pytest
 import torch
 
@@ -40,9 +42,13 @@ def test_batched_cql_matches_one_forward_per_action_set(monkeypatch, lagrange):
     penalty, _ = agent.critic_regulariser(batch, q_data, None, None)
     suite = td + penalty
     q1, q2 = _copy_member(agent.critic, 0, hidden), _copy_member(agent.critic, 1, hidden)
-    ref = critic_loss(q1, q2, batch["obs"], batch["act"], y, sets, alpha=cfg.cql_alpha)
-    if lagrange:  # alpha' starts at 1; the Lagrange penalty is alpha alpha' (gap - tau) per critic
-        ref = ref - 2 * cfg.cql_alpha * cfg.target_action_gap
+    # The Lagrange penalty is alpha alpha' (gap - tau) per critic; log alpha' starts at 1.0 (CORL's
+    # Scalar(1.0)), so alpha' = e at the first step.
+    ap = math.e if lagrange else 1.0
+    assert agent.log_alpha_prime.item() == 1.0
+    ref = critic_loss(q1, q2, batch["obs"], batch["act"], y, sets, alpha=cfg.cql_alpha * ap)
+    if lagrange:
+        ref = ref - 2 * ap * cfg.cql_alpha * cfg.target_action_gap
     torch.testing.assert_close(suite, ref, rtol=1e-5, atol=1e-4)
     suite.backward()
     ref.backward()

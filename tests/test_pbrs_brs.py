@@ -1,11 +1,14 @@
 """PBRS's adaptive shift (Eq. 5-6) and BRS's losses (Eq. 3, 4, 9), checked against hand-computed values."""
 
+import math
+
+import numpy as np
 import torch
-import torch.nn.functional as F
 
 from offline_rl_bench.algos.brs import BRS, BRSConfig, ood_loss
-from offline_rl_bench.algos.pbrs import PBRS, PBRSConfig
+from offline_rl_bench.algos.pbrs import PBRS, PBRSConfig, adaptive_shift, mc_kl
 from offline_rl_bench.core.config import resolve
+from offline_rl_bench.nets import GaussianPolicy, TanhGaussianActor
 from tests.conftest import ACT, OBS
 from tests.test_contract import batch
 
@@ -16,20 +19,104 @@ def _agent(cls, cfg_cls, name, **over):
     return cls(cfg, OBS, ACT)
 
 
-def test_pbrs_shift_is_c_g_of_clipped_monte_carlo_kl():
+def _gauss_kl(m1, s1, m2, s2):
+    """KL(N(m1, s1^2) || N(m2, s2^2)), diagonal, summed over the last dim: the closed form."""
+    return (np.log(s2 / s1) + (s1**2 + (m1 - m2) ** 2) / (2 * s2**2) - 0.5).sum(-1)
+
+
+def _mc_kl_with_error(actor, behavior, obs, n=50_000, reps=8):
+    torch.manual_seed(3)
+    r = torch.stack([mc_kl(actor, behavior, obs, n) for _ in range(reps)]).double().numpy()
+    return r.mean(0), r.std(0, ddof=1) / np.sqrt(reps)
+
+
+def test_mc_kl_of_two_tanh_gaussians_equals_the_closed_form_of_their_base_gaussians():
+    # tanh is a bijection, so KL(tanh N1 || tanh N2) = KL(N1 || N2): an independent value.
+    torch.manual_seed(0)
+    pi, beta = TanhGaussianActor(OBS, ACT, [16]), TanhGaussianActor(OBS, ACT, [16])
+    obs = torch.randn(4, OBS)
+    with torch.no_grad():
+        (m1, l1), (m2, l2) = pi.dist_params(obs), beta.dist_params(obs)
+    exact = _gauss_kl(m1.double().numpy(), l1.exp().double().numpy(), m2.double().numpy(), l2.exp().double().numpy())
+    est, se = _mc_kl_with_error(pi, beta, obs)
+    assert exact.min() > 0.05  # a non-trivial pair
+    np.testing.assert_array_less(np.abs(est - exact), 5 * se + 1e-3)
+
+
+def test_mc_kl_of_tanh_gaussian_against_plain_gaussian_matches_numerical_integration():
+    # PBRS's actual pair: pi is tanh-squashed, pi_beta an unsquashed Gaussian. 1-D actions, so
+    # KL = E_u~N(m, s)[log N(u; m, s) - log(1 - tanh(u)^2) - log N(tanh(u); mb, sb)], by quadrature.
+    from scipy import integrate, stats
+
+    torch.manual_seed(1)
+    pi, beta = TanhGaussianActor(2, 1, [8]), GaussianPolicy(2, 1, [8])
+    obs = torch.randn(3, 2)
+    with torch.no_grad():
+        (m, ls), (mb, lsb) = pi.dist_params(obs), beta.dist_params(obs)
+    exact = []
+    for i in range(3):
+        mu, s, mub, sb = float(m[i, 0]), float(ls[i, 0].exp()), float(mb[i, 0]), float(lsb[i, 0].exp())
+
+        def integrand(u, mu=mu, s=s, mub=mub, sb=sb):
+            log_sech2 = -2.0 * (abs(u) + np.log1p(np.exp(-2.0 * abs(u))) - np.log(2.0))  # log(1 - tanh^2 u)
+            log_pi = stats.norm.logpdf(u, mu, s) - log_sech2
+            return stats.norm.pdf(u, mu, s) * (log_pi - stats.norm.logpdf(np.tanh(u), mub, sb))
+
+        exact.append(integrate.quad(integrand, mu - 12 * s, mu + 12 * s, limit=200)[0])
+    est, se = _mc_kl_with_error(pi, beta, obs)
+    np.testing.assert_array_less(np.abs(est - np.array(exact)), 5 * se + 1e-3)
+
+
+def test_adaptive_shift_clips_on_both_sides():
+    kl = torch.tensor([-3.0, 0.0, 0.5, 5.0, 12.0])
+    b = adaptive_shift(kl, 0.5, "softplus", 10.0)
+    want = [0.5 * math.log1p(math.exp(x)) for x in (0.0, 0.0, 0.5, 5.0, 10.0)]  # clip to [0, 10], then softplus
+    torch.testing.assert_close(b, torch.tensor(want))
+    b = adaptive_shift(kl, 0.3, "identity", 2.0)
+    torch.testing.assert_close(b, torch.tensor([0.0, 0.0, 0.15, 0.6, 0.6]))
+
+
+def test_pbrs_shift_feeds_the_clipped_kl_to_both_directions(monkeypatch):
     agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0)
-    b = batch()
-    torch.manual_seed(5)
+    assert agent.cfg.c == 0.3  # a medium task takes the small c (algorithms/pbrs.toml)
+    b = batch(n=5)
+    kl = torch.tensor([-1.0, 0.0, 2.0, 9.0, 30.0])
+    monkeypatch.setattr(agent, "kl_estimate", lambda obs: kl)
     bp, bm = agent.shift(b)
-    torch.manual_seed(5)
-    a, logp = agent.actor(b["obs"], n=agent.cfg.kl_samples)
-    logb = agent.behavior.log_prob(b["obs"].expand(agent.cfg.kl_samples, *b["obs"].shape), a)
-    kl = (logp - logb).mean(0)  # the difference of logs, not the paper's printed ratio
-    want = agent.cfg.c * F.softplus(kl.clamp(0, agent.cfg.kl_clip))
+    want = torch.tensor([0.3 * math.log1p(math.exp(x)) for x in (0.0, 0.0, 2.0, 9.0, 10.0)])
     torch.testing.assert_close(bp, want)
     torch.testing.assert_close(bm, -want)
+
+
+def test_pbrs_shift_takes_no_gradient_and_kl_uses_the_difference_of_logs():
+    agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0)
+    bp, _ = agent.shift(batch())
     assert not bp.requires_grad
-    assert agent.cfg.c == 0.3  # a medium task takes the small c (algorithms/pbrs.toml)
+    # The paper's printed ratio of logs would give about 1 for identical policies; the KL gives 0.
+    agent.behavior = TanhGaussianActor(OBS, ACT, [32, 32], style=agent.cfg.actor_style)
+    agent.behavior.load_state_dict(agent.actor.state_dict())
+    torch.testing.assert_close(agent.kl_estimate(batch()["obs"]), torch.zeros(16), atol=1e-5, rtol=0)
+
+
+def test_behaviour_policy_trains_in_pretraining_and_stays_frozen_after():
+    agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=3)
+
+    def snap(mod):
+        return [p.detach().clone() for p in mod.parameters()]
+
+    def same(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+    beh0, actor0, critic0 = snap(agent.behavior), snap(agent.actor), snap(agent.critic)
+    for i in range(3):
+        agent.update(batch(i))
+    assert not same(beh0, snap(agent.behavior))  # Eq. 11 fits pi_beta ...
+    assert same(actor0, snap(agent.actor)) and same(critic0, snap(agent.critic))  # ... and nothing else
+    beh1, actor1 = snap(agent.behavior), snap(agent.actor)
+    for i in range(5):
+        agent.update(batch(10 + i))
+    assert same(beh1, snap(agent.behavior))  # frozen in the main phase
+    assert not same(actor1, snap(agent.actor))
 
 
 def test_pbrs_c_per_dataset_type():
@@ -38,12 +125,6 @@ def test_pbrs_c_per_dataset_type():
           "walker2d-medium-replica")}
     assert c == {"hopper-medium-v2": 0.3, "hopper-medium-replay-v2": 0.5, "hopper-medium-expert-v2": 0.7,
                  "hopper-expert-v2": 0.9, "walker2d-medium-replica": 0.3}
-
-
-def test_identity_g_and_clip():
-    agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0, g="identity", kl_clip=0.25)
-    bp, _ = agent.shift(batch())
-    assert bp.max() <= agent.cfg.c * 0.25 + 1e-6 and bp.min() >= 0
 
 
 def test_brs_target_and_ood_gradient():

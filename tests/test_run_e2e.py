@@ -31,6 +31,7 @@ def test_bench_run_prints_table_and_writes_run_folder(tmp_path, tiny_file, capsy
     assert cfg["dataset"]["sha256"] and len(cfg["dataset"]["sha256"]) == 64
     assert cfg["dataset"]["path"] == str(tiny_file) and cfg["env_id"] == "Hopper-v4"
     assert cfg["hparams"]["alpha"] == 2.5 and cfg["hparams"]["hidden"] == [32, 32]
+    assert cfg["eval_seed"] == 11_000  # evaluation start states depend on the training seed
     assert cfg["hparam_sources"]["hidden"] == "--set"
     recs = read_records(folder / "metrics.jsonl")
     evals = [r for r in recs if r["type"] == "eval"]

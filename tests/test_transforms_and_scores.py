@@ -49,10 +49,19 @@ def _ds():
 
 def test_reward_transforms():
     ds = _ds()
-    assert RewardTransform.fit(ds, "none")(ds.rewards) is not None
+    np.testing.assert_array_equal(RewardTransform.fit(ds, "none")(ds.rewards), ds.rewards)
     np.testing.assert_allclose(RewardTransform.fit(ds, "affine", 2.0, -1.0)(ds.rewards), 2 * ds.rewards - 1)
     rets = ds.episode_returns()
     t = RewardTransform.fit(ds, "return_range")
     assert t.scale == pytest.approx(1000.0 / (rets.max() - rets.min()))
+    # The episode cut by the file's end is not counted (CORL's return_reward_range).
+    arr = synthetic_arrays(n=300, episode_len=50)  # six episodes of 50
+    arr["rewards"][:] = 0.0
+    arr["rewards"][:50] = 1.0  # finished returns: 50, 0, 0, 0, 0
+    arr["terminals"][-1] = arr["timeouts"][-1] = False  # the sixth is cut by the file's end ...
+    arr["rewards"][-20:] = 10.0  # ... with return 200
+    cut = Dataset(**arr)
+    np.testing.assert_allclose(cut.episode_returns(), [50, 0, 0, 0, 0, 200])
+    assert RewardTransform.fit(cut, "return_range").scale == pytest.approx(1000.0 / 50)  # not 1000 / 200
     with pytest.raises(ConfigError, match="reward_transform 'log' is unknown"):
         RewardTransform.fit(ds, "log")

@@ -13,9 +13,19 @@ combined in the critic loss as in Eq. 9:
 
     L(Q) = E_s~D, a~pi [(Q(s, a) - (sg[Q_k(s, a)] + b-))^2] + E_D [(Q(s, a) - (r + b+ + gamma Q_k(s', a')))^2]
 
-``sg`` is the detached *online* critic (sec. 4.3 needs that for the link to CQL); the OOD
-expectation averages ``n_ood_actions`` samples per state. ``shift()`` is the one place that
-says what b+ and b- are, so PBRS overrides only it.
+``sg`` is the detached *online* critic (sec. 4.3 needs that for the link to CQL). The OOD
+actions, ``ood_actions``:
+
+- ``"policy"`` (the paper's practical algorithm, sec. 4.4): ``n_ood_actions`` samples
+  a ~ pi(.|s) per state, averaged with equal weights;
+- ``"cql"`` (the special case of sec. 4.3): CQL(H)'s own proposal, ``n_ood_actions`` actions
+  each from U(-1, 1), pi(.|s) and pi(.|s'), each squared error weighted by the detached softmax
+  weights w_j = softmax_j((sg[Q(s, a_j)] - log p(a_j)) / T) that CQL's importance-sampled
+  log-sum-exp induces (T = ``ood_temperature``). With b+ = alpha/2, b- = -alpha/2 (this suite's
+  mean((Q - y)^2) convention) the critic gradient is then CQL(H)'s exactly: ``bench verify
+  cql-brs`` checks that on the two agents' own ``update()``.
+
+``shift()`` is the one place that says what b+ and b- are, so PBRS overrides only it.
 """
 
 from __future__ import annotations
@@ -24,15 +34,21 @@ from dataclasses import dataclass
 
 import torch
 
+from offline_rl_bench.algos.cql import sample_action_sets
 from offline_rl_bench.core.config import doc
 from offline_rl_bench.core.sac import SACAgent, SACConfig
+from offline_rl_bench.errors import ConfigError
+
+OOD_ACTIONS = ("policy", "cql")
 
 
 @dataclass
 class BRSConfig(SACConfig):
     b_plus: float = doc("b+ > 0, added to the reward of dataset transitions (Eq. 3).")
     b_minus: float = doc("b- < 0, added to sg[Q] for policy actions (Eq. 4).")
-    n_ood_actions: int = doc("Policy actions sampled per state for the OOD term of Eq. 9.")
+    n_ood_actions: int = doc("Actions per state for the OOD term of Eq. 9 (per set with ood_actions = cql).")
+    ood_actions: str = doc("policy: a ~ pi(.|s), equal weights (Eq. 9); cql: CQL(H)'s 3 sets, softmax weights (sec. 4.3).")
+    ood_temperature: float = doc("T of the softmax weights with ood_actions = cql (CQL's temperature).")
 
 
 def ood_loss(q_ood: torch.Tensor, q_ood_target: torch.Tensor, b_minus, weights: torch.Tensor | None = None):
@@ -49,6 +65,11 @@ class BRS(SACAgent):
     name = "brs"
     Config = BRSConfig
 
+    def __init__(self, cfg: BRSConfig, obs_dim: int, act_dim: int):
+        if cfg.ood_actions not in OOD_ACTIONS:
+            raise ConfigError(f"{self.name}: ood_actions = '{cfg.ood_actions}' is unknown; choose policy or cql")
+        super().__init__(cfg, obs_dim, act_dim)
+
     def shift(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
         """(b+, b-) for the batch's states, each (B,): constants for BRS."""
         b = batch["obs"].shape[0]
@@ -60,9 +81,15 @@ class BRS(SACAgent):
         return super().critic_target(batch) + self._b_plus  # Eq. 3
 
     def critic_regulariser(self, batch, q_data, pi_act, pi_logp):
-        with torch.no_grad():
-            a_ood, _ = self.actor(batch["obs"], n=self.cfg.n_ood_actions)  # (K, B, A), a ~ pi
-        q_ood = self.critic(batch["obs"], a_ood)  # (E, K, B)
-        loss = ood_loss(q_ood, q_ood.detach(), self._b_minus)  # Eq. 4 in Eq. 9
+        weights = None
+        if self.cfg.ood_actions == "cql":  # sec. 4.3: CQL(H)'s proposal and its softmax weights
+            a_ood, logp = sample_action_sets(self.actor, batch["obs"], batch["next_obs"], self.cfg.n_ood_actions)
+            q_ood = self.critic(batch["obs"], a_ood)  # (E, 3K, B)
+            weights = torch.softmax((q_ood.detach() - logp) / self.cfg.ood_temperature, dim=1)
+        else:
+            with torch.no_grad():
+                a_ood, _ = self.actor(batch["obs"], n=self.cfg.n_ood_actions)  # (K, B, A), a ~ pi
+            q_ood = self.critic(batch["obs"], a_ood)  # (E, K, B)
+        loss = ood_loss(q_ood, q_ood.detach(), self._b_minus, weights)  # Eq. 4 in Eq. 9
         return loss, {"critic/ood_loss": loss, "q/ood_mean": q_ood.mean(),
                       "shift/mean": self._b_plus.mean(), "shift/std": self._b_plus.std(unbiased=False)}

@@ -16,11 +16,15 @@ batch go through the critic ensemble in ONE batched pass.
 Lagrange variant (sec. 4 / appendix F, Eq. 30): alpha' >= 0 is tuned so that the penalty stays
 near ``target_action_gap``: alpha' <- argmax_alpha' alpha' (penalty - tau).
 
-Defaults: the CORL reproduction (tinkoff-ai/CORL, ``configs/offline/cql/*/*_v2.yaml``):
-3x256 networks, policy lr 3e-5, critic lr 3e-4, alpha 10, 10 actions per set, temperature 1,
-automatic entropy, no entropy term in the backup, rewards scaled by 1000 / return range.
-DEVIATION: CORL uses orthogonal initialisation; here every network uses the backbone's default
-(PyTorch's uniform) initialisation.
+Defaults: the CORL reproduction (tinkoff-ai/CORL, ``configs/offline/cql/*/*_v2.yaml`` and
+``algorithms/offline/cql.py``; ``algorithms/cql.toml`` cites the commits): 3x256 networks,
+policy lr 3e-5 (the temperature's too), critic lr 3e-4, alpha 10, 10 actions per set,
+temperature 1, automatic entropy, no entropy term in the backup, CORL's actor (trainable log-std
+offset starting at -1, clamp [-20, 2], last layer Xavier gain 1e-2), rewards left as they are
+except on hopper-medium (1000 / return range). The Lagrange variant's log alpha' starts at 1.0
+(alpha' = e), as in CORL.
+DEVIATION: CORL initialises the critics orthogonally; here they keep PyTorch's default
+initialisation.
 
 The TD term uses the backbone's ``mean((Q - y)^2)`` (CQL code's convention, not the paper's
 1/2): in that convention CQL equals BRS with b+ = alpha / 2, b- = -alpha / 2, which is what
@@ -53,8 +57,8 @@ def sample_action_sets(actor, obs, next_obs, n: int):
     Drawn without gradient: the penalty trains the critic only."""
     with torch.no_grad():
         b, a_dim = obs.shape[0], actor.act_dim
-        uni = torch.rand(n, b, a_dim, device=obs.device) * 2 - 1
-        uni_logp = torch.full((n, b), a_dim * math.log(0.5), device=obs.device)
+        uni = torch.rand(n, b, a_dim, device=obs.device, dtype=obs.dtype) * 2 - 1
+        uni_logp = torch.full((n, b), a_dim * math.log(0.5), device=obs.device, dtype=obs.dtype)
         cur, cur_logp = actor(obs, n=n)
         nxt, nxt_logp = actor(next_obs, n=n)
     return torch.cat([uni, cur, nxt]), torch.cat([uni_logp, cur_logp, nxt_logp])
@@ -71,7 +75,7 @@ class CQL(SACAgent):
 
     def __init__(self, cfg: CQLConfig, obs_dim: int, act_dim: int):
         super().__init__(cfg, obs_dim, act_dim)
-        self.log_alpha_prime = torch.nn.Parameter(torch.zeros(()))
+        self.log_alpha_prime = torch.nn.Parameter(torch.tensor(1.0))  # CORL: Scalar(1.0), alpha' = e
 
     def extra_owners(self):
         return {"alpha_prime": ([self.log_alpha_prime], self.cfg.alpha_prime_lr)} if self.cfg.lagrange else {}

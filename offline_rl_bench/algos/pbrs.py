@@ -47,10 +47,24 @@ class PBRSConfig(BRSConfig):
     kl_samples: int = doc("N: actions a_i ~ pi(.|s) in the Monte Carlo KL estimate.")
     behavior_lr: float = doc("Learning rate of the behaviour policy (MLE, Eq. 11).")
     behavior_entropy: float = doc("tau of the optional entropy term added to Eq. 11 (0: plain MLE).")
-    bc_warmup_steps: int = doc("Main-phase updates whose actor loss is BC (sec. 5.3), before Eq. 10.")
 
 
 G = {"softplus": F.softplus, "identity": lambda x: x}
+
+
+@torch.no_grad()
+def mc_kl(actor, behavior, obs: torch.Tensor, n: int) -> torch.Tensor:
+    """Monte Carlo D_KL[pi(.|s) || pi_beta(.|s)] = (1/n) sum_i log pi(a_i|s) - log pi_beta(a_i|s),
+    a_i ~ pi(.|s): (B,). ``actor(obs, n=n)`` returns samples and their log-densities;
+    ``behavior.log_prob`` evaluates pi_beta."""
+    a, logp = actor(obs, n=n)  # (n, B, A), (n, B)
+    logb = behavior.log_prob(obs.expand(n, *obs.shape), a)
+    return (logp - logb).mean(0)
+
+
+def adaptive_shift(kl: torch.Tensor, c: float, g: str, u: float) -> torch.Tensor:
+    """b_k(s) = c g(clip(KL, 0, u))  (Eq. 5)."""
+    return c * G[g](kl.clamp(0.0, u))
 
 
 class PBRS(BRS):
@@ -75,29 +89,16 @@ class PBRS(BRS):
             loss = loss + self.cfg.behavior_entropy * logp_own.mean()
         return {"behavior": loss}, {"behavior/nll": -logp.mean(), "behavior/loss": loss}
 
-    @torch.no_grad()
     def kl_estimate(self, obs: torch.Tensor) -> torch.Tensor:
         """(1/N) sum_i log pi(a_i|s) - log pi_beta(a_i|s), a_i ~ pi(.|s): (B,)."""
-        a, logp = self.actor(obs, n=self.cfg.kl_samples)  # (N, B, A), (N, B)
-        logb = self.behavior.log_prob(obs.expand(self.cfg.kl_samples, *obs.shape), a)
-        return (logp - logb).mean(0)
+        return mc_kl(self.actor, self.behavior, obs, self.cfg.kl_samples)
 
     def shift(self, batch):
         kl = self.kl_estimate(batch["obs"])
         self._kl = kl
-        b = self.cfg.c * G[self.cfg.g](kl.clamp(0.0, self.cfg.kl_clip))  # Eq. 5
+        b = adaptive_shift(kl, self.cfg.c, self.cfg.g, self.cfg.kl_clip)  # Eq. 5
         return b, -b  # Eq. 6
 
     def critic_regulariser(self, batch, q_data, pi_act, pi_logp):
         loss, m = super().critic_regulariser(batch, q_data, pi_act, pi_logp)
         return loss, {**m, "shift/kl_mean": self._kl.mean()}
-
-    @property
-    def in_bc_warmup(self) -> bool:
-        return self.num_updates - self.cfg.pretrain_steps < self.cfg.bc_warmup_steps
-
-    def actor_objective(self, batch, pi_act, pi_logp):
-        if self.in_bc_warmup:
-            bc = self.actor.log_prob(batch["obs"], batch["act"])
-            return (self.alpha * pi_logp - bc).mean(), {"actor/bc_logp": bc.mean()}
-        return super().actor_objective(batch, pi_act, pi_logp)  # Eq. 10

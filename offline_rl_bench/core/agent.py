@@ -30,6 +30,9 @@ class Agent(nn.Module):
         self.cfg, self.obs_dim, self.act_dim = cfg, obs_dim, act_dim
         self.num_updates = 0  # a Python int (no device sync); saved via get_extra_state
         self._opt: torch.optim.Optimizer | None = None
+        #: Main-phase updates of the run (set by the runner from the protocol): the horizon of
+        #: learning-rate schedules (IQL's cosine actor schedule). None: no schedule applies.
+        self.horizon: int | None = None
 
     # -- what subclasses provide -------------------------------------------------------------
     def owners(self) -> dict[str, tuple[list[nn.Parameter], float]]:
@@ -46,6 +49,10 @@ class Agent(nn.Module):
 
     def after_step(self) -> None:
         """Called after each optimiser step (target-network updates)."""
+
+    def lr_factors(self) -> dict[str, float]:
+        """owner -> factor on its base learning rate for this update ({}: constant rates)."""
+        return {}
 
     def policy(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic evaluation action for (normalised) observations."""
@@ -84,7 +91,7 @@ class Agent(nn.Module):
     @property
     def optimizer(self) -> torch.optim.Optimizer:
         if self._opt is None:
-            groups = [{"params": ps, "lr": lr, "name": name} for name, (ps, lr) in self.owners().items()]
+            groups = [{"params": ps, "lr": lr, "base_lr": lr, "name": name} for name, (ps, lr) in self.owners().items()]
             self._opt = torch.optim.Adam(groups, foreach=True)
         return self._opt
 
@@ -99,6 +106,11 @@ class Agent(nn.Module):
         opt = self.optimizer
         opt.zero_grad(set_to_none=True)
         sum(losses.values()).backward()
+        factors = {} if pre else self.lr_factors()
+        if factors:
+            for g in opt.param_groups:
+                if g["name"] in factors:
+                    g["lr"] = g["base_lr"] * factors[g["name"]]
         opt.step()
         if not pre:
             self.after_step()

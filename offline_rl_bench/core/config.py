@@ -4,7 +4,9 @@
 Resolution order, later wins:
 1. ``[defaults]`` of ``algorithms/<algo>.toml`` (the paper's settings, cited there);
 2. every ``[tasks."<pattern>"]`` table whose pattern matches the task id (``fnmatch``: an exact
-   id such as ``"hopper-medium-v2"`` or a glob such as ``"*-expert-v2"``), in file order;
+   id such as ``"hopper-medium-v2"`` or a glob such as ``"*-expert-v2"``), in file order. A
+   replica (``hopper-medium-replica``) also matches the patterns of the D4RL task it is made
+   to stand for (``hopper-medium-v2``), so per-task settings from the sources apply to it;
 3. the preset's budget overrides for this algorithm (``[<preset>.overrides.<algo>]`` in
    ``algorithms/presets.toml``; only the short presets have any);
 4. command-line overrides, ``--set key=value`` (the value is a TOML literal).
@@ -76,6 +78,14 @@ def _coerce(cls, name: str, value, source: str):
     return value
 
 
+def match_ids(task_id: str) -> list[str]:
+    """The ids a task's per-task tables are matched against: itself, and for a replica the D4RL
+    -v2 task it replicates (``hopper-medium-replica`` -> ``hopper-medium-v2``)."""
+    if task_id.endswith("-replica"):
+        return [task_id, task_id.removesuffix("-replica") + "-v2"]
+    return [task_id]
+
+
 def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_path: Path | None = None,
             layers: list[tuple[str, dict]] | None = None):
     """Build ``cls`` from the TOML defaults, the matching task overrides and ``overrides``.
@@ -103,8 +113,9 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
             sources[k] = where
 
     apply(data.get("defaults", {}), f"{path} [defaults]")
+    ids = match_ids(task_id)
     for pattern, table in data.get("tasks", {}).items():
-        if fnmatch.fnmatchcase(task_id, pattern):
+        if any(fnmatch.fnmatchcase(i, pattern) for i in ids):
             apply(table, f'{path} [tasks."{pattern}"]')
     for where, table in layers or []:
         apply(table, where)

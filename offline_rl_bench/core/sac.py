@@ -8,6 +8,11 @@ An offline algorithm on SAC overrides one or more of:
 - :meth:`SACAgent.extra_owners` / :meth:`Agent.pretrain_losses`  extra models and their
   pretraining phase (PBRS's behaviour policy).
 
+A BC warm-up is built in (``bc_warmup_steps``): for the first main-phase updates the actor
+maximises alpha H(pi) + log pi(a|s) on dataset actions instead of the SAC objective, as the CQL
+authors' code does (aviralkumar2907/CQL ``rlkit/torch/sac/cql.py``, ``policy_eval_start``;
+CORL's ``bc_steps``). The critic trains with its full loss throughout.
+
 DEVIATION (from the sequential SAC update): critic, actor and temperature losses of a step are
 computed from the same pre-step parameters and applied with one backward pass and one Adam step;
 the actor's Q term goes through the critic with detached weights, so no actor gradient reaches the
@@ -39,6 +44,13 @@ class SACConfig(CommonConfig):
     auto_alpha: bool = doc("Tune the temperature toward target_entropy (else keep init_alpha).")
     target_entropy: float = doc("Target entropy per action dimension, times act_dim (-1.0: SAC's -|A|).")
     backup_entropy: bool = doc("Subtract alpha * log pi(a'|s') in the Bellman target.")
+    actor_style: str = doc("default (log-std clamped to [-5, 2]) or corl (CORL's CQL actor: trainable log-std offset -1, "
+                           "clamp [-20, 2], last layer Xavier gain 1e-2).")
+    bc_warmup_steps: int = doc("Main-phase updates whose actor loss is BC, alpha H - log pi(a_data|s) (CQL's "
+                               "policy_eval_start); 0: none.")
+
+#: Fields added after behaviour policies were first saved, with the value that reproduces them.
+SAC_FIELD_DEFAULTS = {"actor_style": "default", "bc_warmup_steps": 0}
 
 
 class SACAgent(Agent):
@@ -47,7 +59,7 @@ class SACAgent(Agent):
 
     def __init__(self, cfg: SACConfig, obs_dim: int, act_dim: int):
         super().__init__(cfg, obs_dim, act_dim)
-        self.actor = TanhGaussianActor(obs_dim, act_dim, cfg.hidden)
+        self.actor = TanhGaussianActor(obs_dim, act_dim, cfg.hidden, style=cfg.actor_style)
         self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics)
         self.critic_targ = make_target(self.critic)
         self.log_alpha = torch.nn.Parameter(torch.tensor(float(cfg.init_alpha)).log())
@@ -83,8 +95,16 @@ class SACAgent(Agent):
         """Extra critic loss (0 for plain SAC) and its metrics. ``q_data``: (E, B)."""
         return q_data.new_zeros(()), {}
 
+    @property
+    def in_bc_warmup(self) -> bool:
+        return self.num_updates - self.cfg.pretrain_steps < self.cfg.bc_warmup_steps
+
     def actor_objective(self, batch, pi_act: torch.Tensor, pi_logp: torch.Tensor):
-        """SAC: E[alpha log pi(a|s) - min_i Q_i(s, a)], a ~ pi(s), critic weights detached."""
+        """SAC: E[alpha log pi(a|s) - min_i Q_i(s, a)], a ~ pi(s), critic weights detached; during
+        the BC warm-up E[alpha log pi(a|s) - log pi(a_data|s)]."""
+        if self.in_bc_warmup:
+            bc = self.actor.log_prob(batch["obs"], batch["act"])
+            return (self.alpha * pi_logp - bc).mean(), {"actor/bc_logp": bc.mean()}
         q_pi = self.critic(batch["obs"], pi_act, detach_params=True).min(0).values
         return (self.alpha * pi_logp - q_pi).mean(), {"actor/q_pi": q_pi.mean()}
 

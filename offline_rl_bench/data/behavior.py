@@ -19,10 +19,10 @@ import torch
 
 from offline_rl_bench.algos.sac import SACAgent
 from offline_rl_bench.core.config import resolve
-from offline_rl_bench.core.sac import SACConfig
+from offline_rl_bench.core.sac import SAC_FIELD_DEFAULTS, SACConfig
 from offline_rl_bench.envs import make_env
 from offline_rl_bench.eval import evaluate
-from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json
+from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, safe_load
 from offline_rl_bench.progress import progress_bar
 
 
@@ -64,8 +64,8 @@ class Replay:
 
 def load_actor(path: Path, device="cpu") -> tuple[SACAgent, dict]:
     """A saved behaviour policy: (agent with its actor loaded, the checkpoint's info)."""
-    ckpt = torch.load(path, map_location=device, weights_only=False)
-    cfg = SACConfig(**ckpt["config"])
+    ckpt = safe_load(path, map_location=device)
+    cfg = SACConfig(**{**SAC_FIELD_DEFAULTS, **ckpt["config"]})
     agent = SACAgent(cfg, ckpt["obs_dim"], ckpt["act_dim"])
     agent.actor.load_state_dict(ckpt["actor"])
     return agent.to(device), ckpt
@@ -89,10 +89,10 @@ def train_behavior(env_id: str, out_dir: Path, steps: int, seed: int = 0, start_
     log: list[dict] = json.loads(log_path.read_text()) if log_path.exists() else []
     step, episode = 0, 0
     if state_path.exists():
-        st = torch.load(state_path, map_location="cpu", weights_only=False)
+        st = safe_load(state_path)
         agent.load_full_state(st["agent"])
         for k, v in st["replay"].items():
-            replay.data[k][: len(v)] = v
+            replay.data[k][: len(v)] = v.numpy()
         replay.size, step, episode = st["size"], st["step"], st["episode"]
         rng.bit_generator.state = st["np_rng"]
         torch.set_rng_state(st["torch_rng"])
@@ -150,12 +150,14 @@ def save_actor(agent: SACAgent, path: Path, env_id: str, step: int, ev: dict, se
 
     state = {"actor": agent.actor.state_dict(), "config": dataclasses.asdict(agent.cfg), "obs_dim": agent.obs_dim,
              "act_dim": agent.act_dim, "env_id": env_id, "step": step, "seed": seed,
-             "return_mean": ev["return_mean"], "return_std": ev["return_std"]}
+             "return_mean": float(ev["return_mean"]), "return_std": float(ev["return_std"])}
     atomic_torch_save(state, path)
 
 
 def _save_state(path: Path, agent, replay: Replay, step: int, episode: int, rng, ep_len: int) -> None:
     size = replay.size - ep_len  # the replay up to the last finished episode
-    state = {"agent": agent.full_state(), "replay": replay.head(size), "size": size, "step": step - ep_len,
+    # Tensors, ints and strings only, so that the file loads with weights_only=True (no pickle code).
+    replay_t = {k: torch.from_numpy(v) for k, v in replay.head(size).items()}
+    state = {"agent": agent.full_state(), "replay": replay_t, "size": size, "step": step - ep_len,
              "episode": episode, "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
     atomic_torch_save(state, path)

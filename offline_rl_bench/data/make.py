@@ -13,6 +13,7 @@ from offline_rl_bench.data.generate import D4RL_SIZE, make_from_policy, make_ran
 from offline_rl_bench.data.policies import made_dir
 from offline_rl_bench.envs import make_env
 from offline_rl_bench.eval import evaluate
+from offline_rl_bench.fsutil import safe_load
 
 #: Budgets. `d4rl` is D4RL's (1M SAC steps, 1M transitions per dataset); `small` finishes on a
 #: 2-core CPU in well under an hour and reaches a medium-level policy, not an expert.
@@ -71,11 +72,9 @@ def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_e
 
 
 def _medium_replay(env_id: str, bdir: Path, medium: dict, path: Path, ref_attrs: dict, seed: int) -> None:
-    import torch
-
-    st = torch.load(bdir / "train_state.pt", map_location="cpu", weights_only=False)
+    st = safe_load(bdir / "train_state.pt")
     n = min(medium["step"], st["size"])
-    arrays = {k: v[:n] for k, v in st["replay"].items()}
+    arrays = {k: v[:n].numpy() for k, v in st["replay"].items()}
     if not (arrays["terminals"][-1] or arrays["timeouts"][-1]):
         arrays["timeouts"][-1] = True  # the replay is cut at the medium checkpoint: an episode cut
     write_replica(path, arrays, {"env_id": env_id, "replica_of": "medium-replay", "seed": seed,

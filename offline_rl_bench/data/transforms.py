@@ -49,7 +49,10 @@ class RewardTransform:
     - ``affine``: the given scale and shift (the CQL reproductions' ``reward_scale`` /
       ``reward_bias``).
     - ``return_range``: IQL's locomotion normalisation (Kostrikov et al. 2022, appendix B):
-      r' = 1000 r / (max episode return - min episode return), scale fitted on the dataset.
+      r' = 1000 r / (max episode return - min episode return), scale fitted on the dataset over
+      its *finished* episodes (ending in a terminal or a timeout), as CORL's
+      ``return_reward_range`` counts them: the episode cut by the file's end is left out (it is
+      used only when no episode finished).
     """
 
     kind: str = "none"
@@ -65,6 +68,8 @@ class RewardTransform:
         if kind == "affine":
             return cls("affine", float(scale), float(shift))
         rets = dataset.episode_returns()
+        if len(rets) > 1 and not (dataset.terminals[-1] or dataset.timeouts[-1]):
+            rets = rets[:-1]  # the last episode is cut by the end of the file
         spread = float(rets.max() - rets.min())
         return cls("return_range", 1000.0 / spread if spread > 0 else 1.0, 0.0)
 

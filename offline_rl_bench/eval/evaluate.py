@@ -1,7 +1,10 @@
 """The one evaluation loop: a deterministic policy for N episodes in a gymnasium vector env.
 
-Episode i is reset with seed ``seed + i``, so every evaluation of every run sees the same N
-start states. All N episodes run side by side in one ``SyncVectorEnv`` (one policy forward pass
+Episode i is reset with seed ``seed + i``. A training run evaluates with
+``run_eval_seed(training seed)``: every evaluation of one run sees the same N start states, and
+runs of different training seeds see different ones (as CORL's ``eval_actor`` reseeds the env
+with the training seed at every evaluation), so the spread over seeds includes start-state
+variance. All N episodes run side by side in one ``SyncVectorEnv`` (one policy forward pass
 per step for all of them); an env whose episode ended is ignored until the rest finish.
 """
 
@@ -16,6 +19,12 @@ from offline_rl_bench.eval.scores import normalize, normalized_score
 
 #: Evaluation seeds start here, far from training seeds.
 EVAL_SEED = 10_000
+
+
+def run_eval_seed(train_seed: int) -> int:
+    """The first evaluation seed of a run with this training seed: 10,000 + 1,000 x seed (room
+    for 1,000 episodes per evaluation)."""
+    return EVAL_SEED + 1_000 * train_seed
 
 
 def evaluate(

@@ -26,15 +26,43 @@ def tanh_log_det(u: torch.Tensor) -> torch.Tensor:
     return (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
 
 
+#: Actor parameterisations. ``default``: log-std is the trunk's raw output clamped to [-5, 2].
+#: ``corl``: CORL's CQL actor (tinkoff-ai/CORL algorithms/offline/cql.py, TanhGaussianPolicy):
+#: log_std = m * raw + b with a trainable multiplier m (starts at 1) and offset b (starts at -1),
+#: clamped to [-20, 2]; the last layer Xavier-uniform with gain 1e-2 and zero bias, so the policy
+#: starts near mean 0 and std exp(-1) = 0.37.
+ACTOR_STYLES = ("default", "corl")
+
+
 class _GaussianHead(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], style: str = "default",
+                 state_independent_std: bool = False):
         super().__init__()
-        self.trunk = MLP(obs_dim, 2 * act_dim, hidden)
-        self.act_dim = act_dim
+        if style not in ACTOR_STYLES:
+            raise ValueError(f"actor style '{style}' is unknown; choose one of {', '.join(ACTOR_STYLES)}")
+        self.state_independent_std = state_independent_std
+        self.trunk = MLP(obs_dim, act_dim if state_independent_std else 2 * act_dim, hidden)
+        self.act_dim, self.style = act_dim, style
+        self.log_std_min = -20.0 if style == "corl" else LOG_STD_MIN
+        if state_independent_std:  # IQL (CORL iql.py GaussianPolicy): one log-std per action dim, starts at 0
+            self.log_std = nn.Parameter(torch.zeros(act_dim))
+            self.log_std_min = -20.0
+        if style == "corl":
+            self.log_std_multiplier = nn.Parameter(torch.tensor(1.0))
+            self.log_std_offset = nn.Parameter(torch.tensor(-1.0))
+            last = self.trunk.net[-1]
+            nn.init.xavier_uniform_(last.weight, gain=1e-2)
+            nn.init.zeros_(last.bias)
 
     def dist_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.trunk(obs).split(self.act_dim, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        out = self.trunk(obs)
+        if self.state_independent_std:
+            mean, log_std = out, self.log_std.expand_as(out)
+        else:
+            mean, log_std = out.split(self.act_dim, dim=-1)
+        if self.style == "corl":
+            log_std = self.log_std_multiplier * log_std + self.log_std_offset
+        return mean, log_std.clamp(self.log_std_min, LOG_STD_MAX)
 
 
 class TanhGaussianActor(_GaussianHead):
@@ -65,8 +93,9 @@ class GaussianPolicy(_GaussianHead):
 
     ``tanh_mean=True`` squashes the mean (not the samples) into [-1, 1], as IQL's policy does."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], tanh_mean: bool = False):
-        super().__init__(obs_dim, act_dim, hidden)
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], tanh_mean: bool = False,
+                 state_independent_std: bool = False):
+        super().__init__(obs_dim, act_dim, hidden, state_independent_std=state_independent_std)
         self.tanh_mean = tanh_mean
 
     def dist_params(self, obs):
