@@ -1,8 +1,17 @@
 """``bench verify cql-brs``: the critic gradient of CQL(H) equals that of BRS with b+ = alpha,
 b- = -alpha (PBRS paper, sec. 4.3, Eq. 7-8), and where that equality breaks.
 
-Both losses are built on the same networks (float64), the same batch and the same sampled
-actions, and their gradients with respect to every critic parameter are compared.
+Two checks, both in float64:
+
+1. **The algebra**, on loss functions written out here: both losses on the same networks, batch
+   and sampled actions; their gradients with respect to every critic parameter are compared, and
+   each condition of the equality is broken in turn.
+2. **The agents that train**: a ``CQL`` agent and a ``BRS`` agent (``ood_actions = "cql"``,
+   b+ = alpha/2, b- = -alpha/2 in the backbone's mean((Q - y)^2) convention) with the same
+   weights take one ``update()`` each on the same batch from the same RNG state, so they draw
+   the same sampled actions; the critic gradients ``update()`` leaves in ``.grad`` and the
+   critic weights after its Adam step are compared. BRS as it trains by default
+   (``ood_actions = "policy"``: pi(.|s) samples, equal weights) is shown to differ.
 
     J_CQL = 1/2 E_D (Q - y)^2 + alpha ( E_s LSE_j [Q(s, a_j) - log p(a_j)] - E_D Q(s, a) )
     J_BRS = 1/2 E_D (Q - (y + b+))^2 + E_s sum_j w_j 1/2 (Q(s, a_j) - (sg[Q(s, a_j)] + b-))^2
@@ -14,13 +23,16 @@ gradients are equal term by term; the loss values are not.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import torch
 
-from offline_rl_bench.algos.brs import ood_loss
-from offline_rl_bench.algos.cql import cql_logsumexp
+from offline_rl_bench.algos.brs import BRS, BRSConfig, ood_loss
+from offline_rl_bench.algos.cql import CQL, CQLConfig, cql_logsumexp
+from offline_rl_bench.core.config import resolve
+from offline_rl_bench.core.sac import SACConfig
 from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor
 
 CONDITIONS = [
@@ -138,7 +150,66 @@ def _uniform(s: Setup, a: float) -> torch.Tensor:
     return td + 0.5 * ood_loss(q_ood, q_ood.detach(), -a)
 
 
+def _agents(seed: int, alpha: float, n: int, brs_over: dict, obs_dim: int, act_dim: int, hidden, batch: int):
+    """A CQL agent and a BRS agent with the same SAC settings and the same weights (float64)."""
+    common = {"hidden": list(hidden), "batch_size": batch}
+    cql_cfg, _ = resolve(CQLConfig, "cql", "hopper-medium-v2",
+                         {**common, "cql_alpha": alpha, "n_actions": n, "lagrange": False, "temperature": 1.0})
+    brs_cfg, _ = resolve(BRSConfig, "brs", "hopper-medium-v2",
+                         {**common, "n_ood_actions": n, "ood_temperature": 1.0, **brs_over})
+    for f in dataclasses.fields(SACConfig):  # the backbone's settings, identical
+        setattr(brs_cfg, f.name, getattr(cql_cfg, f.name))
+    torch.manual_seed(seed)
+    cql = CQL(cql_cfg, obs_dim, act_dim).double()
+    with torch.no_grad():  # a target network that differs from the online critic
+        for p in cql.critic_targ.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    brs = BRS(brs_cfg, obs_dim, act_dim).double()
+    for name in ("actor", "critic", "critic_targ"):
+        getattr(brs, name).load_state_dict(getattr(cql, name).state_dict())
+    with torch.no_grad():
+        brs.log_alpha.copy_(cql.log_alpha)
+    return cql, brs
+
+
+def agents_run(seed: int = 0, alpha: float = 10.0, n: int = 10, obs_dim: int = 11, act_dim: int = 3,
+               hidden=(64, 64), batch: int = 64) -> dict:
+    """Check 2: one ``update()`` of the CQL agent against the BRS agent, same batch and samples."""
+    g = torch.Generator().manual_seed(seed + 7)
+    b = {"obs": torch.randn(batch, obs_dim, generator=g, dtype=torch.float64),
+         "act": torch.rand(batch, act_dim, generator=g, dtype=torch.float64) * 2 - 1,
+         "rew": torch.randn(batch, generator=g, dtype=torch.float64),
+         "next_obs": torch.randn(batch, obs_dim, generator=g, dtype=torch.float64),
+         "done": (torch.rand(batch, generator=g) < 0.1).double()}
+
+    def step(agent):
+        torch.manual_seed(seed + 100)  # the same RNG state: the same sampled actions
+        agent.update(b)
+        grad = torch.cat([p.grad.reshape(-1) for p in agent.critic.parameters()])
+        weights = torch.cat([p.detach().reshape(-1) for p in agent.critic.parameters()])
+        return grad, weights
+
+    cases = [("BRS, ood_actions = cql, b+ = alpha/2, b- = -alpha/2 (the special case)",
+              {"ood_actions": "cql", "b_plus": alpha / 2, "b_minus": -alpha / 2}, True),
+             ("breaks: BRS as it trains by default (ood_actions = policy: pi(.|s) samples, equal weights)",
+              {"ood_actions": "policy", "b_plus": alpha / 2, "b_minus": -alpha / 2}, False),
+             ("breaks: b+ = alpha, b- = -alpha (the 1/2-squared-error shifts in the mean((Q-y)^2) backbone)",
+              {"ood_actions": "cql", "b_plus": alpha, "b_minus": -alpha}, False)]
+    rows, scale = [], None
+    for name, over, must_equal in cases:
+        cql, brs = _agents(seed, alpha, n, over, obs_dim, act_dim, hidden, batch)
+        g_cql, w_cql = step(cql)
+        g_brs, w_brs = step(brs)
+        scale = float(g_cql.abs().max())
+        rows.append((name, float((g_cql - g_brs).abs().max()), float((w_cql - w_brs).abs().max()), must_equal))
+    tol = 1e-10 * max(1.0, scale)
+    return {"rows": rows, "grad_scale": scale, "tolerance": tol, "alpha": alpha, "n": n,
+            "n_params": int(g_cql.numel()), "ok": all(d <= tol for _, d, _, eq in rows if eq)}
+
+
 def main(seed: int = 0) -> int:
+    ok_agents = _print_agents(agents_run(seed))
+    print()
     r = run(seed)
     print("CQL(H) = BRS (PBRS paper sec. 4.3): critic gradients compared, float64")
     print(f"  {r['n_params']} critic parameters (2 critics), batch 64, 3 x 10 sampled actions, alpha = {r['alpha']}")
@@ -154,5 +225,18 @@ def main(seed: int = 0) -> int:
     print("  equality holds when:")
     for c in CONDITIONS:
         print(f"    - {c}")
-    print("PASS" if r["ok"] else "FAIL: the equal case is not equal to float64 precision")
-    return 0 if r["ok"] else 1
+    ok = r["ok"] and ok_agents
+    print("PASS" if ok else "FAIL: an equal case is not equal to float64 precision")
+    return 0 if ok else 1
+
+
+def _print_agents(r: dict) -> bool:
+    print("CQL(H) = BRS on the agents that train: one update() each, float64, same weights, batch and samples")
+    print(f"  CQL agent (alpha = {r['alpha']}, {r['n']} + {r['n']} + {r['n']} sampled actions) against BRS agents; "
+          f"{r['n_params']} critic parameters")
+    print(f"  largest |gradient| component {r['grad_scale']:.3e}; equality tolerance {r['tolerance']:.1e}")
+    print(f"  {'case':<96} max |grad diff|  max |weight diff| after Adam")
+    for name, dg, dw, must_equal in r["rows"]:
+        mark = ("equal" if dg <= r["tolerance"] else "NOT EQUAL") if must_equal else ""
+        print(f"  {name:<96} {dg:.3e}        {dw:.3e} {mark}")
+    return r["ok"]
