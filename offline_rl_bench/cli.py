@@ -89,9 +89,11 @@ def cmd_run(args) -> int:
     if ds.meta.get("dropped_transitions"):
         console.print(f"  the file has no next_observations: {ds.meta['dropped_transitions']} timeout "
                       f"transitions without a successor state were dropped")
-    prov = dataset_provenance(ds)
     budget = preset.get("overrides", {})
     variants = sweep_variants(args.sweep, algos, overrides)
+    if args.jobs > 1:
+        return _run_parallel(args, variants, seeds, task_name, protocol)
+    prov = dataset_provenance(ds)
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
                         preset=args.preset, preset_overrides=budget.get(a, {}), label=label), prov)
@@ -107,6 +109,55 @@ def cmd_run(args) -> int:
         res = build_report([args.runs_dir], Path("reports") / Path(args.runs_dir).resolve().name)
         print(f"report: {res['out'] / 'index.html'}")
     return 0
+
+
+def _toml_literal(v) -> str:
+    import json
+
+    return json.dumps(v)  # numbers, booleans, strings and lists of them read back as TOML literals
+
+
+def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
+    """The grid as one ``bench run`` subprocess per cell, ``--jobs`` at a time (parallel.py)."""
+    from offline_rl_bench.parallel import Cell, run_cells
+    from offline_rl_bench.progress import console
+    from offline_rl_bench.records import folder_result, run_folder
+    from offline_rl_bench.report.summary import print_summary
+
+    common = ["--preset", args.preset, "--runs-dir", args.runs_dir, "--device", args.device, "--threads", "1",
+              "--no-progress", "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
+              "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
+    common += ["--dataset", args.dataset, "--task", task_name] if args.dataset else ["--task", task_name]
+    if args.env:
+        common += ["--env", args.env]
+    sweep_key = args.sweep.split("=", 1)[0] if args.sweep else None
+    cells = []
+    for algo, label, over in variants:
+        sets = [f"{algo}.{k}={_toml_literal(v)}" for k, v in over.items() if k != sweep_key]
+        extra = ["--sweep", f"{sweep_key}={label.split('=', 1)[1]}"] if label else []
+        for seed in seeds:
+            out = run_folder(args.runs_dir, task_name, algo, label, seed)
+            name = f"{label or algo} {task_name} s{seed}"
+            log = Path(args.runs_dir) / "logs" / f"{task_name}.{out.parent.name}.seed{seed}.log"
+            argv = ["run", "--algo", algo, "--seeds", str(seed), *common, *extra,
+                    *(x for item in sets for x in ("--set", item))]
+            cells.append(Cell(name, argv, out, log))
+    console.print(f"[bold]{len(cells)} runs[/] in {args.jobs} processes, one torch thread each; "
+                  f"logs in {Path(args.runs_dir) / 'logs'}")
+    status = run_cells(cells, args.jobs, echo=lambda line: console.print(line, highlight=False, soft_wrap=True))
+    results = [folder_result(c.out) for c in cells if status.get(c.name) == 0]
+    if results:
+        print_summary(results, protocol)
+    failed = [c for c in cells if status.get(c.name) != 0]
+    for c in failed:
+        console.print(f"failed: {c.name} (exit {status.get(c.name)}); log {c.log}; run the same command again "
+                      f"to resume it")
+    if args.report:
+        from offline_rl_bench.report.build import build_report
+
+        res = build_report([args.runs_dir], Path("reports") / Path(args.runs_dir).resolve().name)
+        print(f"report: {res['out'] / 'index.html'}")
+    return 1 if failed else 0
 
 
 def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list[tuple[str, str, dict]]:
@@ -322,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--sweep", metavar="FIELD=V1,V2", help="one run per value, e.g. --sweep c=0.3,0.5,0.7,0.9 (Figure 2)")
     r.add_argument("--report", action="store_true", help="write `bench report` of --runs-dir at the end")
     r.add_argument("--threads", type=int, help="torch CPU threads (use 1 when running several processes)")
+    r.add_argument("--jobs", type=int, default=1,
+                   help="run the (algorithm, seed) grid in N processes with one torch thread each (default 1)")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 

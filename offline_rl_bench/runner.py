@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import platform
 import time
 from dataclasses import dataclass, field
@@ -33,8 +32,9 @@ from offline_rl_bench.core.config import resolve
 from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, RunError
-from offline_rl_bench.eval import evaluate, final_score, run_eval_seed
+from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text
+from offline_rl_bench.records import folder_result, jsonable, read_records, run_folder
 
 #: States used for the property metrics, and how many per-state action distances each
 #: evaluation record keeps for the Figure 1 histograms.
@@ -72,8 +72,7 @@ class RunSpec:
 
     @property
     def out(self) -> Path:
-        folder = self.label.replace(" ", "-").replace("=", "") if self.label else self.algo
-        return Path(self.runs_dir) / self.task / folder / f"seed{self.seed}"
+        return run_folder(self.runs_dir, self.task, self.algo, self.label, self.seed)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -83,27 +82,6 @@ def resolve_device(device: str) -> torch.device:
         return torch.device(device)
     except RuntimeError as e:
         raise ConfigError(f"--device {device}: {e}") from None
-
-
-def read_records(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    out = []
-    with open(path) as f:
-        for line in f:
-            line = line.strip()
-            if line:
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:
-                    break  # a line cut by a crash: everything after it is dropped on resume
-    return out
-
-
-def _jsonable(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else str(v)
-    return v
 
 
 def dataset_provenance(ds: Dataset) -> dict:
@@ -235,7 +213,7 @@ class Run:
                     diag.pop("policy/action_dist_values", None)
                     rec = {"type": "train", "step": max(main_step, 0), "update": n,
                            "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2),
-                           **{k: _jsonable(float(v)) for k, v in {**metrics, **diag}.items()}}
+                           **{k: jsonable(float(v)) for k, v in {**metrics, **diag}.items()}}
                     log.write(json.dumps(rec) + "\n")
                     log.flush()
                 if pre and main_step == 0:
@@ -268,19 +246,7 @@ class Run:
         atomic_torch_save(state, self.ckpt_path)
 
     def result(self) -> dict:
-        evals = self.eval_records()
-        score_key = "score_mean" if evals and evals[-1].get("score_mean") is not None else "return_mean"
-        return {
-            "algo": self.spec.label or self.spec.algo, "task": self.spec.task, "seed": self.spec.seed,
-            "steps": evals[-1]["step"] if evals else 0,
-            "final_score": final_score([e[score_key] for e in evals]) if evals else float("nan"),
-            "final_return": final_score([e["return_mean"] for e in evals]) if evals else float("nan"),
-            "normalized": score_key == "score_mean",
-            "final_score_own": final_score([e["score_own_mean"] for e in evals])
-            if evals and "score_own_mean" in evals[-1] else None,
-            "kind": self.config["dataset_kind"],
-            "out": str(self.out),
-        }
+        return folder_result(self.out, self.config)
 
 
 def _shown_score(rec: dict) -> float:

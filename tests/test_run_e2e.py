@@ -7,7 +7,8 @@ import pytest
 from offline_rl_bench.cli import main
 from offline_rl_bench.core.agent import Agent
 from offline_rl_bench.data.d4rl import read_d4rl
-from offline_rl_bench.runner import Protocol, Run, RunSpec, read_records
+from offline_rl_bench.records import read_records
+from offline_rl_bench.runner import Protocol, Run, RunSpec
 from tests.conftest import synthetic_arrays, write_h5
 
 TINY = ["--set", "hidden=[32,32]", "--set", "batch_size=32"]
@@ -168,3 +169,30 @@ def test_sweep_makes_one_labelled_run_per_value_and_report(tmp_path, tiny_file, 
         assert cfg["hparams"]["c"] == float(v) and cfg["label"] == f"pbrs c={v}"
     assert (tmp_path / "reports/runs/figure2.png").exists()
     assert main(["run", "--algo", "bc", "--sweep", "c=1", "--dataset", str(tiny_file)]) == 2
+
+
+def test_jobs_runs_the_grid_in_processes_and_a_dying_cell_stops_nothing(tmp_path, tiny_file, capsys):
+    from offline_rl_bench.parallel import Cell, run_cells
+
+    runs = tmp_path / "runs"
+    argv = ["run", "--algo", "bc,td3bc", "--dataset", str(tiny_file), "--steps", "100", "--eval-every", "50",
+            "--eval-episodes", "1", "--seeds", "0", "--runs-dir", str(runs), "--jobs", "2", "--no-progress",
+            "--set", "td3bc.alpha=3.0", *TINY]
+    assert main(argv) == 0
+    out = capsys.readouterr()
+    assert "bc hopper_medium-v2 s0: score" in out.err and "td3bc hopper_medium-v2 s0: score" in out.err
+    assert "td3bc" in out.out  # the final table
+    cfg = json.loads((runs / "hopper_medium-v2/td3bc/seed0/config.json").read_text())
+    assert cfg["hparams"]["alpha"] == 3.0 and cfg["hparams"]["hidden"] == [32, 32] and cfg["steps"] == 100
+    assert (runs / "logs/hopper_medium-v2.td3bc.seed0.log").exists()
+    # A cell whose process fails does not stop the others; its status says so.
+    good = Cell("good", ["run", "--algo", "bc", "--dataset", str(tiny_file), "--steps", "50", "--eval-every", "50",
+                         "--eval-episodes", "1", "--runs-dir", str(tmp_path / "r2"), "--no-progress", *TINY],
+                tmp_path / "r2/hopper_medium-v2/bc/seed0", tmp_path / "r2/logs/good.log")
+    bad = Cell("bad", ["run", "--algo", "bc", "--dataset", str(tmp_path / "missing.hdf5")], tmp_path / "nowhere",
+               tmp_path / "r2/logs/bad.log")
+    lines = []
+    status = run_cells([bad, good], jobs=2, echo=lines.append)
+    assert status == {"bad": 2, "good": 0}
+    assert any("bad: FAILED (exit 2)" in x for x in lines) and any("good: score" in x for x in lines)
+    assert "missing.hdf5" in (tmp_path / "r2/logs/bad.log").read_text()

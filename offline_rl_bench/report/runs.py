@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from offline_rl_bench.eval.scores import FINAL_EVALS
-from offline_rl_bench.runner import read_records
+from offline_rl_bench.records import read_records
 
 #: The paper's protocol: a cell with fewer steps is marked.
 PAPER_STEPS = 1_000_000
