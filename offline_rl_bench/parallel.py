@@ -49,7 +49,7 @@ def run_cells(cells: list[Cell], jobs: int, echo=print, poll_s: float = 0.5) -> 
                 echo(_line(len(status), len(cells), cell, rc, time.perf_counter() - start, time.perf_counter() - t0))
             time.sleep(poll_s)
     except KeyboardInterrupt:
-        for proc, _, f, _ in running.values():
+        for proc, *_ in running.values():
             proc.terminate()
         for proc, _, f, _ in running.values():
             proc.wait()
