@@ -189,7 +189,7 @@ def cmd_list(args) -> int:
 
     from offline_rl_bench.algos import ALGORITHMS, get_algo
     from offline_rl_bench.core.config import describe
-    from offline_rl_bench.data.policies import find_policies
+    from offline_rl_bench.data.policies import how_made
     from offline_rl_bench.data.registry import all_tasks, default_task
     from offline_rl_bench.paths import cache_dir, d4rl_dir
 
@@ -220,10 +220,8 @@ def cmd_list(args) -> int:
             how = "yes"
         elif task.suite != "replica":
             how = "no"
-        elif task.dataset == "random" or task.dataset in find_policies(task.env):
-            how = "no: made on use"
         else:
-            how = "no: bench data make"
+            how = how_made(task.env, task.dataset)
         t.add_row(task.id, task.kind, task.gym_id, how)
     out.print(t)
     out.print(f"D4RL files are looked for in {d4rl_dir()} (set D4RL_DATASET_DIR), named like "
@@ -273,15 +271,20 @@ def _make_one(family: str, args) -> dict:
     from offline_rl_bench.data.policies import made_dir
     from offline_rl_bench.data.registry import env_families
 
-    if args.jobs > 1:
-        torch.set_num_threads(1)
+    if args.jobs > 1 or args.threads:
+        torch.set_num_threads(args.threads or 1)
     budget = PRESETS[args.preset]
     gym_id = env_families()[family].replace("-v4", f"-{args.env_version}")
-    return make_all(family, gym_id, train_steps=args.train_steps or budget["train_steps"],
-                    size=args.size or budget["size"], checkpoint_every=args.checkpoint_every or budget["checkpoint_every"],
+    steps = args.train_steps or budget["train_steps"]
+    every = args.checkpoint_every or budget["checkpoint_every"]
+    command = (f"bench data make --env {family} --preset {args.preset} --train-steps {steps} --checkpoint-every "
+               f"{every} --seed {args.seed}" + (f" --expert-step {args.expert_step}" if args.expert_step else "")
+               + (f" --size {args.size}" if args.size else ""))
+    return make_all(family, gym_id, train_steps=steps, size=args.size or budget["size"], checkpoint_every=every,
                     seed=args.seed, device=args.device, progress=args.jobs == 1 and not args.no_progress,
                     dataset_path=lambda kind: _replica_path(family, kind, args.env_version),
-                    out_dir=made_dir(family if args.env_version == "v4" else f"{family}-{args.env_version}", args.seed))
+                    out_dir=made_dir(family if args.env_version == "v4" else f"{family}-{args.env_version}", args.seed),
+                    expert_step=args.expert_step, command=command)
 
 
 def cmd_data_make(args) -> int:
@@ -303,12 +306,27 @@ def cmd_data_make(args) -> int:
     else:
         results = {f: _make_one(f, args) for f in families}
     for fam, r in results.items():
-        m, fin, ref = r["medium_checkpoint"], r["final_checkpoint"], r["references"]
-        print(f"{fam}: medium policy = step {m['step']:,} (return {m['return_mean']:.1f}), final policy = step "
-              f"{fin['step']:,} (return {fin['return_mean']:.1f}); own references: random "
-              f"{ref['random_return_mean']:.1f}, expert {ref['expert_return_mean']:.1f}")
+        m, e, ref = r["medium_checkpoint"], r["expert_checkpoint"], r["references"]
+        print(f"{fam}: medium policy = step {m['step']:,} (return {m['return_mean']:.1f}), expert policy = step "
+              f"{e['step']:,} (return {e['return_mean']:.1f}); own references: random "
+              f"{ref['random_return_mean']:.1f}, expert {ref['expert_return_mean']:.1f} (10 episodes)")
+        print(f"  medium rule: {r['manifest']['medium']['rule']}")
         for kind, path in r["files"].items():
             print(f"  {kind:<14} {path}")
+        print(f"  policy folder {r['behavior_dir']} (`bench data ship --env {fam} --seed {args.seed}` ships it)")
+    return 0
+
+
+def cmd_data_ship(args) -> int:
+    from offline_rl_bench.data.make import ship
+    from offline_rl_bench.data.policies import made_dir
+
+    bdir = made_dir(args.env, args.seed)
+    if not (bdir / "manifest.json").exists():
+        raise ConfigError(f"{bdir}: no made policy folder (manifest.json) for --env {args.env} --seed {args.seed}; "
+                          f"run `bench data make --env {args.env} --seed {args.seed}` first")
+    out = ship(args.env, bdir)
+    print(f"shipped {bdir} -> {out}; replicas of {args.env} are now regenerated from it on every machine")
     return 0
 
 
@@ -414,8 +432,15 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--seed", type=int, default=0)
     dm.add_argument("--device", default="cpu")
     dm.add_argument("--jobs", type=int, default=1, help="envs generated in parallel processes (1 torch thread each)")
+    dm.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 with --jobs)")
+    dm.add_argument("--expert-step", type=int, help="take the checkpoint at this step as the expert (default: the final one)")
     dm.add_argument("--no-progress", action="store_true")
     dm.set_defaults(func=cmd_data_make)
+
+    ds_ = dsub.add_parser("ship", help="copy a made behaviour-policy folder into datasets/policies/<env>/")
+    ds_.add_argument("--env", required=True, help="env family (hopper, halfcheetah, walker2d)")
+    ds_.add_argument("--seed", type=int, default=0, help="the seed it was made with (default 0)")
+    ds_.set_defaults(func=cmd_data_ship)
 
     de = dsub.add_parser("export", help="write a dataset as a local Minari dataset")
     de.add_argument("--minari", action="store_true", required=True, help="export format (Minari, hdf5 storage)")

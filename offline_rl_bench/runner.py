@@ -33,7 +33,7 @@ from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
-from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text
+from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
 from offline_rl_bench.records import folder_result, jsonable, read_records, run_folder
 
 #: States used for the property metrics, and how many per-state action distances each
@@ -168,7 +168,7 @@ class Run:
         total = cfg.pretrain_steps + p.steps
 
         if self.ckpt_path.exists():
-            ckpt = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+            ckpt = safe_load(self.ckpt_path)
             agent.load_full_state(ckpt["agent"])
             buffer.generator.set_state(ckpt["buffer_rng"])
             torch.set_rng_state(ckpt["torch_rng"])

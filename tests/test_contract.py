@@ -115,7 +115,7 @@ def test_state_dict_round_trip_resumes_identically(name):
     torch.save(a.full_state(), buf)
     buf.seek(0)
     b = build(name, seed=123)
-    b.load_full_state(torch.load(buf, weights_only=False))
+    b.load_full_state(torch.load(buf, weights_only=True))
     assert b.num_updates == a.num_updates
     obs = np.random.default_rng(1).normal(size=(4, OBS)).astype(np.float32)
     np.testing.assert_array_equal(a.act(obs), b.act(obs))

@@ -10,7 +10,8 @@ import pytest
 from offline_rl_bench.cli import main
 from offline_rl_bench.data.d4rl import read_d4rl
 from offline_rl_bench.data.generate import card_paths, make_from_policy, make_random, rollout_arrays, uniform_policy
-from offline_rl_bench.data.make import pick_medium
+from offline_rl_bench.data.make import pick_expert, pick_medium
+from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.data.minari import read_minari
 from offline_rl_bench.data.registry import get_task
 
@@ -72,7 +73,50 @@ def test_cards_hold_provenance_and_references(made):
 
 def test_medium_is_the_checkpoint_nearest_a_third_of_final():
     log = [{"step": s, "return_mean": r} for s, r in [(1, 100.0), (2, 900.0), (3, 1500.0), (4, 3000.0)]]
-    assert pick_medium(log)["step"] == 2
+    pick, rule = pick_medium(log)
+    assert pick["step"] == 2 and "a third" in rule
+    targets = {"medium_data_return": [800, 2000], "d4rl_medium_return": 1400, "d4rl_expert_return": 3500}
+    assert pick_medium(log, targets)[0]["step"] == 2  # 900 is within reach of the range: D4RL's rule stands
+
+
+def test_medium_falls_back_to_d4rls_level_when_a_third_is_too_low():
+    log = [{"step": s, "return_mean": r} for s, r in [(1, 300.0), (2, 1100.0), (3, 1500.0), (4, 3000.0)]]
+    targets = {"medium_data_return": [1000, 2000], "d4rl_medium_return": 1400, "d4rl_expert_return": 3500}
+    pick, rule = pick_medium(log, targets)
+    assert pick["step"] == 2 and "below" not in rule  # a third (1000) is nearest 1100, inside the range
+    log[1]["return_mean"] = 700.0  # now a third (1000) is nearest 700, below the range
+    pick, rule = pick_medium(log, targets)
+    assert pick["step"] == 3 and "below the medium data range [1000, 2000]" in rule and "1400" in rule
+
+
+def test_expert_is_the_final_policy_unless_a_step_is_named():
+    log = [{"step": s, "return_mean": r} for s, r in [(1, 300.0), (2, 3300.0), (3, 2500.0)]]
+    assert pick_expert(log) == (log[-1], "D4RL's recipe: the final policy")
+    pick, rule = pick_expert(log, 2)
+    assert pick["step"] == 2 and "--expert-step" in rule and "2500" in rule
+    with pytest.raises(ConfigError, match="no checkpoint at that step"):
+        pick_expert(log, 5)
+
+
+def test_medium_replay_is_re_simulated_exactly_from_its_pack(made):
+    import h5py
+
+    from offline_rl_bench.data.generate import pack_replay, unpack_replay
+    from offline_rl_bench.errors import DatasetError
+
+    path = made / "replicas" / "hopper_medium_replay-replica.hdf5"
+    with h5py.File(path) as f:
+        orig = {k: f[k][()] for k in ("observations", "actions", "rewards", "next_observations", "terminals",
+                                      "timeouts", "infos/qpos", "infos/qvel", "infos/action_log_probs")}
+    pack = dict(np.load(made / "behavior" / "hopper_seed0" / "medium_replay.npz"))
+    again = unpack_replay("Hopper-v4", pack, progress=False)
+    for k, v in orig.items():
+        np.testing.assert_array_equal(again[k], v, err_msg=k)
+    assert pack_replay(orig, env_seed=0)["observations_sha256"] == pack["observations_sha256"]
+    pack["actions"] = pack["actions"].copy()
+    pack["actions"][5] += 0.01  # one changed action: the digest check refuses the result
+    with pytest.raises(DatasetError, match="differ from the shipped digest"):
+        unpack_replay("Hopper-v4", pack, source="x.npz", progress=False)
 
 
 def test_rollouts_are_deterministic_and_contiguous(tmp_path, made):

@@ -102,7 +102,7 @@ def train_behavior(env_id: str, out_dir: Path, steps: int, seed: int = 0, start_
     # newer policy): resumable, not bit-identical to an uninterrupted run.
     obs, _ = env.reset(seed=seed + episode)
     ep_len = 0
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - (log[-1].get("wall_s", 0.0) if log else 0.0)  # wall-clock over resumes
     with progress_bar(progress, "ret") as bar:
         task = bar.add_task(f"behaviour SAC {env_id}", total=steps, completed=step,
                             ret=f"return {log[-1]['return_mean']:.0f}" if log else "return --")

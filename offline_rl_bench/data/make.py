@@ -1,19 +1,25 @@
-"""``bench data make``: train the behaviour SAC online and write the five replicas with cards."""
+"""``bench data make``: train the behaviour SAC online, choose the medium and expert policies,
+write the env's behaviour-policy folder (``manifest.json`` and the files it names) and the five
+replicas with cards. ``bench data ship`` copies such a folder into ``datasets/policies/<env>/``,
+from which every machine regenerates the same replicas on first use."""
 
 from __future__ import annotations
 
 import json
+import platform
 import shutil
 from pathlib import Path
 
 import numpy as np
 
 from offline_rl_bench.data.behavior import load_actor, train_behavior
-from offline_rl_bench.data.generate import D4RL_SIZE, make_from_policy, make_random, write_replica
-from offline_rl_bench.data.policies import made_dir
+from offline_rl_bench.data.generate import D4RL_SIZE, make_kind, pack_replay
+from offline_rl_bench.data.policies import SHIPPED_FILES, made_dir, read_manifest, shipped_dir
+from offline_rl_bench.data.registry import replica_targets
 from offline_rl_bench.envs import make_env
+from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval import evaluate
-from offline_rl_bench.fsutil import safe_load
+from offline_rl_bench.fsutil import atomic_write_json, safe_load
 
 #: Budgets. `d4rl` is D4RL's (1M SAC steps, 1M transitions per dataset); `small` finishes on a
 #: 2-core CPU in well under an hour and reaches a medium-level policy, not an expert.
@@ -23,12 +29,40 @@ PRESETS = {
     "tiny": {"train_steps": 1_200, "size": 2_000, "checkpoint_every": 400},
 }
 
+KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert")
 
-def pick_medium(log: list[dict]) -> dict:
-    """The checkpoint whose measured return is closest to a third of the final policy's."""
+
+def pick_medium(log: list[dict], targets: dict | None = None) -> tuple[dict, str]:
+    """D4RL's recipe: the checkpoint whose measured return is closest to a third of the final
+    policy's. Where that checkpoint returns less than the bottom of the env's medium-data range
+    (``targets``, from ``datasets/tasks.toml``), the checkpoint nearest D4RL's own medium data
+    level is taken instead, and the rule says why. Returns (checkpoint, rule)."""
     final = log[-1]["return_mean"]
     candidates = log[:-1] or log
-    return min(candidates, key=lambda e: (abs(e["return_mean"] - final / 3), e["step"]))
+    third = min(candidates, key=lambda e: (abs(e["return_mean"] - final / 3), e["step"]))
+    rule = (f"D4RL's recipe: the checkpoint nearest a third of the final policy's return "
+            f"({final:.0f} / 3 = {final / 3:.0f})")
+    if not targets or third["return_mean"] >= targets["medium_data_return"][0]:
+        return third, rule
+    lo, hi = targets["medium_data_return"]
+    level = targets["d4rl_medium_return"]
+    pick = min(candidates, key=lambda e: (abs(e["return_mean"] - level), e["step"]))
+    return pick, (f"{rule} is step {third['step']:,} (return {third['return_mean']:.0f}), below the medium data "
+                  f"range [{lo}, {hi}]: D4RL's medium data is about {level / targets['d4rl_expert_return']:.2f} of "
+                  f"its expert level, not a third, and the final policy here returns {final:.0f}. So the checkpoint "
+                  f"nearest D4RL's medium data level ({level}) was chosen instead: step {pick['step']:,} "
+                  f"(return {pick['return_mean']:.0f})")
+
+
+def pick_expert(log: list[dict], step: int | None = None) -> tuple[dict, str]:
+    """D4RL's recipe: the final policy; or the checkpoint at ``step`` when asked (recorded)."""
+    if step is None:
+        return log[-1], "D4RL's recipe: the final policy"
+    hit = [e for e in log if e["step"] == step]
+    if not hit:
+        raise ConfigError(f"--expert-step {step}: no checkpoint at that step; steps: {[e['step'] for e in log]}")
+    return hit[0], (f"the checkpoint at step {step:,} (return {hit[0]['return_mean']:.0f}), chosen by --expert-step; "
+                    f"the final policy (step {log[-1]['step']:,}) returned {log[-1]['return_mean']:.0f}")
 
 
 def measure_references(env_id: str, expert_path: Path, episodes: int = 10) -> dict:
@@ -40,55 +74,98 @@ def measure_references(env_id: str, expert_path: Path, episodes: int = 10) -> di
     return {"env_id": env_id, "episodes": episodes, "random_return_mean": rand["return_mean"],
             "random_return_std": rand["return_std"], "expert_return_mean": exp["return_mean"],
             "expert_return_std": exp["return_std"], "expert_policy": expert_path.name,
-            "note": "random: uniform actions; expert: the final behaviour policy, deterministic; fixed eval seeds"}
+            "note": "random: uniform actions; expert: the expert policy, deterministic; fixed eval seeds"}
 
 
 def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_every: int, seed: int = 0,
              out_dir: Path | None = None, device: str = "cpu", progress: bool = True,
-             dataset_path=None) -> dict:
-    """Train (or resume) the behaviour SAC, then write random, medium, medium-replay, expert and
-    medium-expert replicas. ``dataset_path(kind) -> Path`` says where each file goes."""
+             dataset_path=None, expert_step: int | None = None, command: str = "") -> dict:
+    """Train (or resume) the behaviour SAC, write the policy folder, then the five replicas.
+    ``dataset_path(kind) -> Path`` says where each file goes."""
     bdir = out_dir or made_dir(family, seed)
     log = train_behavior(env_id, bdir, train_steps, seed=seed, checkpoint_every=checkpoint_every,
                          start_steps=min(5_000, train_steps // 4), device=device, progress=progress)
-    medium, final = pick_medium(log), log[-1]
+    targets = replica_targets(family)
+    medium, medium_rule = pick_medium(log, targets)
+    expert, expert_rule = pick_expert(log, expert_step)
     shutil.copyfile(bdir / medium["path"], bdir / "medium.pt")
-    shutil.copyfile(bdir / final["path"], bdir / "expert.pt")
+    shutil.copyfile(bdir / expert["path"], bdir / "expert.pt")
     refs = measure_references(env_id, bdir / "expert.pt")
-    (bdir / "references.json").write_text(json.dumps(refs, indent=2))
-    ref_attrs = {"ref_random_return": refs["random_return_mean"], "ref_expert_return": refs["expert_return_mean"]}
-    out = {"behavior_dir": str(bdir), "medium_checkpoint": medium, "final_checkpoint": final, "references": refs,
-           "files": {}}
-    paths = {k: Path(dataset_path(k)) for k in ("random", "medium", "medium-replay", "expert", "medium-expert")}
-    make_random(env_id, paths["random"], size=size, seed=seed, progress=progress, extra_attrs=ref_attrs)
-    make_from_policy(env_id, paths["medium"], bdir / "medium.pt", "medium", size=size, seed=seed + 1,
-                     progress=progress, extra_attrs=ref_attrs)
-    make_from_policy(env_id, paths["expert"], bdir / "expert.pt", "expert", size=size, seed=seed + 2,
-                     progress=progress, extra_attrs=ref_attrs)
-    _medium_replay(env_id, bdir, medium, paths["medium-replay"], ref_attrs, seed)
-    _medium_expert(paths["medium"], paths["expert"], paths["medium-expert"], env_id, ref_attrs, seed)
-    out["files"] = {k: str(v) for k, v in paths.items()}
+    atomic_write_json(bdir / "references.json", refs, indent=2)
+    st = safe_load(bdir / "train_state.pt")
+    n = min(medium["step"], st["size"])
+    replay = {k: v[:n].numpy() for k, v in st["replay"].items()}
+    if not (replay["terminals"][-1] or replay["timeouts"][-1]):
+        replay["timeouts"][-1] = True  # the replay is cut at the medium checkpoint: an episode cut
+    pack = pack_replay(replay, env_seed=seed)
+    np.savez_compressed(bdir / "medium_replay.npz", **pack)
+    import gymnasium
+    import mujoco
+    import torch
+
+    manifest = {
+        "env": family, "env_id": env_id, "size": size,
+        "behavior": {"seed": seed, "train_steps": log[-1]["step"], "checkpoint_every": checkpoint_every,
+                     "settings": "algorithms/sac.toml (D4RL's behaviour SAC: 2x256, lr 3e-4, batch 256, tau 5e-3, "
+                                 "automatic entropy), 5k uniform start steps, one update per env step",
+                     "wall_s": log[-1].get("wall_s"), "command": command,
+                     "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, device {device}"},
+        "medium": {"step": medium["step"], "return_mean": medium["return_mean"], "rule": medium_rule},
+        "expert": {"step": expert["step"], "return_mean": expert["return_mean"], "rule": expert_rule},
+        "rollout_seeds": {"random": seed, "medium": seed + 1, "expert": seed + 2},
+        "medium_replay": {"file": "medium_replay.npz", "transitions": int(n),
+                          "episodes": int(len(pack["episode_lengths"]))},
+        "references": refs, "targets": targets,
+        "versions": {"gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__, "torch": torch.__version__},
+    }
+    atomic_write_json(bdir / "manifest.json", manifest, indent=2)
+    paths = {k: Path(dataset_path(k)) for k in KINDS}
+    for kind in KINDS:
+        make_kind(env_id, kind, paths[kind], bdir, progress=progress, size=size, paths=paths)
+    return {"behavior_dir": str(bdir), "medium_checkpoint": medium, "final_checkpoint": log[-1],
+            "expert_checkpoint": expert, "references": refs, "files": {k: str(v) for k, v in paths.items()},
+            "manifest": manifest}
+
+
+def ship(family: str, bdir: Path) -> Path:
+    """Copy a made policy folder into ``datasets/policies/<env>/`` with a README saying how it was
+    made; replicas of that env are then regenerated from it on every machine."""
+    man = read_manifest(bdir)
+    out = shipped_dir(family)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in SHIPPED_FILES:
+        shutil.copyfile(bdir / name, out / name)
+    (out / "README.md").write_text(policy_readme(man, json.loads((bdir / "checkpoints.json").read_text())))
     return out
 
 
-def _medium_replay(env_id: str, bdir: Path, medium: dict, path: Path, ref_attrs: dict, seed: int) -> None:
-    st = safe_load(bdir / "train_state.pt")
-    n = min(medium["step"], st["size"])
-    arrays = {k: v[:n].numpy() for k, v in st["replay"].items()}
-    if not (arrays["terminals"][-1] or arrays["timeouts"][-1]):
-        arrays["timeouts"][-1] = True  # the replay is cut at the medium checkpoint: an episode cut
-    write_replica(path, arrays, {"env_id": env_id, "replica_of": "medium-replay", "seed": seed,
-                                 "policy": f"the behaviour SAC's replay buffer up to step {n} (medium checkpoint)",
-                                 "policy_train_steps": medium["step"], **ref_attrs})
+def policy_readme(man: dict, log: list[dict]) -> str:
+    b, m, e, r, t = man["behavior"], man["medium"], man["expert"], man["references"], man["targets"]
+    wall = f"{b['wall_s'] / 60:.0f} min" if b.get("wall_s") else "unknown"
+    curve = ", ".join(f"{c['step'] // 1000}k: {c['return_mean']:.0f}" for c in log)
+    return f"""# Shipped behaviour policies: {man['env']} ({man['env_id']})
 
+The files from which every `{man['env']}-*-replica` dataset is regenerated on first use, offline,
+by D4RL's recipe, in D4RL's layout: {man['size']:,} transitions per rollout dataset, actions
+sampled from the policy (as D4RL's were).
 
-def _medium_expert(medium: Path, expert: Path, path: Path, env_id: str, ref_attrs: dict, seed: int) -> None:
-    import h5py
+Made by `{b['command'] or 'bench data make'}`: this suite's SAC backbone with {b['settings']}; seed
+{b['seed']}, {b['train_steps']:,} online steps, {wall} of wall-clock on {b['machine']} (one torch
+thread, beside other work). Versions: {', '.join(f'{k} {v}' for k, v in man['versions'].items())}.
 
-    arrays = {}
-    with h5py.File(medium) as fm, h5py.File(expert) as fe:
-        for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts",
-                  "infos/qpos", "infos/qvel", "infos/action_log_probs"):
-            arrays[k] = np.concatenate([fm[k][()], fe[k][()]])
-    write_replica(path, arrays, {"env_id": env_id, "replica_of": "medium-expert", "seed": seed,
-                                 "policy": f"concatenation of {medium.name} and {expert.name}", **ref_attrs})
+| file | what |
+|---|---|
+| `medium.pt` | checkpoint at step {m['step']:,} (5-episode return {m['return_mean']:.0f}): {m['rule']} |
+| `expert.pt` | checkpoint at step {e['step']:,} (5-episode return {e['return_mean']:.0f}): {e['rule']} |
+| `medium_replay.npz` | the replay buffer up to the medium checkpoint ({man['medium_replay']['transitions']:,} transitions, {man['medium_replay']['episodes']:,} episodes) as its actions, action log-probabilities and episode reset seeds; re-simulated in MuJoCo on use and checked against digests of the original observations and rewards |
+| `references.json` | this env's own reference returns (10 deterministic episodes): uniform random {r['random_return_mean']:.1f} ± {r['random_return_std']:.1f}, expert policy {r['expert_return_mean']:.1f} ± {r['expert_return_std']:.1f} |
+| `checkpoints.json` | every checkpoint's step and 5-episode deterministic return |
+| `manifest.json` | all of the above, and the rollout seeds of each replica ({man['rollout_seeds']}) |
+
+Targets (issue "Evidence"; D4RL's own levels are about {t['d4rl_medium_return']} for medium data and
+{t['d4rl_expert_return']} for the expert): the expert policy returns at least {t['expert_min_return']}; the medium
+data's mean episode return lies in {t['medium_data_return']}. The dataset cards
+(`<replica>.card.json`, written beside each generated file) state whether each was met.
+
+Learning curve (step: 5-episode deterministic return): {curve}.
+"""

@@ -38,6 +38,13 @@ def env_families() -> dict[str, str]:
     return {name: e["gym_id"] for name, e in _registry()["envs"].items()}
 
 
+def replica_targets(family: str) -> dict:
+    """The data levels a replica of this env family aims at (``datasets/tasks.toml``)."""
+    e = _registry()["envs"][family]
+    return {k: e[k] for k in ("d4rl_medium_return", "d4rl_expert_return", "medium_data_return", "expert_min_return")
+            if k in e}
+
+
 def family_of(env_id: str) -> str | None:
     """``Hopper-v4`` / ``Hopper-v5`` / ``hopper`` -> ``hopper``; None if not a known family."""
     base = env_id.split("-")[0].lower()
