@@ -9,7 +9,7 @@ import numpy as np
 
 from offline_rl_bench.errors import BenchError
 from offline_rl_bench.report import plots, stats
-from offline_rl_bench.report.runs import load_runs
+from offline_rl_bench.report.runs import load_runs, protocol_label
 from offline_rl_bench.report.table import (
     build_table,
     fmt_cell,
@@ -58,7 +58,8 @@ def build_report(roots: list[str], out: str | Path) -> dict:
     common = set.intersection(*(set(v) for v in scores.values())) if scores else set()
     scores = {a: {t: v[t] for t in common} for a, v in scores.items()} if common else {}
     if scores:
-        agg = plots.aggregates(scores, out / "aggregates.png", out / "performance_profile.png")
+        agg = plots.aggregates(scores, out / "aggregates.png", out / "performance_profile.png",
+                               label=protocol_label(main_runs))
         figures.append(("aggregates.png", "IQM, mean and optimality gap over all tasks and seeds with 95% "
                                           "stratified-bootstrap confidence intervals (Agarwal et al. 2021)."))
         figures.append(("performance_profile.png", "Performance profile: fraction of runs above each score."))
@@ -66,12 +67,12 @@ def build_report(roots: list[str], out: str | Path) -> dict:
             for a in scores:
                 if a != "pbrs":
                     pi[a] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores["pbrs"], scores[a])
-    (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), roots))
+    (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), roots, protocol_label(runs)))
     return {"table": tab, "aggregates": agg, "prob_improvement": pi, "figures": [f for f, _ in figures], "out": out,
             "markdown": (out / "table.md").read_text()}
 
 
-def _html(tab, agg, pi, figures, common_tasks, roots) -> str:
+def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "") -> str:
     e = html.escape
     head = "".join(f"<th>{e(c)}</th>" for c in header(tab) + ["seeds, steps"])
     rows = []
@@ -105,7 +106,7 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #eee; }}
 figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
 </style></head><body>
 <h1>offline-rl-bench report</h1>
-<p>Runs from: {e(', '.join(map(str, roots)))}. A cell is the mean ± std over seeds of each seed's final score
+<p>Runs from: {e(', '.join(map(str, roots)))} ({e(protocol)}). A cell is the mean ± std over seeds of each seed's final score
 (the mean of its last 10 evaluations), D4RL-normalised (x100). Bold: the best cell of its row.
 Grey columns are published numbers ("reported"), not results of this suite.</p>
 <h2>Table 1</h2>

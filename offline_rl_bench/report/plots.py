@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from offline_rl_bench.report import stats
-from offline_rl_bench.report.runs import RunData
+from offline_rl_bench.report.runs import RunData, protocol_label
 from offline_rl_bench.report.table import _algo_key, _task_key
 
 
@@ -69,7 +69,7 @@ def learning_curves(runs: list[RunData], path: Path) -> bool:
             seen.setdefault(lab.split(" (")[0], h)
     fig.legend(list(seen.values()), list(seen), loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False,
                title="algorithm")
-    fig.suptitle("Learning curves: mean ± std over seeds", fontsize=11)
+    fig.suptitle(f"Learning curves: mean ± std over seeds ({protocol_label(runs)})", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -122,8 +122,9 @@ def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs") ->
         for ax in axes[:, j]:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best")
-    fig.suptitle("Figure 1: CQL vs PBRS\nrows: shift mean, shift std (CQL: its constant alpha/2), "
-                 "action distance, value gap", fontsize=11)
+    used = [r for r in runs if r.algo in (a, b) and r.task in tasks]
+    fig.suptitle(f"Figure 1: CQL vs PBRS ({protocol_label(used)})\nrows: shift mean, shift std (CQL: its constant "
+                 f"alpha/2), action distance, value gap", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -154,7 +155,8 @@ def figure2(runs: list[RunData], path: Path, algo: str = "pbrs", param: str = "c
                label=v.split(" ", 1)[1], color=cmap(k / max(1, len(vals) - 1)))
     ax.set_xticks(np.arange(len(tasks)), tasks, rotation=20, ha="right", fontsize=9)
     ax.set_ylabel("D4RL-normalised score")
-    ax.set_title(f"Figure 2: {algo.upper()} ablation over {param} (mean ± std over seeds)", fontsize=11)
+    ax.set_title(f"Figure 2: {algo.upper()} ablation over {param} (mean ± std over seeds; {protocol_label(sweep)})",
+                 fontsize=11)
     ax.legend(title=param, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -163,7 +165,8 @@ def figure2(runs: list[RunData], path: Path, algo: str = "pbrs", param: str = "c
     return True
 
 
-def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path_profile: Path) -> dict:
+def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path_profile: Path,
+               label: str = "") -> dict:
     """IQM, mean and optimality gap with 95% stratified-bootstrap CIs; the performance profile."""
     plt = _plt()
     algos = sorted(per_algo, key=_algo_key)
@@ -180,7 +183,8 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
         ax.set_title(name + (" (lower is better)" if name == "Optimality gap" else ""), fontsize=10)
         ax.set_xlabel("D4RL-normalised score")
         ax.grid(axis="x", alpha=0.3)
-    fig.suptitle("Aggregates over all tasks and seeds, 95% stratified-bootstrap CIs", fontsize=11)
+    fig.suptitle("Aggregates over all tasks and seeds, 95% stratified-bootstrap CIs" + (f" ({label})" if label else ""),
+                 fontsize=11)
     fig.tight_layout()
     fig.savefig(path_bars, dpi=110)
     plt.close(fig)
@@ -192,7 +196,7 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
         ax.plot(taus, stats.performance_profile(per_algo[a], taus), label=a, color=_color(a))
     ax.set_xlabel("D4RL-normalised score tau")
     ax.set_ylabel("fraction of runs with score > tau")
-    ax.set_title("Performance profile (all tasks and seeds)", fontsize=11)
+    ax.set_title("Performance profile (all tasks and seeds)" + (f"\n{label}" if label else ""), fontsize=11)
     ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
     fig.tight_layout()

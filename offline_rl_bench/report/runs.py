@@ -39,6 +39,10 @@ class RunData:
         return self.config.get("dataset_kind", "")
 
     @property
+    def preset(self) -> str:
+        return self.config.get("preset", "") or "custom"
+
+    @property
     def diverged(self) -> bool:
         def bad(x):
             return x is None or (isinstance(x, float) and not math.isfinite(x)) or x in ("inf", "-inf")
@@ -62,6 +66,18 @@ class RunData:
     def final(self, key: str = "score_mean") -> float | None:
         s = self.scores(key)
         return float(np.mean(s[-FINAL_EVALS:])) if s else None
+
+
+def protocol_label(runs: list[RunData]) -> str:
+    """``cpu preset, 30,000 steps, 3 seeds``: what every figure and table built from these runs
+    says about the protocol they followed."""
+    presets = sorted({r.preset for r in runs})
+    steps = sorted({r.target_steps for r in runs})
+    seeds = sorted({len({x.seed for x in runs if (x.task, x.algo) == (r.task, r.algo)}) for r in runs})
+    p = "/".join(presets) + (" preset" if len(presets) == 1 else " presets")
+    st = "/".join(f"{s:,}" for s in steps) + " steps"
+    se = "/".join(map(str, seeds)) + (" seed" if seeds == [1] else " seeds")
+    return f"{p}, {st}, {se}"
 
 
 def load_runs(roots: list[str | Path]) -> list[RunData]:

@@ -53,6 +53,7 @@ class Table:
     reported_cols: list[tuple[str, str]] = field(default_factory=list)  # (source, algo)
     totals: dict[str, Cell] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    presets: dict[str, str] = field(default_factory=dict)  # task -> preset(s) of its runs
 
 
 def _task_key(task: str):
@@ -118,6 +119,8 @@ def build_table(runs: list[RunData], published: bool = True) -> Table:
                 c = cells[(t, a)]
                 c.best = c.status == "ok" and c.mean == best
     tab = Table(tasks, algos, cells, kinds)
+    for t in tasks:
+        tab.presets[t] = "/".join(sorted({r.preset for r in runs if r.task == t}))
     for a in algos:
         col = [cells[(t, a)] for t in tasks]
         if all(c.status == "ok" for c in col):
@@ -128,6 +131,10 @@ def build_table(runs: list[RunData], published: bool = True) -> Table:
     steps = {c.steps for c in cells.values() if c.status == "ok"}
     if len(steps) > 1:
         tab.notes.append(f"cells ran different numbers of steps ({', '.join(f'{s:,}' for s in sorted(steps))})")
+    presets = sorted({r.preset for r in runs})
+    if presets != ["paper"]:
+        tab.notes.append(f"protocol: {'/'.join(presets)} preset{'s' if len(presets) > 1 else ''}: the departures from the "
+                         f"paper's protocol are listed in algorithms/presets.toml and recorded in each run's config.json")
     if any(c.short for c in cells.values()):
         tab.notes.append(f"† fewer steps than the paper's protocol ({PAPER_STEPS:,}): not comparable to published scores")
     if any(k == "replica" for k in kinds.values()):
@@ -187,7 +194,9 @@ def seeds_steps(tab: Table, t: str) -> str:
     seeds = sorted({c.seeds for c in cs})
     steps = sorted({c.steps for c in cs})
     plural = "" if seeds == [1] else "s"
-    return f"{'/'.join(map(str, seeds))} seed{plural}, {'/'.join(f'{s:,}' for s in steps)} steps"
+    preset = tab.presets.get(t, "")
+    return (f"{'/'.join(map(str, seeds))} seed{plural}, {'/'.join(f'{s:,}' for s in steps)} steps"
+            + (f", {preset} preset" if preset else ""))
 
 
 def to_markdown(tab: Table) -> str:
