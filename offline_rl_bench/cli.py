@@ -96,7 +96,8 @@ def cmd_run(args) -> int:
     prov = dataset_provenance(ds)
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
-                        preset=args.preset, preset_overrides=budget.get(a, {}), label=label), prov)
+                        preset=args.preset, preset_overrides=budget.get(a, {}), label=label,
+                        precision=args.precision), prov)
             for a, label, over in variants for s in seeds]
     results = []
     with progress_bar(not args.no_progress, "score") as prog:
@@ -125,6 +126,7 @@ def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
     from offline_rl_bench.report.summary import print_summary
 
     common = ["--preset", args.preset, "--runs-dir", args.runs_dir, "--device", args.device, "--threads", "1",
+              "--precision", args.precision,
               "--no-progress", "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
               "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
     common += ["--dataset", args.dataset, "--task", task_name] if args.dataset else ["--task", task_name]
@@ -385,6 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--eval-episodes", type=int, help="episodes per evaluation (overrides the preset)")
     r.add_argument("--log-every", type=int, help="write a train record every N steps")
     r.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
+    r.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
+                   help="fp32 (default), or bf16: updates under bfloat16 autocast, output layers, losses and Adam "
+                        "state in fp32 (see README, Precision)")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set alpha=2.5 or --set td3bc.actor_lr=1e-4 (repeatable)")
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")

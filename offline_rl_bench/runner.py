@@ -43,7 +43,7 @@ HIST_SAMPLES = 256
 
 #: Fields of config.json that must match for a folder to be resumed (steps may grow).
 _MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
-               "eval_seed")
+               "eval_seed", "precision")
 
 
 @dataclass
@@ -69,6 +69,8 @@ class RunSpec:
     preset_overrides: dict = field(default_factory=dict)
     label: str = ""
     """Column name in reports for a sweep member, e.g. ``pbrs c=0.3`` (folder ``pbrs-c0.3``)."""
+    precision: str = "fp32"
+    """``fp32``, or ``bf16``: updates under bfloat16 autocast, output layers, losses and Adam in fp32."""
 
     @property
     def out(self) -> Path:
@@ -115,6 +117,7 @@ class Run:
             "log_every": p.log_every,
             "preset": spec.preset,
             "eval_seed": run_eval_seed(spec.seed),
+            "precision": spec.precision,
             "hparams": dataclasses.asdict(self.cfg),
             "hparam_sources": self.sources,
             "dataset": prov,
@@ -201,9 +204,13 @@ class Run:
                                         score=f"score {scores[-1]:.1f}" if scores else "score --")
         log = open(self.metrics_path, "a")
         t0, n0 = time.perf_counter(), agent.num_updates
+        if spec.precision not in ("fp32", "bf16"):
+            raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
+        bf16 = spec.precision == "bf16"
         try:
             while agent.num_updates < total:
-                metrics = agent.update(buffer.sample(cfg.batch_size))
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
+                    metrics = agent.update(buffer.sample(cfg.batch_size))
                 n = agent.num_updates
                 main_step = n - cfg.pretrain_steps
                 pre = main_step <= 0

@@ -14,6 +14,16 @@ import torch
 from torch import nn
 
 
+def fp32_head(fn, x: torch.Tensor) -> torch.Tensor:
+    """Run an output layer in float32 even under bf16 autocast (``--precision bf16``): values,
+    log-std and means keep float32 precision (Q-values of hundreds would otherwise be rounded to
+    steps of 1-2 in bfloat16), while the hidden layers, most of the FLOPs, run in bf16."""
+    if torch.is_autocast_enabled(x.device.type):
+        with torch.autocast(x.device.type, enabled=False):
+            return fn(x.float())
+    return fn(x)
+
+
 class MLP(nn.Module):
     """``in -> hidden... -> out`` with ReLU between layers (none after the last)."""
 
@@ -27,7 +37,10 @@ class MLP(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        *body, head = self.net
+        for layer in body:
+            x = layer(x)
+        return fp32_head(head, x)
 
 
 class EnsembleLinear(nn.Module):
@@ -76,8 +89,7 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, x: torch.Tensor, detach_params: bool = False, members: slice | None = None) -> torch.Tensor:
         """``members`` (a slice) evaluates only those ensemble members, e.g. ``slice(0, 1)``."""
-        for i, layer in enumerate(self.layers):
-            x = layer(x, detach_params, members)
-            if i < len(self.layers) - 1:
-                x = x.relu_()  # in place: baddbmm's backward needs its inputs, not its output
-        return x
+        *body, head = self.layers
+        for layer in body:
+            x = layer(x, detach_params, members).relu_()  # in place: bmm's backward needs inputs, not outputs
+        return fp32_head(lambda h: head(h, detach_params, members), x)

@@ -1,0 +1,68 @@
+"""``--precision bf16``: one update's losses and gradients under bfloat16 autocast stay within a
+stated tolerance of fp32's, for every algorithm, and the output layers stay in fp32.
+
+Tolerances (measured on this CPU with 2x256 networks, batch 256: loss relative error at most
+8e-4, gradient cosine at least 0.997, relative gradient norm error at most 7.4e-2, the largest
+for CQL's critic): losses within 5e-3 relative, each owner's gradient within cosine 0.99 of
+fp32's. For scale: the minibatch noise of a gradient is of the order of the gradient itself.
+"""
+
+import copy
+
+import pytest
+import torch
+
+from offline_rl_bench.algos import ALGORITHMS
+from offline_rl_bench.core.config import resolve
+from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor
+from tests.conftest import ACT, OBS
+
+
+def _batch(n=256, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"obs": torch.randn(n, OBS, generator=g), "act": torch.rand(n, ACT, generator=g) * 2 - 1,
+            "rew": 3 * torch.randn(n, generator=g), "next_obs": torch.randn(n, OBS, generator=g),
+            "done": (torch.rand(n, generator=g) < 0.05).float()}
+
+
+def _one_update(agent, b, bf16: bool):
+    agent = copy.deepcopy(agent)
+    torch.manual_seed(1)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        losses, _ = agent.pretrain_losses(b) if agent.in_pretraining else agent.losses(b)
+        total = sum(losses.values())
+    total.backward()
+    grads = {o: torch.cat([p.grad.reshape(-1) for p in ps if p.grad is not None])
+             for o, (ps, _) in agent.owners().items() if any(p.grad is not None for p in ps)}
+    return {k: v.detach().float() for k, v in losses.items()}, grads
+
+
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+def test_bf16_update_is_close_to_fp32(name):
+    cls = ALGORITHMS[name]
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", {"hidden": [256, 256]})
+    torch.manual_seed(0)
+    agent = cls(cfg, OBS, ACT)
+    phases = ([0] if cfg.pretrain_steps else []) + [cfg.pretrain_steps + getattr(cfg, "bc_warmup_steps", 0)]
+    for n in phases:
+        agent.num_updates = n
+        b = _batch(seed=n)
+        l32, g32 = _one_update(agent, b, False)
+        l16, g16 = _one_update(agent, b, True)
+        assert l32.keys() == l16.keys() and g32.keys() == g16.keys()
+        for k in l32:
+            torch.testing.assert_close(l16[k], l32[k], rtol=5e-3, atol=1e-6, msg=f"{name} loss {k}")
+        for o in g32:
+            cos = float(torch.nn.functional.cosine_similarity(g32[o], g16[o], dim=0))
+            assert cos > 0.99, f"{name}: {o} gradient cosine {cos:.4f}"
+
+
+def test_output_layers_stay_fp32_under_autocast():
+    critic, actor = EnsembleCritic(OBS, ACT, [64, 64], 2), TanhGaussianActor(OBS, ACT, [64, 64])
+    obs, act = torch.randn(8, OBS), torch.rand(8, ACT)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        q = critic(obs, act)
+        mean, log_std = actor.dist_params(obs)
+        h = critic.net.layers[0](torch.cat([obs, act], -1))
+    assert q.dtype == mean.dtype == log_std.dtype == torch.float32
+    assert h.dtype == torch.bfloat16  # the hidden layers do run in bf16
