@@ -11,9 +11,9 @@ from offline_rl_bench.cli import main
 from offline_rl_bench.data.d4rl import read_d4rl
 from offline_rl_bench.data.generate import card_paths, make_from_policy, make_random, rollout_arrays, uniform_policy
 from offline_rl_bench.data.make import pick_expert, pick_medium
-from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.data.minari import read_minari
 from offline_rl_bench.data.registry import get_task
+from offline_rl_bench.errors import ConfigError
 
 KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
 
