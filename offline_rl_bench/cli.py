@@ -94,11 +94,13 @@ def cmd_run(args) -> int:
     if args.jobs > 1:
         return _run_parallel(args, variants, seeds, task_name, protocol)
     prov = dataset_provenance(ds)
+    # Seed-major: every algorithm's first seed before any second seed, so that a grid cut short
+    # still compares all algorithms.
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
                         preset=args.preset, preset_overrides=budget.get(a, {}), label=label,
                         precision=args.precision), prov)
-            for a, label, over in variants for s in seeds]
+            for s in seeds for a, label, over in variants]
     results = []
     with progress_bar(not args.no_progress, "score") as prog:
         for run in runs:
@@ -134,10 +136,10 @@ def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
         common += ["--env", args.env]
     sweep_key = args.sweep.split("=", 1)[0] if args.sweep else None
     cells = []
-    for algo, label, over in variants:
-        sets = [f"{algo}.{k}={_toml_literal(v)}" for k, v in over.items() if k != sweep_key]
-        extra = ["--sweep", f"{sweep_key}={label.split('=', 1)[1]}"] if label else []
-        for seed in seeds:
+    for seed in seeds:  # seed-major, as the in-process grid
+        for algo, label, over in variants:
+            sets = [f"{algo}.{k}={_toml_literal(v)}" for k, v in over.items() if k != sweep_key]
+            extra = ["--sweep", f"{sweep_key}={label.split('=', 1)[1]}"] if label else []
             out = run_folder(args.runs_dir, task_name, algo, label, seed)
             name = f"{label or algo} {task_name} s{seed}"
             log = Path(args.runs_dir) / "logs" / f"{task_name}.{out.parent.name}.seed{seed}.log"

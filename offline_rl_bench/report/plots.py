@@ -132,35 +132,55 @@ def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs") ->
 
 
 def figure2(runs: list[RunData], path: Path, algo: str = "pbrs", param: str = "c") -> bool:
-    """PBRS paper Figure 2: final score for each c of a sweep, grouped bars per task."""
+    """PBRS paper Figure 2: final score for each c of a sweep, grouped bars per task. The main
+    ``pbrs`` runs of a task count as the sweep member of their own (default) c, which is marked,
+    so a sweep need not rerun the default."""
     plt = _plt()
     sweep = [r for r in runs if r.algo.startswith(f"{algo} {param}=")]
     if not sweep:
         return False
+    swept_tasks = {r.task for r in sweep}
     by = defaultdict(lambda: defaultdict(list))
-    for r in sweep:
+    default = {}
+    for r in runs:
+        if r.algo == algo and r.task in swept_tasks and param in r.config.get("hparams", {}):
+            v = float(r.config["hparams"][param])
+            default[r.task] = v
+            key = v
+        elif r.algo.startswith(f"{algo} {param}="):
+            key = float(r.algo.split("=", 1)[1])
+        else:
+            continue
         if r.status == "complete" and r.final() is not None:
-            by[r.task][r.algo].append(r.final())
-    tasks = sorted(by, key=_task_key)
-    vals = sorted({r.algo for r in sweep}, key=lambda s: float(s.split("=")[1]))
+            by[r.task][key].append(r.final())
+    tasks = sorted((t for t in by if by[t]), key=_task_key)
     if not tasks:
         return False
-    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(tasks) * len(vals) / 2), 4))
+    vals = sorted({v for t in tasks for v in by[t]})
+    fig, ax = plt.subplots(figsize=(max(6.5, 1.3 * len(tasks) * len(vals) / 2 + 3), 4.2))
     width = 0.8 / len(vals)
-    cmap = plt.get_cmap("coolwarm")
+    cmap = plt.get_cmap("viridis")  # sequential: c is ordinal
     for k, v in enumerate(vals):
         means = [np.mean(by[t][v]) if by[t][v] else np.nan for t in tasks]
         stds = [np.std(by[t][v]) if by[t][v] else 0 for t in tasks]
-        ax.bar(np.arange(len(tasks)) + (k - (len(vals) - 1) / 2) * width, means, width, yerr=stds, capsize=2,
-               label=v.split(" ", 1)[1], color=cmap(k / max(1, len(vals) - 1)))
-    ax.set_xticks(np.arange(len(tasks)), tasks, rotation=20, ha="right", fontsize=9)
-    ax.set_ylabel("D4RL-normalised score")
-    ax.set_title(f"Figure 2: {algo.upper()} ablation over {param} (mean ± std over seeds; {protocol_label(sweep)})",
-                 fontsize=11)
+        xs = np.arange(len(tasks)) + (k - (len(vals) - 1) / 2) * width
+        ns = sorted({len(by[t][v]) for t in tasks if by[t][v]})
+        bars = ax.bar(xs, means, width, yerr=stds, capsize=2, color=cmap(0.15 + 0.7 * k / max(1, len(vals) - 1)),
+                      label=f"{param} = {v:g} (n = {'/'.join(map(str, ns))})")
+        for t_i, t in enumerate(tasks):
+            if default.get(t) == v:  # the task's default c (algorithms/pbrs.toml)
+                bars[t_i].set_hatch("//")
+                bars[t_i].set_edgecolor("k")
+    ax.set_xticks(np.arange(len(tasks)), tasks, rotation=15, ha="right", fontsize=9)
+    ax.set_xlabel("task")
+    ax.set_ylabel("D4RL-normalised score (final)")
+    ax.set_title(f"Figure 2: {algo.upper()} over its scale {param} (mean ± std over seeds; hatched: the task's "
+                 f"default {param})\n{protocol_label(sweep)}", fontsize=10)
     ax.legend(title=param, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    fig.savefig(path, dpi=150, bbox_inches="tight")
+    fig.savefig(path.with_suffix(".pdf"), bbox_inches="tight")
     plt.close(fig)
     return True
 
