@@ -28,6 +28,30 @@ def load_preset(name: str) -> dict:
     return presets[name]
 
 
+def parse_seeds(text: str) -> list[int]:
+    """``0,1,2`` -> [0, 1, 2]; each a non-negative integer, no repeats."""
+    out = []
+    for t in _csv(text):
+        if not t.isdigit():
+            raise ConfigError(f"--seeds {text}: '{t}' is not a non-negative integer")
+        out.append(int(t))
+    if not out:
+        raise ConfigError(f"--seeds '{text}': give at least one seed, e.g. --seeds 0,1,2")
+    if len(set(out)) != len(out):
+        raise ConfigError(f"--seeds {text}: a seed is repeated")
+    return out
+
+
+def check_name(name: str, what: str) -> str:
+    """A task label becomes a folder name: no path separators, no '..', nothing absolute."""
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._+-]*", name) or ".." in name:
+        raise ConfigError(f"{what} '{name}': a task name may hold only letters, digits and . _ + - (no path "
+                          f"separators or '..'), since it names the run folder; pass --task NAME to choose one")
+    return name
+
+
 def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
     """``--set key=v`` applies to every algorithm that has the field; ``--set algo.key=v`` to one."""
     import dataclasses
@@ -69,18 +93,26 @@ def cmd_run(args) -> int:
     algos = _csv(args.algo)
     for a in algos:
         get_algo(a)
-    seeds = [int(s) for s in _csv(args.seeds)]
+    seeds = parse_seeds(args.seeds)
     preset = load_preset(args.preset)
-    protocol = Protocol(
-        steps=args.steps or preset["steps"],
-        eval_every=args.eval_every or preset["eval_every"],
-        eval_episodes=args.eval_episodes or preset["eval_episodes"],
-        log_every=args.log_every or preset["log_every"],
-    )
+
+    def pick(flag: str, key: str) -> int:
+        v = getattr(args, flag)
+        v = preset[key] if v is None else v  # 0 is a value, not "unset"
+        if v < 1:
+            raise ConfigError(f"--{flag.replace('_', '-')} {v}: must be >= 1")
+        return v
+
+    protocol = Protocol(steps=pick("steps", "steps"), eval_every=pick("eval_every", "eval_every"),
+                        eval_episodes=pick("eval_episodes", "eval_episodes"), log_every=pick("log_every", "log_every"))
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs {args.jobs}: must be >= 1")
     overrides = split_overrides(args.set or [], algos)
+    if args.task:
+        check_name(args.task, "--task")
     if args.dataset:
         ds, env_id = load_path(args.dataset, args.env)
-        task_name = args.task or Path(args.dataset).name.removesuffix(".hdf5")
+        task_name = args.task or check_name(Path(args.dataset).name.removesuffix(".hdf5"), "the dataset's file name")
     else:
         task = get_task(args.task or default_task())
         ds = load_task(task, progress=not args.no_progress)
@@ -104,14 +136,18 @@ def cmd_run(args) -> int:
     results = []
     with progress_bar(not args.no_progress, "score") as prog:
         for run in runs:
-            results.append(run.execute(progress=prog))
+            results.append(run.execute(progress=prog, restart=args.restart))
+    diverged = [r for r in results if r.get("status") == "diverged"]
+    for r in diverged:
+        console.print(f"[bold red]diverged[/]: {r['algo']} {r['task']} s{r['seed']}: {r['reason']}; the run stopped "
+                      f"there (status in {r['out']}/config.json)")
     print_summary(results, protocol)
     if args.report:
         from offline_rl_bench.report.build import build_report
 
         res = build_report([args.runs_dir], Path("reports") / Path(args.runs_dir).resolve().name)
         print(f"report: {res['out'] / 'index.html'}")
-    return 0
+    return 3 if diverged else 0
 
 
 def _toml_literal(v) -> str:
@@ -128,7 +164,7 @@ def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
     from offline_rl_bench.report.summary import print_summary
 
     common = ["--preset", args.preset, "--runs-dir", args.runs_dir, "--device", args.device, "--threads", "1",
-              "--precision", args.precision,
+              "--precision", args.precision, *(["--restart"] if args.restart else []),
               "--no-progress", "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
               "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
     common += ["--dataset", args.dataset, "--task", task_name] if args.dataset else ["--task", task_name]
@@ -397,6 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     r.add_argument("--sweep", metavar="FIELD=V1,V2", help="one run per value, e.g. --sweep c=0.3,0.5,0.7,0.9 (Figure 2)")
     r.add_argument("--report", action="store_true", help="write `bench report` of --runs-dir at the end")
+    r.add_argument("--restart", action="store_true",
+                   help="move each run's existing folder aside (<folder>.old-<time>, never deleted) and start it again")
     r.add_argument("--threads", type=int, help="torch CPU threads (use 1 when running several processes)")
     r.add_argument("--jobs", type=int, default=1,
                    help="run the (algorithm, seed) grid in N processes with one torch thread each (default 1)")

@@ -62,6 +62,8 @@ def _line(done: int, total: int, cell: Cell, rc: int, wall: float, elapsed: floa
     from offline_rl_bench.records import folder_result
 
     head = f"[{done}/{total}] {cell.name}"
+    if rc == 3:
+        return f"{head}: DIVERGED (non-finite values; the run stopped there); see {cell.log}"
     if rc != 0:
         return f"{head}: FAILED (exit {rc}); see {cell.log}"
     try:

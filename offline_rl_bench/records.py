@@ -17,25 +17,55 @@ def run_folder(runs_dir: str | Path, task: str, algo: str, label: str, seed: int
     return Path(runs_dir) / task / folder / f"seed{seed}"
 
 
-def read_records(path: Path) -> list[dict]:
+class DamagedRecords(ValueError):
+    """metrics.jsonl holds a line that is not a record, before its last line."""
+
+
+def read_records(path: Path, strict: bool = False) -> list[dict]:
+    """The records of a ``metrics.jsonl``. A torn *last* line (what a crash mid-write leaves) is
+    dropped. A bad line before the end, or a line that is not a record (an object with ``type``,
+    ``step`` and ``update``), is damage: with ``strict`` it raises :class:`DamagedRecords` naming
+    the line; otherwise reading stops there."""
     if not path.exists():
         return []
+    lines = path.read_text().splitlines()
     out = []
-    with open(path) as f:
-        for line in f:
-            line = line.strip()
-            if line:
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:
-                    break  # a line cut by a crash: everything after it is dropped on resume
+    for i, line in enumerate(lines):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            rec = json.loads(line)
+            ok = isinstance(rec, dict) and {"type", "step", "update"} <= rec.keys()
+        except json.JSONDecodeError:
+            rec, ok = None, False
+        if ok:
+            out.append(rec)
+            continue
+        last = all(not x.strip() for x in lines[i + 1:])
+        if last and rec is None:
+            break  # a torn final line
+        if strict:
+            what = "is not valid JSON" if rec is None else "is not a run record (type, step, update)"
+            raise DamagedRecords(f"{path}: line {i + 1} {what}: {line[:80]!r}")
+        break
     return out
 
 
 def jsonable(v):
+    """A value JSON can hold strictly: non-finite floats become None (NaN) or "inf"/"-inf"."""
     if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else str(v)
+        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    if isinstance(v, dict):
+        return {k: jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [jsonable(x) for x in v]
     return v
+
+
+def dumps(rec: dict) -> str:
+    """One strict JSON line (no bare NaN or Infinity tokens)."""
+    return json.dumps(jsonable(rec), allow_nan=False)
 
 
 def folder_result(out: Path, config: dict | None = None) -> dict:

@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import platform
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +36,7 @@ from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
-from offline_rl_bench.records import folder_result, jsonable, read_records, run_folder
+from offline_rl_bench.records import DamagedRecords, dumps, folder_result, read_records, run_folder
 
 #: States used for the property metrics, and how many per-state action distances each
 #: evaluation record keeps for the Figure 1 histograms.
@@ -142,9 +144,21 @@ class Run:
 
     def _check_existing(self) -> None:
         path = self.out / "config.json"
+        fix = "Use --restart to move this folder aside and start the run again, or another --runs-dir."
         if not path.exists():
+            if self.ckpt_path.exists():
+                raise RunError(f"{self.out}: checkpoint.pt without config.json: what it was trained with is unknown, "
+                               f"so it is not resumed. {fix}")
             return
-        old = json.loads(path.read_text())
+        try:
+            old = json.loads(path.read_text())
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except (ValueError, OSError) as e:
+            raise RunError(f"{path}: damaged ({e}); the run is not resumed. {fix}") from None
+        if old.get("status") == "diverged":
+            raise RunError(f"{self.out}: this run diverged ({old.get('status_reason', 'non-finite values')}); resuming "
+                           f"would repeat it. {fix}")
         diff = [k for k in _MUST_MATCH if old.get(k) != self.config.get(k)]
         if diff:
             raise RunError(
@@ -156,9 +170,19 @@ class Run:
         return [r for r in read_records(self.metrics_path) if r.get("type") == "eval"]
 
     # -- training ----------------------------------------------------------------------------
-    def execute(self, progress=None) -> dict:
-        spec, cfg, p = self.spec, self.cfg, self.spec.protocol
+    def execute(self, progress=None, restart: bool = False) -> dict:
+        """Train and evaluate (or resume), holding the folder's lock: one writer per run folder."""
+        if restart and self.out.exists():
+            aside = self.out.with_name(f"{self.out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+            with FolderLock(self.out):
+                self.out.rename(aside)
+            print(f"--restart: moved {self.out} aside to {aside}", file=sys.stderr)
         self.out.mkdir(parents=True, exist_ok=True)
+        with FolderLock(self.out):
+            return self._execute(progress)
+
+    def _execute(self, progress=None) -> dict:
+        spec, cfg, p = self.spec, self.cfg, self.spec.protocol
         self._check_existing()
         torch.manual_seed(spec.seed)
         np.random.seed(spec.seed)
@@ -172,13 +196,27 @@ class Run:
 
         if self.ckpt_path.exists():
             ckpt = safe_load(self.ckpt_path)
-            agent.load_full_state(ckpt["agent"])
-            buffer.generator.set_state(ckpt["buffer_rng"])
-            torch.set_rng_state(ckpt["torch_rng"])
+            try:
+                agent.load_full_state(ckpt["agent"])
+                buffer.generator.set_state(ckpt["buffer_rng"])
+                torch.set_rng_state(ckpt["torch_rng"])
+            except (KeyError, RuntimeError, ValueError, TypeError) as e:
+                raise RunError(f"{self.ckpt_path}: does not hold this run's state ({str(e).splitlines()[0]}). "
+                               f"Use --restart to move the folder aside and start again.") from None
             if self.device.type == "cuda" and ckpt.get("cuda_rng") is not None:
                 torch.cuda.set_rng_state(ckpt["cuda_rng"])
-            keep = [r for r in read_records(self.metrics_path) if r["update"] <= agent.num_updates]
-            atomic_write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in keep))
+            try:
+                recs = read_records(self.metrics_path, strict=True)
+            except DamagedRecords as e:
+                raise RunError(f"{e}. The records cannot be trusted, so the run is not resumed. Use --restart to "
+                               f"move the folder aside and start again.") from None
+            keep = [r for r in recs if r["update"] <= agent.num_updates]
+            main_step = ckpt.get("main_step", 0)
+            if main_step > 0 and not any(r["type"] == "eval" and r["step"] == main_step for r in keep):
+                raise RunError(f"{self.metrics_path}: has no evaluation record at step {main_step:,}, where "
+                               f"checkpoint.pt was written after one: records are missing, so the run is not resumed. "
+                               f"Use --restart to move the folder aside and start again.")
+            atomic_write_text(self.metrics_path, "".join(dumps(r) + "\n" for r in keep))
         elif self.metrics_path.exists():
             self.metrics_path.unlink()  # records without a checkpoint cannot be continued
         atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
@@ -218,11 +256,14 @@ class Run:
                     rate = (n - n0) / max(time.perf_counter() - t0, 1e-9)
                     diag = {} if pre else diagnostics(n)
                     diag.pop("policy/action_dist_values", None)
+                    values = {k: float(v) for k, v in {**metrics, **diag}.items()}
                     rec = {"type": "train", "step": max(main_step, 0), "update": n,
-                           "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2),
-                           **{k: jsonable(float(v)) for k, v in {**metrics, **diag}.items()}}
-                    log.write(json.dumps(rec) + "\n")
+                           "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2), **values}
+                    log.write(dumps(rec) + "\n")
                     log.flush()
+                    bad = [k for k, v in values.items() if not math.isfinite(v)]
+                    if bad:
+                        return self._diverged(log, n, main_step, f"{bad[0]} = {values[bad[0]]} at update {n:,}")
                 if pre and main_step == 0:
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
@@ -231,8 +272,11 @@ class Run:
                     hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
                     rec = {"type": "eval", "step": main_step, "update": n, **ev,
                            "action_dist_sample": [round(float(x), 5) for x in hist.cpu()]}
-                    log.write(json.dumps(rec) + "\n")
+                    log.write(dumps(rec) + "\n")
                     log.flush()
+                    if not math.isfinite(ev["return_mean"]):
+                        return self._diverged(log, n, main_step, f"evaluation return {ev['return_mean']} at step "
+                                                                 f"{main_step:,}")
                     scores.append(_shown_score(ev))
                     self._checkpoint(agent, buffer, main_step)
                 if task_id is not None:
@@ -241,6 +285,15 @@ class Run:
         finally:
             log.close()
         return self.result()
+
+    def _diverged(self, log, update: int, main_step: int, reason: str) -> dict:
+        """End the run: a status record, ``status: diverged`` in config.json, and a result that says so."""
+        log.write(dumps({"type": "status", "step": max(main_step, 0), "update": update, "status": "diverged",
+                         "reason": reason}) + "\n")
+        log.flush()
+        self.config.update(status="diverged", status_reason=reason)
+        atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
+        return {**self.result(), "status": "diverged", "reason": reason}
 
     def _checkpoint(self, agent, buffer, main_step: int) -> None:
         state = {
@@ -254,6 +307,43 @@ class Run:
 
     def result(self) -> dict:
         return folder_result(self.out, self.config)
+
+
+class FolderLock:
+    """An OS lock (``fcntl.flock``) on ``<run folder>/.lock`` for the whole run. The OS drops it
+    when the holder exits, however it exits, so a stale lock from a dead process never blocks.
+    A second writer gets a RunError naming the folder and the holder's pid."""
+
+    def __init__(self, folder: Path):
+        self.path = Path(folder) / ".lock"
+        self.f = None
+
+    def __enter__(self):
+        import fcntl
+        import os
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = open(self.path, "a+")
+        try:
+            fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.f.seek(0)
+            holder = self.f.read().strip() or "unknown"
+            self.f.close()
+            raise RunError(f"{self.path.parent}: another process (pid {holder}) is writing this run folder; "
+                           f"nothing was changed. Wait for it to finish, or stop it.") from None
+        self.f.seek(0)
+        self.f.truncate()
+        self.f.write(str(os.getpid()))
+        self.f.flush()
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+
+        fcntl.flock(self.f, fcntl.LOCK_UN)
+        self.f.close()
+        return False
 
 
 def _shown_score(rec: dict) -> float:

@@ -123,7 +123,51 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
     missing = sorted(names - values.keys())
     if missing:
         raise ConfigError(f"{path}: [defaults] lacks field(s) {', '.join(missing)}")
-    return cls(**values), sources
+    cfg = cls(**values)
+    check_ranges(cfg, sources)
+    return cfg, sources
+
+
+#: Allowed ranges of shared field names (checked for every algorithm, whatever set the value).
+_POSITIVE_INT = {"batch_size", "n_critics", "n_actions", "n_ood_actions", "kl_samples", "policy_freq"}
+_NONNEG_INT = {"pretrain_steps", "bc_warmup_steps", "latent_dim"}
+_UNIT_OPEN = {"expectile"}  # (0, 1)
+
+
+def _violated(name: str, v) -> str | None:
+    """The range ``v`` breaks for field ``name`` ("must be >= 1"), or None."""
+    import math
+
+    if isinstance(v, float) and not math.isfinite(v):
+        return "a finite number"
+    if name == "hidden":
+        ok = bool(v) and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in v)
+        return None if ok else "a non-empty list of positive layer sizes"
+    rules = [(name in _POSITIVE_INT, v >= 1 if name in _POSITIVE_INT else True, ">= 1"),
+             (name in _NONNEG_INT, v >= 0 if name in _NONNEG_INT else True, ">= 0"),
+             (name.endswith("_lr"), name.endswith("_lr") and v > 0, "> 0"),
+             (name == "gamma", name == "gamma" and 0.0 <= v < 1.0, "in [0, 1)"),
+             (name == "tau", name == "tau" and 0.0 < v <= 1.0, "in (0, 1]"),
+             (name in _UNIT_OPEN, name in _UNIT_OPEN and 0.0 < v < 1.0, "in (0, 1)"),
+             (name in _POSITIVE, name in _POSITIVE and v > 0, "> 0"),
+             (name in _NONNEG, name in _NONNEG and v >= 0, ">= 0")]
+    for applies, ok, rule in rules:
+        if applies and not ok:
+            return rule
+    return None
+
+
+_POSITIVE = {"temperature", "ood_temperature", "kl_clip", "max_weight", "noise_clip", "init_alpha"}
+_NONNEG = {"c", "cql_alpha", "alpha", "policy_noise", "behavior_entropy", "vae_beta", "bonus_scale"}
+
+
+def check_ranges(cfg, sources: dict) -> None:
+    """Raise a ConfigError naming the field, where its value came from and the allowed range."""
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        rule = _violated(f.name, v)
+        if rule:
+            raise ConfigError(f"{sources.get(f.name, '')}: {f.name} = {v!r} is out of range: {f.name} must be {rule}")
 
 
 def describe(cls) -> list[tuple[str, str, str]]:

@@ -1,0 +1,134 @@
+"""Bad state and bad flags meet a clear error and change nothing (issue "Reliability")."""
+
+import json
+
+import pytest
+
+from offline_rl_bench.cli import main
+from offline_rl_bench.runner import FolderLock
+from tests.conftest import synthetic_arrays, write_h5
+
+TINY = ["--set", "hidden=[16,16]", "--set", "batch_size=32"]
+
+
+@pytest.fixture
+def data(tmp_path):
+    return write_h5(tmp_path / "hopper_medium-v2.hdf5", synthetic_arrays(n=400))
+
+
+def _argv(data, runs, steps=200, algo="bc", *extra):
+    return ["run", "--algo", algo, "--dataset", str(data), "--steps", str(steps), "--eval-every", "100",
+            "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress", *TINY, *extra]
+
+
+def _folder(runs, algo="bc"):
+    return runs / "hopper_medium-v2" / algo / "seed0"
+
+
+def _snapshot(folder):
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file() and p.name != ".lock"}
+
+
+def test_a_second_writer_is_refused_and_changes_nothing(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    before = _snapshot(_folder(runs))
+    with FolderLock(_folder(runs)):  # another process holds the folder
+        assert main(_argv(data, runs, steps=300)) == 2
+    assert "another process (pid" in capsys.readouterr().err
+    assert _snapshot(_folder(runs)) == before
+    assert main(_argv(data, runs, steps=300)) == 0  # once released, it resumes
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("metrics_middle", "line 2 is not valid JSON"),
+    ("record_without_update", "is not a run record"),
+    ("config_deleted", "checkpoint.pt without config.json"),
+    ("config_not_json", "config.json: damaged"),
+    ("checkpoint_cut", "cannot be read as a checkpoint"),
+    ("metrics_lost", "has no evaluation record at step 200"),
+])
+def test_damaged_state_is_refused_with_the_file_named(tmp_path, data, capsys, damage, message):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    f = _folder(runs)
+    metrics = f / "metrics.jsonl"
+    lines = metrics.read_text().splitlines()
+    if damage == "metrics_middle":
+        lines[1] = lines[1][:20]
+        metrics.write_text("\n".join(lines) + "\n")
+    elif damage == "record_without_update":
+        rec = json.loads(lines[2])
+        del rec["update"]
+        lines[2] = json.dumps(rec)
+        metrics.write_text("\n".join(lines) + "\n")
+    elif damage == "config_deleted":
+        (f / "config.json").unlink()
+    elif damage == "config_not_json":
+        (f / "config.json").write_text("{not json")
+    elif damage == "checkpoint_cut":
+        ck = f / "checkpoint.pt"
+        ck.write_bytes(ck.read_bytes()[: 2000])
+    elif damage == "metrics_lost":
+        metrics.write_text("\n".join(lines[:3]) + "\n")
+    before = _snapshot(f)
+    assert main(_argv(data, runs, 300, "bc")) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert _snapshot(f) == before  # nothing written
+    assert main(_argv(data, runs, 300, "bc", "--restart")) == 0  # --restart moves it aside, never deletes
+    aside = [p for p in f.parent.iterdir() if p.name.startswith("seed0.old-")]
+    assert len(aside) == 1 and _snapshot(aside[0]) == before
+
+
+def test_a_torn_last_line_is_repaired_silently(tmp_path, data):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    metrics = _folder(runs) / "metrics.jsonl"
+    metrics.write_text(metrics.read_text() + '{"type": "train", "st')
+    assert main(_argv(data, runs, steps=300)) == 0
+    assert all(json.loads(x) for x in metrics.read_text().splitlines())
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--steps", "0"], "--steps 0: must be >= 1"),
+    (["--eval-every", "0"], "--eval-every 0: must be >= 1"),
+    (["--eval-episodes", "0"], "--eval-episodes 0: must be >= 1"),
+    (["--set", "batch_size=0"], "batch_size = 0 is out of range: batch_size must be >= 1"),
+    (["--set", "batch_size=-1"], "batch_size must be >= 1"),
+    (["--set", "actor_lr=-1e-3"], "actor_lr must be > 0"),
+    (["--set", "hidden=[]"], "a non-empty list of positive layer sizes"),
+    (["--seeds", "-1"], "'-1' is not a non-negative integer"),
+    (["--seeds", "0,0"], "a seed is repeated"),
+    (["--task", "../../etc/passwd"], "may hold only letters, digits"),
+    (["--task", "/abs/path"], "may hold only letters, digits"),
+])
+def test_flag_values_are_checked_before_anything_is_written(tmp_path, data, capsys, extra, message):
+    runs = tmp_path / "runs"
+    argv = _argv(data, runs)
+    for i in range(0, len(extra), 2):  # later flags win in argparse; --steps etc. are replaced
+        argv += extra[i:i + 2]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not runs.exists()
+    assert not (tmp_path.parent / "etc").exists()
+
+
+def test_divergence_stops_the_run_with_a_status_and_strict_json(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    argv = _argv(data, runs, 400, "td3bc", "--set", "actor_lr=1e6", "--set", "critic_lr=1e6")
+    assert main(argv) == 3
+    out = capsys.readouterr()
+    assert "diverged" in out.err
+    f = _folder(runs, "td3bc")
+    cfg = json.loads((f / "config.json").read_text())
+    assert cfg["status"] == "diverged" and "at update" in cfg["status_reason"]
+
+    def no_bare_nan(tok):
+        raise AssertionError(f"bare {tok} token in metrics.jsonl")
+
+    recs = [json.loads(x, parse_constant=no_bare_nan) for x in (f / "metrics.jsonl").read_text().splitlines()]
+    assert recs[-1]["type"] == "status" and recs[-1]["status"] == "diverged"
+    assert max(r["update"] for r in recs) < 400  # it stopped, it did not train to the end
+    assert main(argv) == 2  # a diverged run is not resumed
+    assert "this run diverged" in capsys.readouterr().err
