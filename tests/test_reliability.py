@@ -132,3 +132,31 @@ def test_divergence_stops_the_run_with_a_status_and_strict_json(tmp_path, data, 
     assert max(r["update"] for r in recs) < 400  # it stopped, it did not train to the end
     assert main(argv) == 2  # a diverged run is not resumed
     assert "this run diverged" in capsys.readouterr().err
+
+
+def test_report_labels_damaged_folders_and_goes_on(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    for s in ("0", "1", "2"):
+        assert main([*_argv(data, runs), "--seeds", s]) == 0
+    base = runs / "hopper_medium-v2" / "bc"
+    lines = (base / "seed0/metrics.jsonl").read_text().splitlines()
+    (base / "seed0/metrics.jsonl").write_text("\n".join([lines[0], "[1, 2, 3]", *lines[1:]]) + "\n")
+    (base / "seed1/config.json").write_text('{"algo": "bc", "ta')
+    assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep/table.md").read_text()
+    assert "damaged: hopper_medium-v2/bc/seed" in md, md
+    assert "is not a run record" in md or "config.json" in md
+    (base / "seed0/metrics.jsonl").write_text("\n".join(lines) + "\n")
+    (base / "seed1/config.json").unlink()
+    (base / "seed1/metrics.jsonl").unlink()
+    assert main(["report", str(runs), "--out", str(tmp_path / "rep2")]) == 0
+    assert "damaged" not in (tmp_path / "rep2/table.md").read_text()  # seeds 0 and 2 are whole again
+
+
+def test_report_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, offline_rl_bench.report.build, offline_rl_bench.records; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

@@ -25,6 +25,7 @@ class RunData:
     config: dict
     evals: list[dict] = field(default_factory=list)
     train: list[dict] = field(default_factory=list)
+    damage: str = ""  # "metrics.jsonl: line 3 is not valid JSON": the folder cannot be trusted
 
     @property
     def target_steps(self) -> int:
@@ -54,7 +55,9 @@ class RunData:
 
     @property
     def status(self) -> str:
-        if self.diverged:
+        if self.damage:
+            return "damaged"
+        if self.config.get("status") == "diverged" or self.diverged:
             return "diverged"
         if not self.evals:
             return "no evaluations"
@@ -81,14 +84,43 @@ def protocol_label(runs: list[RunData]) -> str:
 
 
 def load_runs(roots: list[str | Path]) -> list[RunData]:
+    """Every run folder under ``roots`` (a folder with config.json or metrics.jsonl). A folder
+    that cannot be read is kept, labelled ``damaged`` with the file and the reason, so that a
+    report never crashes on it and never silently drops it."""
     out = []
     for root in roots:
-        for cfg_path in sorted(Path(root).rglob("config.json")):
-            cfg = json.loads(cfg_path.read_text())
-            if "algo" not in cfg or "task" not in cfg:
-                continue
-            recs = read_records(cfg_path.parent / "metrics.jsonl")
-            out.append(RunData(cfg_path.parent, cfg.get("label") or cfg["algo"], cfg["task"], int(cfg.get("seed", 0)),
-                               cfg, [r for r in recs if r.get("type") == "eval"],
-                               [r for r in recs if r.get("type") == "train"]))
+        folders = sorted({p.parent for p in Path(root).rglob("config.json")}
+                         | {p.parent for p in Path(root).rglob("metrics.jsonl")})
+        for folder in folders:
+            if ".old-" in folder.name:
+                continue  # moved aside by --restart
+            out.append(_load_one(folder))
     return out
+
+
+def _load_one(folder: Path) -> RunData:
+    parts = folder.parts
+    guess = (parts[-2] if len(parts) > 1 else "?", parts[-3] if len(parts) > 2 else "?")
+
+    def damaged(why: str) -> RunData:
+        seed = folder.name.removeprefix("seed")
+        return RunData(folder, guess[0], guess[1], int(seed) if seed.isdigit() else 0, {}, damage=why)
+
+    try:
+        cfg = json.loads((folder / "config.json").read_text())
+    except FileNotFoundError:
+        return damaged("config.json: missing")
+    except (ValueError, OSError) as e:
+        return damaged(f"config.json: {e}")
+    if not isinstance(cfg, dict) or not {"algo", "task"} <= cfg.keys():
+        return damaged("config.json: not a run config (no algo or task)")
+    try:
+        recs = read_records(folder / "metrics.jsonl", strict=True)
+    except ValueError as e:
+        return damaged(str(e).replace(str(folder / "metrics.jsonl"), "metrics.jsonl"))
+    try:
+        seed = int(cfg.get("seed", 0))
+    except (TypeError, ValueError):
+        return damaged(f"config.json: seed {cfg.get('seed')!r} is not an integer")
+    return RunData(folder, cfg.get("label") or cfg["algo"], cfg["task"], seed, cfg,
+                   [r for r in recs if r.get("type") == "eval"], [r for r in recs if r.get("type") == "train"])

@@ -85,6 +85,10 @@ def load_published() -> dict[tuple[str, str, str], tuple[float, float]]:
 def make_cell(runs: list[RunData]) -> Cell:
     if not runs:
         return Cell("no run")
+    broken = [r for r in runs if r.status == "damaged"]
+    if broken:
+        where = "/".join(broken[0].path.parts[-3:])
+        return Cell("damaged", seeds=len(runs), detail=f"damaged: {where}: {broken[0].damage}")
     bad = [r for r in runs if r.status == "diverged"]
     if bad:
         return Cell("diverged", seeds=len(runs), detail=f"{len(bad)}/{len(runs)} seeds diverged (NaN)")
