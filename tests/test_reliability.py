@@ -160,3 +160,45 @@ def test_report_does_not_import_torch():
     code = "import sys, offline_rl_bench.report.build, offline_rl_bench.records; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
+
+
+def test_fault_injection_sigkill_at_random_points_then_resume_equals_uninterrupted(tmp_path, data):
+    """SIGKILL a real `bench run` process at random moments (mid-update, mid-evaluation,
+    mid-checkpoint write), resume each time, and compare with an uninterrupted run record for
+    record (all values but the wall-clock rate)."""
+    import os
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from offline_rl_bench.records import read_records
+
+    def argv(runs):
+        return ["run", "--algo", "td3bc", "--dataset", str(data), "--steps", "1500", "--eval-every", "100",
+                "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress", "--threads", "1",
+                "--set", "hidden=[64,64]", "--set", "batch_size=64"]
+
+    cmd = [sys.executable, "-m", "offline_rl_bench.cli"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    t0 = time.perf_counter()
+    subprocess.run([*cmd, *argv(tmp_path / "a")], env=env, check=True, capture_output=True)
+    full = time.perf_counter() - t0
+    rng = random.Random(0)
+    killed = 0
+    for _ in range(6):
+        p = subprocess.Popen([*cmd, *argv(tmp_path / "b")], env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+        time.sleep(rng.uniform(0.3, 1.0) * full)
+        if p.poll() is None:
+            p.send_signal(signal.SIGKILL)
+            killed += 1
+        p.wait()
+    assert killed >= 3  # most attempts really cut the run somewhere
+    subprocess.run([*cmd, *argv(tmp_path / "b")], env=env, check=True, capture_output=True)
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rs]  # noqa: E731
+    a = read_records(tmp_path / "a/hopper_medium-v2/td3bc/seed0/metrics.jsonl", strict=True)
+    b = read_records(tmp_path / "b/hopper_medium-v2/td3bc/seed0/metrics.jsonl", strict=True)
+    assert strip(a) == strip(b)
+    assert [r["step"] for r in b if r["type"] == "eval"] == list(range(100, 1501, 100))
