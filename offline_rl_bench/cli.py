@@ -111,13 +111,16 @@ def cmd_run(args) -> int:
     if args.task:
         check_name(args.task, "--task")
     if args.dataset:
-        ds, env_id = load_path(args.dataset, args.env)
+        ds, env_id = load_path(args.dataset, args.env, clip_actions=args.clip_actions)
         task_name = args.task or check_name(Path(args.dataset).name.removesuffix(".hdf5"), "the dataset's file name")
     else:
         task = get_task(args.task or default_task())
-        ds = load_task(task, progress=not args.no_progress)
+        ds = load_task(task, progress=not args.no_progress, clip_actions=args.clip_actions)
         env_id, task_name = task.gym_id, task.id
     console.print(f"[bold]dataset[/] {ds.source} ({ds.kind}, {len(ds):,} transitions, env {env_id})")
+    if ds.meta.get("clipped_actions"):
+        console.print(f"  --clip-actions: {ds.meta['clipped_actions']:,} action values outside the env's action space "
+                      f"were clipped to it")
     if ds.meta.get("dropped_transitions"):
         console.print(f"  the file has no next_observations: {ds.meta['dropped_transitions']} timeout "
                       f"transitions without a successor state were dropped")
@@ -165,6 +168,7 @@ def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
 
     common = ["--preset", args.preset, "--runs-dir", args.runs_dir, "--device", args.device, "--threads", "1",
               "--precision", args.precision, *(["--restart"] if args.restart else []),
+              *(["--clip-actions"] if args.clip_actions else []),
               "--no-progress", "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
               "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
     common += ["--dataset", args.dataset, "--task", task_name] if args.dataset else ["--task", task_name]
@@ -433,6 +437,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     r.add_argument("--sweep", metavar="FIELD=V1,V2", help="one run per value, e.g. --sweep c=0.3,0.5,0.7,0.9 (Figure 2)")
     r.add_argument("--report", action="store_true", help="write `bench report` of --runs-dir at the end")
+    r.add_argument("--clip-actions", action="store_true",
+                   help="clip dataset actions outside the env's action space (default: such a dataset is an error)")
     r.add_argument("--restart", action="store_true",
                    help="move each run's existing folder aside (<folder>.old-<time>, never deleted) and start it again")
     r.add_argument("--threads", type=int, help="torch CPU threads (use 1 when running several processes)")

@@ -33,7 +33,7 @@ from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.config import resolve
 from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
-from offline_rl_bench.errors import ConfigError, RunError
+from offline_rl_bench.errors import ConfigError, DatasetError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
 from offline_rl_bench.records import DamagedRecords, dumps, folder_result, read_records, run_folder
@@ -90,7 +90,8 @@ def resolve_device(device: str) -> torch.device:
 
 def dataset_provenance(ds: Dataset) -> dict:
     return {"path": ds.source, "sha256": file_sha256(ds.source) if Path(ds.source).exists() else None,
-            "kind": ds.kind, **ds.summary(), "dropped_transitions": ds.meta.get("dropped_transitions", 0)}
+            "kind": ds.kind, **ds.summary(), "dropped_transitions": ds.meta.get("dropped_transitions", 0),
+            "clipped_actions": ds.meta.get("clipped_actions", 0)}
 
 
 class Run:
@@ -103,6 +104,9 @@ class Run:
         self.Algo = get_algo(spec.algo)
         layers = [(f"preset {spec.preset}", spec.preset_overrides)] if spec.preset_overrides else []
         self.cfg, self.sources = resolve(self.Algo.Config, spec.algo, spec.task, spec.overrides, layers=layers)
+        if len(spec.dataset) < self.cfg.batch_size:
+            raise DatasetError(f"{spec.dataset.source}: {len(spec.dataset):,} transition(s), fewer than one batch of "
+                               f"{spec.algo} (batch_size {self.cfg.batch_size}); nothing to train on")
         self.device = resolve_device(spec.device)
         self.out = spec.out
         prov = provenance or dataset_provenance(spec.dataset)

@@ -202,3 +202,59 @@ def test_fault_injection_sigkill_at_random_points_then_resume_equals_uninterrupt
     b = read_records(tmp_path / "b/hopper_medium-v2/td3bc/seed0/metrics.jsonl", strict=True)
     assert strip(a) == strip(b)
     assert [r["step"] for r in b if r["type"] == "eval"] == list(range(100, 1501, 100))
+
+
+@pytest.mark.parametrize("change, message", [
+    ("terminals_half", "key 'terminals' must be boolean or 0/1; row 3 holds 0.5"),
+    ("terminals_str", "key 'terminals' has dtype"),
+    ("actions_5", "action value(s) lie outside Hopper-v4's action space"),
+    ("actions_1e30", "largest |a| = 1e+30"),
+    ("one_row", "fewer than one batch"),
+    ("empty_no_next", "the dataset is empty"),
+])
+def test_datasets_are_validated_to_their_meaning(tmp_path, capsys, change, message):
+    import numpy as np
+
+    arr = synthetic_arrays(n=300)
+    if change == "terminals_half":
+        arr["terminals"] = arr["terminals"].astype(np.float32)
+        arr["terminals"][3] = 0.5
+    elif change == "terminals_str":
+        arr["terminals"] = np.array([b"no"] * 300)
+    elif change == "actions_5":
+        arr["actions"][7, 1] = 5.0
+    elif change == "actions_1e30":
+        arr["actions"][7, 1] = 1e30
+    elif change == "one_row":
+        arr = {k: v[:1] for k, v in arr.items()}
+    elif change == "empty_no_next":
+        arr = {k: v[:0] for k, v in arr.items() if k != "next_observations"}
+    path = write_h5(tmp_path / "hopper_medium-v2.hdf5", arr)
+    assert main(_argv(path, tmp_path / "runs")) == 2
+    err = capsys.readouterr().err
+    assert message in err and "hopper_medium-v2.hdf5" in err, err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_clip_actions_clips_and_says_how_many(tmp_path, capsys):
+    arr = synthetic_arrays(n=300)
+    arr["actions"][7, 1] = 5.0
+    arr["actions"][9, 0] = -3.0
+    path = write_h5(tmp_path / "hopper_medium-v2.hdf5", arr)
+    assert main([*_argv(path, tmp_path / "runs", 100), "--clip-actions"]) == 0
+    assert "2 action values outside the env's action space were clipped" in capsys.readouterr().err
+    cfg = json.loads((_folder(tmp_path / "runs") / "config.json").read_text())
+    assert cfg["dataset"]["clipped_actions"] == 2
+
+
+def test_a_huge_declared_shape_is_refused_before_reading(tmp_path, capsys):
+    import h5py
+
+    path = tmp_path / "hopper_medium-v2.hdf5"
+    with h5py.File(path, "w") as f:
+        for k, shape in (("observations", (10**9, 11)), ("actions", (10**9, 3)), ("rewards", (10**9,)),
+                         ("terminals", (10**9,)), ("timeouts", (10**9,))):
+            f.create_dataset(k, shape=shape, dtype="f4", chunks=True)  # declared, not stored
+    assert main(_argv(path, tmp_path / "runs")) == 2
+    err = capsys.readouterr().err
+    assert "GiB in memory" in err and "observations (1000000000, 11)" in err

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offline_rl_bench.data.dataset import Dataset
+from offline_rl_bench.data.dataset import Dataset, as_flags
 from offline_rl_bench.errors import DatasetError
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -69,9 +69,32 @@ def env_from_filename(path: str | Path) -> str | None:
     return m.group("env") if m else None
 
 
+#: Refuse to read a file whose arrays would take more than this share of physical memory.
+MAX_MEMORY_SHARE = 0.5
+
+
+def _check_sizes(f, path: Path) -> None:
+    """Shapes and memory before any array is read: a file that declares 10^9 rows is refused
+    with its shapes named, not met with a MemoryError."""
+    shapes = {}
+    for key in (*REQUIRED_KEYS, "next_observations"):
+        if key in f and hasattr(f[key], "shape"):
+            shapes[key] = f[key].shape
+    need = sum(4 * int(np.prod(s)) for s in shapes.values())  # float32 after conversion
+    try:
+        phys = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        return
+    if need > MAX_MEMORY_SHARE * phys:
+        listed = ", ".join(f"{k} {tuple(s)}" for k, s in shapes.items())
+        raise DatasetError(f"{path}: the arrays would need {need / 2**30:.1f} GiB in memory, more than half of this "
+                           f"machine's {phys / 2**30:.1f} GiB ({listed}); is the file's shape declaration right?")
+
+
 def read_d4rl(path: str | Path, kind: str = "d4rl-layout") -> Dataset:
     path = Path(path).expanduser()
     with _open(path) as f:
+        _check_sizes(f, path)
         raw = {k: _read(f, k, path) for k in REQUIRED_KEYS}
         has_next = "next_observations" in f
         if has_next:
@@ -98,10 +121,12 @@ def read_d4rl(path: str | Path, kind: str = "d4rl-layout") -> Dataset:
             raise DatasetError(
                 f"{path}: lengths don't match: '{key}' has {arr.shape[0]} rows, 'observations' has {n}"
             )
+    if n == 0:
+        raise DatasetError(f"{path}: the dataset is empty (0 transitions)")
 
     obs = raw["observations"].astype(np.float32)
-    terminals = raw["terminals"].astype(bool)
-    timeouts = raw["timeouts"].astype(bool)
+    terminals = as_flags(raw["terminals"], "terminals", str(path))
+    timeouts = as_flags(raw["timeouts"], "timeouts", str(path))
     meta: dict = {"dropped_transitions": 0, "has_next_observations": has_next, "attrs": attrs}
     if has_next:
         next_obs = raw["next_observations"].astype(np.float32)

@@ -130,6 +130,45 @@ def validate_arrays(arrays: dict[str, np.ndarray], source: str) -> None:
         )
 
 
+def as_flags(arr: np.ndarray, key: str, source: str) -> np.ndarray:
+    """``terminals`` / ``timeouts`` as booleans: stored as bool, or as numbers that are all 0 or 1.
+    Anything else (0.5, strings) is an error naming the file, the key and the first bad row."""
+    arr = np.asarray(arr)
+    if arr.dtype == bool:
+        return arr
+    if arr.dtype.kind not in "iuf":
+        raise DatasetError(f"{source}: key '{key}' has dtype {arr.dtype}; it must be boolean or 0/1 numbers")
+    bad = ~((arr == 0) | (arr == 1))
+    if bad.any():
+        row = int(np.flatnonzero(bad.reshape(arr.shape[0], -1).any(axis=1))[0])
+        raise DatasetError(f"{source}: key '{key}' must be boolean or 0/1; row {row} holds {arr.reshape(-1)[row].item()!r} "
+                           f"({int(bad.sum())} such value(s))")
+    return arr.astype(bool)
+
+
+def check_actions(dataset: Dataset, env_id: str, clip: bool = False) -> int:
+    """Actions must lie in the env's action space. Out-of-range actions are an error, or, with
+    ``clip``, clipped in place; returns how many values were clipped."""
+    from offline_rl_bench.envs import make_env
+
+    env = make_env(env_id)
+    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    env.close()
+    tol = 1e-5
+    out = (dataset.actions < low - tol) | (dataset.actions > high + tol)
+    n = int(out.sum())
+    if n == 0:
+        return 0
+    if not clip:
+        row = int(np.flatnonzero(out.any(axis=1))[0])
+        raise DatasetError(
+            f"{dataset.source}: {n} action value(s) lie outside {env_id}'s action space [{low.min():g}, {high.max():g}] "
+            f"(first at row {row}: {dataset.actions[row].tolist()}; largest |a| = {np.abs(dataset.actions).max():.3g}). "
+            f"Pass --clip-actions to clip them to the space.")
+    np.clip(dataset.actions, low, high, out=dataset.actions)
+    return n
+
+
 def check_fits_env(dataset: Dataset, env_id: str) -> None:
     """Raise if the dataset's observation or action size does not match ``env_id``'s spaces."""
     from offline_rl_bench.envs import env_dims

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offline_rl_bench.data.dataset import Dataset
+from offline_rl_bench.data.dataset import Dataset, as_flags
 from offline_rl_bench.errors import DatasetError
 from offline_rl_bench.paths import minari_dir
 
@@ -107,8 +107,8 @@ def read_minari(id_or_path: str | Path) -> Dataset:
             parts["next"].append(obs[1:])
             parts["act"].append(ep["actions"].reshape(t, -1))
             parts["rew"].append(ep["rewards"].reshape(-1))
-            term = ep["terminations"].reshape(-1).astype(bool)
-            trunc = ep["truncations"].reshape(-1).astype(bool)
+            term = as_flags(ep["terminations"].reshape(-1), f"{name}/terminations", str(main))
+            trunc = as_flags(ep["truncations"].reshape(-1), f"{name}/truncations", str(main)).copy()
             if t and not (term[-1] or trunc[-1]):
                 trunc[-1] = True  # an episode cut by the collector: treat its end as a timeout
             parts["term"].append(term)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from offline_rl_bench.data.d4rl import env_from_filename, read_d4rl
-from offline_rl_bench.data.dataset import Dataset, check_fits_env
+from offline_rl_bench.data.dataset import Dataset, check_actions, check_fits_env
 from offline_rl_bench.data.minari import is_minari, read_minari
 from offline_rl_bench.errors import ConfigError, DatasetError
 from offline_rl_bench.paths import DATASETS_DIR, cache_dir, d4rl_dir
@@ -95,7 +95,7 @@ def get_task(task_id: str) -> Task:
     )
 
 
-def load_task(task: Task, generate: bool = True, progress: bool = True) -> Dataset:
+def load_task(task: Task, generate: bool = True, progress: bool = True, clip_actions: bool = False) -> Dataset:
     """Read a task's dataset. A missing D4RL file is an error that says where it looked;
     a missing replica is generated when the suite knows how (``generate``)."""
     path = task.path
@@ -119,6 +119,7 @@ def load_task(task: Task, generate: bool = True, progress: bool = True) -> Datas
     ds.kind = task.kind
     ds.env_id = task.gym_id
     check_fits_env(ds, task.gym_id)
+    ds.meta["clipped_actions"] = check_actions(ds, task.gym_id, clip_actions)
     return ds
 
 
@@ -147,7 +148,7 @@ def resolve_env(dataset: Dataset, env: str | None) -> str:
     )
 
 
-def load_path(path: str | Path, env: str | None = None) -> tuple[Dataset, str]:
+def load_path(path: str | Path, env: str | None = None, clip_actions: bool = False) -> tuple[Dataset, str]:
     """Read a D4RL-layout file or a Minari dataset (directory or id) and check it fits its env."""
     p = Path(path).expanduser()
     if is_minari(p) or (not p.exists() and not p.suffix):
@@ -156,6 +157,7 @@ def load_path(path: str | Path, env: str | None = None) -> tuple[Dataset, str]:
         ds = read_d4rl(p)
     env_id = resolve_env(ds, env)
     check_fits_env(ds, env_id)
+    ds.meta["clipped_actions"] = check_actions(ds, env_id, clip_actions)
     ds.env_id = env_id
     return ds, env_id
 
