@@ -187,10 +187,21 @@ def test_fault_injection_sigkill_at_random_points_then_resume_equals_uninterrupt
     full = time.perf_counter() - t0
     rng = random.Random(0)
     killed = 0
+    metrics = tmp_path / "b/hopper_medium-v2/td3bc/seed0/metrics.jsonl"
+
+    def lines() -> int:
+        return len(metrics.read_text().splitlines()) if metrics.exists() else 0
+
     for _ in range(6):
         p = subprocess.Popen([*cmd, *argv(tmp_path / "b")], env=env, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)
-        time.sleep(rng.uniform(0.3, 1.0) * full)
+        # Kill once training has written a random number of new records, a random moment later:
+        # mid-update, mid-evaluation or mid-checkpoint.
+        target = lines() + rng.randint(1, 5)
+        deadline = time.perf_counter() + 3 * full
+        while p.poll() is None and lines() < target and time.perf_counter() < deadline:
+            time.sleep(0.01)
+        time.sleep(rng.uniform(0.0, 0.08))
         if p.poll() is None:
             p.send_signal(signal.SIGKILL)
             killed += 1
