@@ -249,6 +249,7 @@ class Run:
         if spec.precision not in ("fp32", "bf16"):
             raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
         bf16 = spec.precision == "bf16"
+        other_s = 0.0  # time in evaluations, diagnostics and logging: left out of update_steps_per_s
         try:
             while agent.num_updates < total:
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
@@ -257,20 +258,26 @@ class Run:
                 main_step = n - cfg.pretrain_steps
                 pre = main_step <= 0
                 if n % p.log_every == 0 or (pre and main_step == 0):
-                    rate = (n - n0) / max(time.perf_counter() - t0, 1e-9)
+                    values = {k: float(v) for k, v in metrics.items()}  # the one host sync, at log points
+                    now = time.perf_counter()
+                    rate = (n - n0) / max(now - t0, 1e-9)
+                    update_rate = (n - n0) / max(now - t0 - other_s, 1e-9)
                     diag = {} if pre else diagnostics(n)
                     diag.pop("policy/action_dist_values", None)
-                    values = {k: float(v) for k, v in {**metrics, **diag}.items()}
+                    values.update({k: float(v) for k, v in diag.items()})
                     rec = {"type": "train", "step": max(main_step, 0), "update": n,
-                           "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2), **values}
+                           "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2),
+                           "update_steps_per_s": round(update_rate, 2), **values}
                     log.write(dumps(rec) + "\n")
                     log.flush()
+                    other_s += time.perf_counter() - now
                     bad = [k for k, v in values.items() if not math.isfinite(v)]
                     if bad:
                         return self._diverged(log, n, main_step, f"{bad[0]} = {values[bad[0]]} at update {n:,}")
                 if pre and main_step == 0:
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
+                    te = time.perf_counter()
                     ev = evaluate(agent.act, spec.env_id, p.eval_episodes, seed=run_eval_seed(spec.seed),
                                   obs_transform=normalizer, own_refs=self.own_refs)
                     hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
@@ -283,6 +290,7 @@ class Run:
                                                                  f"{main_step:,}")
                     scores.append(_shown_score(ev))
                     self._checkpoint(agent, buffer, main_step)
+                    other_s += time.perf_counter() - te
                 if task_id is not None:
                     progress.update(task_id, completed=n,
                                     score=f"score {scores[-1]:.1f}" if scores else "score --")

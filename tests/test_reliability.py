@@ -208,7 +208,7 @@ def test_fault_injection_sigkill_at_random_points_then_resume_equals_uninterrupt
         p.wait()
     assert killed >= 3  # most attempts really cut the run somewhere
     subprocess.run([*cmd, *argv(tmp_path / "b")], env=env, check=True, capture_output=True)
-    strip = lambda rs: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rs]  # noqa: E731
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in ("steps_per_s", "update_steps_per_s")} for r in rs]  # noqa: E731
     a = read_records(tmp_path / "a/hopper_medium-v2/td3bc/seed0/metrics.jsonl", strict=True)
     b = read_records(tmp_path / "b/hopper_medium-v2/td3bc/seed0/metrics.jsonl", strict=True)
     assert strip(a) == strip(b)

@@ -72,7 +72,7 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(tmp_path, tiny_f
     resumed = Run(_spec(ds, tmp_path / "b")).execute()
     a = read_records(tmp_path / "a/tiny/td3bc/seed0/metrics.jsonl")
     b = read_records(tmp_path / "b/tiny/td3bc/seed0/metrics.jsonl")
-    strip = lambda rs: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rs]  # noqa: E731
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in ("steps_per_s", "update_steps_per_s")} for r in rs]  # noqa: E731
     assert strip(a) == strip(b)  # no record lost or duplicated, and the same numbers
     assert resumed["final_score"] == full["final_score"]
 
