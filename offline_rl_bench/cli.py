@@ -84,7 +84,7 @@ def cmd_run(args) -> int:
 
     from offline_rl_bench.algos import get_algo
     from offline_rl_bench.data.registry import default_task, get_task, load_path, load_task
-    from offline_rl_bench.progress import console, progress_bar
+    from offline_rl_bench.progress import console, run_progress
     from offline_rl_bench.report.summary import print_summary
     from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance
 
@@ -137,7 +137,7 @@ def cmd_run(args) -> int:
                         precision=args.precision), prov)
             for s in seeds for a, label, over in variants]
     results = []
-    with progress_bar(not args.no_progress, "score") as prog:
+    with run_progress(not args.no_progress, "score") as prog:
         for run in runs:
             results.append(run.execute(progress=prog, restart=args.restart))
     diverged = [r for r in results if r.get("status") == "diverged"]
@@ -169,7 +169,7 @@ def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
     common = ["--preset", args.preset, "--runs-dir", args.runs_dir, "--device", args.device, "--threads", "1",
               "--precision", args.precision, *(["--restart"] if args.restart else []),
               *(["--clip-actions"] if args.clip_actions else []),
-              "--no-progress", "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
+              "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
               "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
     common += ["--dataset", args.dataset, "--task", task_name] if args.dataset else ["--task", task_name]
     if args.env:

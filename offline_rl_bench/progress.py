@@ -38,3 +38,61 @@ def progress_bar(enabled: bool = True, *fields: str) -> Progress:
         *(TextColumn("{task.fields[" + f + "]}") for f in fields),
     ]
     return Progress(*columns, console=console, disable=not enabled, refresh_per_second=2)
+
+
+class PlainProgress:
+    """The same interface as a rich Progress for logs and pipes: one plain line per task every
+    10% of its total or every 30 s, whichever comes first, and one at the end."""
+
+    def __init__(self, stream=None, every_s: float = 30.0):
+        import sys
+
+        self.stream = stream or sys.stderr
+        self.every_s = every_s
+        self.tasks: dict[int, dict] = {}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, description: str, total: int, completed: int = 0, **fields) -> int:
+        import time
+
+        tid = len(self.tasks)
+        now = time.perf_counter()
+        self.tasks[tid] = {"desc": description, "total": total, "done": completed, "start": completed, "t0": now,
+                           "last_t": now, "last_frac": completed / max(total, 1), "fields": fields}
+        return tid
+
+    def update(self, tid: int, completed: int | None = None, **fields) -> None:
+        import time
+
+        t = self.tasks[tid]
+        t["fields"].update(fields)
+        if completed is None:
+            return
+        t["done"] = completed
+        now = time.perf_counter()
+        frac = completed / max(t["total"], 1)
+        if frac - t["last_frac"] >= 0.1 or now - t["last_t"] >= self.every_s or completed >= t["total"]:
+            if completed >= t["total"] and t.get("finished"):
+                return
+            rate = (completed - t["start"]) / max(now - t["t0"], 1e-9)
+            eta = (t["total"] - completed) / rate if rate > 0 else float("nan")
+            extra = " ".join(str(v) for v in t["fields"].values())
+            self.stream.write(f"{t['desc']}: {completed:,}/{t['total']:,} ({100 * frac:.0f}%), {rate:,.1f} steps/s, "
+                              f"eta {eta / 60:.1f} min {extra}\n")
+            self.stream.flush()
+            t["last_t"], t["last_frac"] = now, frac
+            t["finished"] = completed >= t["total"]
+
+
+def run_progress(enabled: bool, *fields: str):
+    """Bars on a terminal; plain lines (every 10% or 30 s) when stderr is a log or a pipe."""
+    import sys
+
+    if enabled and not sys.stderr.isatty():
+        return PlainProgress()
+    return progress_bar(enabled, *fields)
