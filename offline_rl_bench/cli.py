@@ -414,7 +414,10 @@ def cmd_verify(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from offline_rl_bench import __version__
+
     p = argparse.ArgumentParser(prog="bench", description="offline-rl-bench: train, evaluate and compare offline RL algorithms.")
+    p.add_argument("--version", action="version", version=f"offline-rl-bench {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="train and evaluate algorithms on a task or dataset, print a score table")

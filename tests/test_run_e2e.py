@@ -196,3 +196,13 @@ def test_jobs_runs_the_grid_in_processes_and_a_dying_cell_stops_nothing(tmp_path
     assert status == {"bad": 2, "good": 0}
     assert any("bad: FAILED (exit 2)" in x for x in lines) and any("good: score" in x for x in lines)
     assert "missing.hdf5" in (tmp_path / "r2/logs/bad.log").read_text()
+
+
+def test_version_and_python_dash_m():
+    import subprocess
+    import sys
+
+    from offline_rl_bench import __version__
+
+    out = subprocess.run([sys.executable, "-m", "offline_rl_bench", "--version"], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == f"offline-rl-bench {__version__}"
