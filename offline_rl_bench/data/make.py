@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from offline_rl_bench.data.behavior import load_actor, train_behavior
-from offline_rl_bench.data.generate import D4RL_SIZE, make_kind, pack_replay
+from offline_rl_bench.data.generate import D4RL_SIZE, card_paths, make_kind, pack_replay
 from offline_rl_bench.data.policies import SHIPPED_FILES, made_dir, read_manifest, shipped_dir
-from offline_rl_bench.data.registry import replica_targets
+from offline_rl_bench.data.registry import get_task, replica_targets
 from offline_rl_bench.envs import make_env
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval import evaluate
@@ -135,11 +135,16 @@ def ship(family: str, bdir: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     for name in SHIPPED_FILES:
         shutil.copyfile(bdir / name, out / name)
-    (out / "README.md").write_text(policy_readme(man, json.loads((bdir / "checkpoints.json").read_text())))
+    cards = {}
+    for kind in KINDS:
+        jpath = card_paths(get_task(f"{family}-{kind}-replica").path)[0]
+        if jpath.exists():
+            cards[kind] = json.loads(jpath.read_text())
+    (out / "README.md").write_text(policy_readme(man, json.loads((bdir / "checkpoints.json").read_text()), cards))
     return out
 
 
-def policy_readme(man: dict, log: list[dict]) -> str:
+def policy_readme(man: dict, log: list[dict], cards: dict | None = None) -> str:
     b, m, e, r, t = man["behavior"], man["medium"], man["expert"], man["references"], man["targets"]
     wall = f"{b['wall_s'] / 60:.0f} min" if b.get("wall_s") else "unknown"
     curve = ", ".join(f"{c['step'] // 1000}k: {c['return_mean']:.0f}" for c in log)
@@ -168,4 +173,18 @@ data's mean episode return lies in {t['medium_data_return']}. The dataset cards
 (`<replica>.card.json`, written beside each generated file) state whether each was met.
 
 Learning curve (step: 5-episode deterministic return): {curve}.
-"""
+""" + _measured(cards or {})
+
+
+def _measured(cards: dict) -> str:
+    if not cards:
+        return ""
+    lines = ["", "Measured on the replicas made from these files (their cards):", "",
+             "| replica | transitions | episodes | mean episode return | policy's return (10 episodes) | target |",
+             "|---|---|---|---|---|---|"]
+    for _kind, c in cards.items():
+        pol = f"{c['policy_return_mean']:.0f} ± {c['policy_return_std']:.0f}" if "policy_return_mean" in c else ""
+        tgt = f"{c['target']}: {'met' if c['target_met'] else 'NOT met'}" if "target" in c else ""
+        lines.append(f"| {c['name']} | {c['transitions']:,} | {c['episodes']:,} | {c['dataset_episode_return_mean']:.0f} | "
+                     f"{pol} | {tgt} |")
+    return "\n".join(lines) + "\n"
