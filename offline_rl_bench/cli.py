@@ -80,16 +80,14 @@ def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
 
 
 def cmd_run(args) -> int:
-    import torch
-
     from offline_rl_bench.algos import get_algo
     from offline_rl_bench.data.registry import default_task, get_task, load_path, load_task
     from offline_rl_bench.progress import console, run_progress
     from offline_rl_bench.report.summary import print_summary
     from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance
+    from offline_rl_bench.threads import choose_threads
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    threads, threads_why = choose_threads(args.threads)
     algos = _csv(args.algo)
     for a in algos:
         get_algo(a)
@@ -117,7 +115,8 @@ def cmd_run(args) -> int:
         task = get_task(args.task or default_task())
         ds = load_task(task, progress=not args.no_progress, clip_actions=args.clip_actions)
         env_id, task_name = task.gym_id, task.id
-    console.print(f"[bold]dataset[/] {ds.source} ({ds.kind}, {len(ds):,} transitions, env {env_id})")
+    console.print(f"[bold]dataset[/] {ds.source} ({ds.kind}, {len(ds):,} transitions, env {env_id}); "
+                  f"{threads} torch thread{'s' if threads > 1 else ''} ({threads_why})")
     if ds.meta.get("clipped_actions"):
         console.print(f"  --clip-actions: {ds.meta['clipped_actions']:,} action values outside the env's action space "
                       f"were clipped to it")
@@ -309,14 +308,13 @@ def _replica_path(family: str, kind: str, version: str) -> Path:
 
 
 def _make_one(family: str, args) -> dict:
-    import torch
 
     from offline_rl_bench.data.make import PRESETS, make_all
     from offline_rl_bench.data.policies import made_dir
     from offline_rl_bench.data.registry import env_families
+    from offline_rl_bench.threads import choose_threads
 
-    if args.jobs > 1 or args.threads:
-        torch.set_num_threads(args.threads or 1)
+    choose_threads(1 if args.jobs > 1 and not args.threads else args.threads)
     budget = PRESETS[args.preset]
     gym_id = env_families()[family].replace("-v4", f"-{args.env_version}")
     steps = args.train_steps or budget["train_steps"]
@@ -444,7 +442,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clip dataset actions outside the env's action space (default: such a dataset is an error)")
     r.add_argument("--restart", action="store_true",
                    help="move each run's existing folder aside (<folder>.old-<time>, never deleted) and start it again")
-    r.add_argument("--threads", type=int, help="torch CPU threads (use 1 when running several processes)")
+    r.add_argument("--threads", type=int,
+                   help="torch CPU threads (default: the cores idle at start, i.e. cores minus the load average)")
     r.add_argument("--jobs", type=int, default=1,
                    help="run the (algorithm, seed) grid in N processes with one torch thread each (default 1)")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")

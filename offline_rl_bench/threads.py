@@ -1,0 +1,33 @@
+"""How many torch CPU threads a command uses.
+
+A torch process with as many threads as cores, on cores other processes already keep busy,
+collapses (measured here: about 100x slower on 2 cores; shared/DESIGN.md). So unless
+``--threads`` says otherwise, a command takes the cores that are idle when it starts: torch's
+default minus the 1-minute load average, at least 1.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+def choose_threads(requested: int | None) -> tuple[int, str]:
+    """(threads, why) and set them in torch."""
+    import torch
+
+    if requested is not None:
+        if requested < 1:
+            from offline_rl_bench.errors import ConfigError
+
+            raise ConfigError(f"--threads {requested}: must be >= 1")
+        n, why = requested, "--threads"
+    else:
+        default = torch.get_num_threads()
+        try:
+            load = os.getloadavg()[0]
+        except (OSError, AttributeError):  # pragma: no cover - non-POSIX
+            load = 0.0
+        n = max(1, min(default, int(round((os.cpu_count() or default) - load))))
+        why = f"auto: {os.cpu_count()} cores, load {load:.1f}" if n != default else "auto: torch's default"
+    torch.set_num_threads(n)
+    return n, why
