@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import html
+import os
 from pathlib import Path
 
 import numpy as np
@@ -67,13 +68,37 @@ def build_report(roots: list[str], out: str | Path) -> dict:
             for a in scores:
                 if a != "pbrs":
                     pi[a] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores["pbrs"], scores[a])
-    (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), roots, protocol_label(runs)))
+    rel = [os.path.relpath(Path(r).resolve(), out.resolve()) for r in roots]  # no machine-specific paths
+    evals = min((len(r.evals) for r in main_runs if r.evals), default=10)
+    seeds = min((c.seeds for c in tab.cells.values() if c.status == "ok"), default=0)
+    drawn = {f for f, _ in figures}
+    omitted = []
+    if "figure1.png" not in drawn:
+        omitted.append("Figure 1: it needs CQL and PBRS runs on the same task")
+    if "figure2.png" not in drawn:
+        omitted.append("Figure 2: it needs a PBRS sweep (bench run --algo pbrs --sweep c=0.3,0.5,0.7,0.9)")
+    if "aggregates.png" not in drawn:
+        omitted.append("Aggregates: they need complete runs of every algorithm on common tasks")
+    if not pi:
+        omitted.append("P(improvement): it needs complete PBRS runs beside another algorithm's")
+    (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), rel, protocol_label(runs),
+                                          evals, seeds, omitted))
     return {"table": tab, "aggregates": agg, "prob_improvement": pi, "figures": [f for f, _ in figures], "out": out,
             "markdown": (out / "table.md").read_text()}
 
 
-def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "") -> str:
+def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_per_run: int = 10,
+          min_seeds: int = 0, omitted: list[str] | None = None) -> str:
     e = html.escape
+    k = min(evals_per_run, 10)
+    final_note = ("the mean of its last 10 evaluations" if k >= 10 else
+                  f"the mean of its last {k} of 10 evaluations: these runs have {evals_per_run} evaluations")
+    reported_note = ('Grey columns are published numbers ("reported"), not results of this suite.'
+                     if tab.reported_cols else "No published column: no row is a D4RL task (published numbers "
+                                               "are for D4RL's data, not for replicas).")
+    ci_note = (" With one seed per task the bootstrap intervals have no width: they say nothing about spread."
+               if min_seeds == 1 else "")
+    omitted_html = "".join(f"<li>{e(o)}</li>" for o in (omitted or []))
     head = "".join(f"<th>{e(c)}</th>" for c in header(tab) + ["seeds, steps"])
     rows = []
     for t in tab.tasks:
@@ -106,16 +131,16 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #eee; }}
 figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
 </style></head><body>
 <h1>offline-rl-bench report</h1>
-<p>Runs from: {e(', '.join(map(str, roots)))} ({e(protocol)}). A cell is the mean ± std over seeds of each seed's final score
-(the mean of its last 10 evaluations), D4RL-normalised (x100). Bold: the best cell of its row.
-Grey columns are published numbers ("reported"), not results of this suite.</p>
+<p>Runs from: {e(', '.join(map(str, roots)))} (relative to this page; {e(protocol)}). A cell is the mean ± std over seeds of each seed's final score
+({e(final_note)}), D4RL-normalised (x100). Bold: the best cell of its row.
+{e(reported_note)}</p>
 <h2>Table 1</h2>
 <div style="overflow-x:auto"><table><tr>{head}</tr>{''.join(rows)}</table></div>
 <ul>{notes}</ul>
 <h2>Aggregates</h2>
-<p>Over the tasks every algorithm has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.</p>
+<p>Over the tasks every algorithm has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.{e(ci_note)}</p>
 <table><tr><th>algorithm</th><th>IQM [95% CI]</th><th>mean [95% CI]</th><th>optimality gap [95% CI]</th></tr>{agg_rows}</table>
 <table><tr><th>probability of improvement</th><th>estimate [95% CI]</th></tr>{pi_rows}</table>
-<h2>Figures</h2>{figs}
+<h2>Figures</h2>{figs}{"<p>Not drawn:</p><ul>" + omitted_html + "</ul>" if omitted_html else ""}
 </body></html>
 """
