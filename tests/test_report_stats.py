@@ -11,8 +11,13 @@ def test_iqm_by_hand():
     # 8 runs sorted: 0 10 20 30 40 50 60 1000; middle 50% = 20 30 40 50
     assert stats.iqm(s) == pytest.approx(35.0)
     assert stats.mean(s) == pytest.approx(1210 / 8)
-    # n = 6: cut points at 1.5 and 4.5 -> weights .5 1 1 .5 on sorted[1:5]
-    assert stats.iqm({"t": np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])}) == pytest.approx((1 + 3 + 4 + 2.5) / 3)
+    # n = 6: rliable's IQM (scipy trim_mean, 0.25) cuts int(1.5) = 1 run from each end
+    assert stats.iqm({"t": np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])}) == pytest.approx((2 + 3 + 4 + 5) / 4)
+    # 5 seeds x 3 tasks (15 runs, not divisible by 4): 3 cut from each end, by hand
+    rng = np.random.default_rng(0)
+    m = {f"t{i}": rng.uniform(0, 100, 5) for i in range(3)}
+    x = np.sort(np.concatenate(list(m.values())))
+    assert stats.iqm(m) == pytest.approx(x[3:12].mean())
 
 
 def test_optimality_gap_by_hand():

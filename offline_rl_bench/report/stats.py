@@ -1,5 +1,9 @@
-"""Aggregate statistics in the style of rliable (Agarwal et al. 2021, "Deep RL at the Edge of the
-Statistical Precipice"), written here (the ``rliable`` package pins old numpy/arch releases).
+"""Aggregate statistics as rliable computes them (Agarwal et al. 2021, "Deep RL at the Edge of the
+Statistical Precipice"). Written here rather than imported: rliable 1.2.0 installs with current
+numpy, but it pins ``arch<8``, and arch 7.2 fails at import under pandas 3. The IQM is rliable's
+definition, ``scipy.stats.trim_mean(x, 0.25)`` on all runs of all tasks (int(n / 4) runs cut from
+each end); the intervals are percentile intervals of the stratified bootstrap with 2,000
+replications (rliable's default is 50,000; ``reps`` sets it).
 
 Scores are D4RL-normalised x 100, so the "optimal" threshold of the optimality gap is 100.
 Each estimator takes ``scores``: {task: 1-D array of per-seed scores} for one algorithm.
@@ -21,14 +25,11 @@ def mean(scores) -> float:
 
 
 def iqm(scores) -> float:
-    """Interquartile mean: the mean of the middle 50% of all runs (25% trimmed from each end),
-    with fractional weights at the cut points, as scipy.stats.trim_mean would for N divisible by 4."""
-    x = np.sort(_flat(scores))
-    n = len(x)
-    lo, hi = 0.25 * n, 0.75 * n
-    idx = np.arange(n)
-    w = np.clip(np.minimum(idx + 1, hi) - np.maximum(idx, lo), 0.0, 1.0)
-    return float((w * x).sum() / w.sum())
+    """Interquartile mean, rliable's: ``scipy.stats.trim_mean(runs, 0.25)`` over all runs of all
+    tasks, which cuts int(0.25 n) runs from each end (no fractional weights)."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(_flat(scores), 0.25))
 
 
 def optimality_gap(scores, threshold: float = 100.0) -> float:
