@@ -82,6 +82,7 @@ def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
 def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
     from offline_rl_bench.data.registry import default_task, get_task, load_path, load_task
+    from offline_rl_bench.loggers import parse_loggers
     from offline_rl_bench.progress import console, run_progress
     from offline_rl_bench.report.summary import print_summary
     from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance
@@ -106,6 +107,7 @@ def cmd_run(args) -> int:
     if args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: must be >= 1")
     overrides = split_overrides(args.set or [], algos)
+    loggers = parse_loggers(args.logger)
     if args.task:
         check_name(args.task, "--task")
     if args.dataset:
@@ -133,7 +135,7 @@ def cmd_run(args) -> int:
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
                         preset=args.preset, preset_overrides=budget.get(a, {}), label=label,
-                        precision=args.precision), prov)
+                        precision=args.precision, loggers=tuple(loggers)), prov)
             for s in seeds for a, label, over in variants]
     results = []
     with run_progress(not args.no_progress, "score") as prog:
@@ -167,7 +169,7 @@ def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
 
     common = ["--preset", args.preset, "--runs-dir", args.runs_dir, "--device", args.device, "--threads", "1",
               "--precision", args.precision, *(["--restart"] if args.restart else []),
-              *(["--clip-actions"] if args.clip_actions else []),
+              *(["--clip-actions"] if args.clip_actions else []), "--logger", args.logger,
               "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
               "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
     common += ["--dataset", args.dataset, "--task", task_name] if args.dataset else ["--task", task_name]
@@ -438,6 +440,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
     r.add_argument("--sweep", metavar="FIELD=V1,V2", help="one run per value, e.g. --sweep c=0.3,0.5,0.7,0.9 (Figure 2)")
     r.add_argument("--report", action="store_true", help="write `bench report` of --runs-dir at the end")
+    r.add_argument("--logger", default="jsonl",
+                   help="record sinks, comma-separated: jsonl (always), tensorboard, wandb (offline unless WANDB_MODE)")
     r.add_argument("--clip-actions", action="store_true",
                    help="clip dataset actions outside the env's action space (default: such a dataset is an error)")
     r.add_argument("--restart", action="store_true",

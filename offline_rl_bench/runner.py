@@ -36,6 +36,7 @@ from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, DatasetError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
+from offline_rl_bench.loggers import Loggers
 from offline_rl_bench.records import DamagedRecords, dumps, folder_result, read_records, run_folder
 
 #: States used for the property metrics, and how many per-state action distances each
@@ -73,6 +74,8 @@ class RunSpec:
     """Column name in reports for a sweep member, e.g. ``pbrs c=0.3`` (folder ``pbrs-c0.3``)."""
     precision: str = "fp32"
     """``fp32``, or ``bf16``: updates under bfloat16 autocast, output layers, losses and Adam in fp32."""
+    loggers: tuple[str, ...] = ("jsonl",)
+    """Extra record sinks besides metrics.jsonl: ``tensorboard``, ``wandb`` (loggers.py)."""
 
     @property
     def out(self) -> Path:
@@ -124,6 +127,8 @@ class Run:
             "preset": spec.preset,
             "eval_seed": run_eval_seed(spec.seed),
             "precision": spec.precision,
+            "run_id": f"{spec.task}/{spec.label.replace(' ', '-').replace('=', '') if spec.label else spec.algo}/seed{spec.seed}",
+            "loggers": list(spec.loggers),
             "hparams": dataclasses.asdict(self.cfg),
             "hparam_sources": self.sources,
             "dataset": prov,
@@ -244,7 +249,9 @@ class Run:
             task_id = progress.add_task(f"{spec.algo} {spec.task} s{spec.seed}", total=total,
                                         completed=agent.num_updates,
                                         score=f"score {scores[-1]:.1f}" if scores else "score --")
-        log = open(self.metrics_path, "a")
+        log = RecordLog(self.metrics_path, self.config,
+                        Loggers(list(spec.loggers), self.out, self.config["run_id"], self.config,
+                                agent.num_updates if agent.num_updates else None))
         t0, n0 = time.perf_counter(), agent.num_updates
         if spec.precision not in ("fp32", "bf16"):
             raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
@@ -268,8 +275,7 @@ class Run:
                     rec = {"type": "train", "step": max(main_step, 0), "update": n,
                            "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2),
                            "update_steps_per_s": round(update_rate, 2), **values}
-                    log.write(dumps(rec) + "\n")
-                    log.flush()
+                    log.write(rec)
                     other_s += time.perf_counter() - now
                     bad = [k for k, v in values.items() if not math.isfinite(v)]
                     if bad:
@@ -283,8 +289,7 @@ class Run:
                     hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
                     rec = {"type": "eval", "step": main_step, "update": n, **ev,
                            "action_dist_sample": [round(float(x), 5) for x in hist.cpu()]}
-                    log.write(dumps(rec) + "\n")
-                    log.flush()
+                    log.write(rec)
                     if not math.isfinite(ev["return_mean"]):
                         return self._diverged(log, n, main_step, f"evaluation return {ev['return_mean']} at step "
                                                                  f"{main_step:,}")
@@ -300,9 +305,8 @@ class Run:
 
     def _diverged(self, log, update: int, main_step: int, reason: str) -> dict:
         """End the run: a status record, ``status: diverged`` in config.json, and a result that says so."""
-        log.write(dumps({"type": "status", "step": max(main_step, 0), "update": update, "status": "diverged",
-                         "reason": reason}) + "\n")
-        log.flush()
+        log.write({"type": "status", "step": max(main_step, 0), "update": update, "status": "diverged",
+                   "reason": reason})
         self.config.update(status="diverged", status_reason=reason)
         atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
         return {**self.result(), "status": "diverged", "reason": reason}
@@ -319,6 +323,27 @@ class Run:
 
     def result(self) -> dict:
         return folder_result(self.out, self.config)
+
+
+class RecordLog:
+    """metrics.jsonl (appended, flushed, strict JSON), every record tagged with the run's algo,
+    task, seed and id, and copied to the extra loggers."""
+
+    def __init__(self, path: Path, config: dict, sinks):
+        self.f = open(path, "a")
+        self.tags = {"algo": config["algo"], "label": config["label"], "task": config["task"], "seed": config["seed"],
+                     "run": config["run_id"]}
+        self.sinks = sinks
+
+    def write(self, rec: dict) -> None:
+        rec = {**rec, **self.tags}
+        self.f.write(dumps(rec) + "\n")
+        self.f.flush()
+        self.sinks.log(rec)
+
+    def close(self) -> None:
+        self.f.close()
+        self.sinks.close()
 
 
 class FolderLock:

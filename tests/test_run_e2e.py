@@ -206,3 +206,24 @@ def test_version_and_python_dash_m():
 
     out = subprocess.run([sys.executable, "-m", "offline_rl_bench", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == f"offline-rl-bench {__version__}"
+
+
+def test_tensorboard_and_offline_wandb_loggers(tmp_path, tiny_file, monkeypatch):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    runs = tmp_path / "runs"
+    assert main(["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--steps", "200", "--eval-every", "100",
+                 "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress",
+                 "--logger", "tensorboard,wandb", *TINY]) == 0
+    folder = runs / "hopper_medium-v2/td3bc/seed0"
+    ea = EventAccumulator(str(folder / "tensorboard"))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    assert {"critic/loss", "actor/bc_mse", "eval/score", "eval/return"} <= tags
+    assert [e.step for e in ea.Scalars("eval/score")] == [100, 200]
+    assert list((folder / "wandb").glob("offline-run-*/*.wandb"))
+    rec = read_records(folder / "metrics.jsonl")[0]  # every record names its run
+    assert (rec["algo"], rec["task"], rec["seed"], rec["run"]) == ("td3bc", "hopper_medium-v2", 0,
+                                                                   "hopper_medium-v2/td3bc/seed0")
+    assert main(["run", "--algo", "bc", "--dataset", str(tiny_file), "--logger", "neptune"]) == 2
