@@ -81,7 +81,7 @@ def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
 
 def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
-    from offline_rl_bench.data.registry import default_task, get_task, load_path, load_task
+    from offline_rl_bench.data.registry import dataset_label, default_task, get_task, load_path, load_task
     from offline_rl_bench.loggers import parse_loggers
     from offline_rl_bench.progress import console, run_progress
     from offline_rl_bench.report.summary import print_summary
@@ -112,7 +112,12 @@ def cmd_run(args) -> int:
         check_name(args.task, "--task")
     if args.dataset:
         ds, env_id = load_path(args.dataset, args.env, clip_actions=args.clip_actions)
-        task_name = args.task or check_name(Path(args.dataset).name.removesuffix(".hdf5"), "the dataset's file name")
+        if args.task:
+            task_name, task_why = args.task, "--task"
+        else:
+            task_name, task_why = dataset_label(ds, args.dataset)
+            check_name(task_name, "the dataset's name")
+        ds.meta["task_from"] = task_why
     else:
         task = get_task(args.task or default_task())
         ds = load_task(task, progress=not args.no_progress, clip_actions=args.clip_actions)

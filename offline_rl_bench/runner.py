@@ -94,7 +94,7 @@ def resolve_device(device: str) -> torch.device:
 def dataset_provenance(ds: Dataset) -> dict:
     return {"path": ds.source, "sha256": file_sha256(ds.source) if Path(ds.source).exists() else None,
             "kind": ds.kind, **ds.summary(), "dropped_transitions": ds.meta.get("dropped_transitions", 0),
-            "clipped_actions": ds.meta.get("clipped_actions", 0)}
+            "clipped_actions": ds.meta.get("clipped_actions", 0), "task_from": ds.meta.get("task_from", "--task")}
 
 
 class Run:

@@ -13,7 +13,7 @@ TINY = ["--set", "hidden=[16,16]", "--set", "batch_size=32"]
 
 @pytest.fixture
 def data(tmp_path):
-    return write_h5(tmp_path / "hopper_medium-v2.hdf5", synthetic_arrays(n=400))
+    return write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
 
 
 def _argv(data, runs, steps=200, algo="bc", *extra):
@@ -22,7 +22,7 @@ def _argv(data, runs, steps=200, algo="bc", *extra):
 
 
 def _folder(runs, algo="bc"):
-    return runs / "hopper_medium-v2" / algo / "seed0"
+    return runs / "hopper_tiny-v2" / algo / "seed0"
 
 
 def _snapshot(folder):
@@ -138,13 +138,13 @@ def test_report_labels_damaged_folders_and_goes_on(tmp_path, data, capsys):
     runs = tmp_path / "runs"
     for s in ("0", "1", "2"):
         assert main([*_argv(data, runs), "--seeds", s]) == 0
-    base = runs / "hopper_medium-v2" / "bc"
+    base = runs / "hopper_tiny-v2" / "bc"
     lines = (base / "seed0/metrics.jsonl").read_text().splitlines()
     (base / "seed0/metrics.jsonl").write_text("\n".join([lines[0], "[1, 2, 3]", *lines[1:]]) + "\n")
     (base / "seed1/config.json").write_text('{"algo": "bc", "ta')
     assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
     md = (tmp_path / "rep/table.md").read_text()
-    assert "damaged: hopper_medium-v2/bc/seed" in md, md
+    assert "damaged: hopper_tiny-v2/bc/seed" in md, md
     assert "is not a run record" in md or "config.json" in md
     (base / "seed0/metrics.jsonl").write_text("\n".join(lines) + "\n")
     (base / "seed1/config.json").unlink()
@@ -187,7 +187,7 @@ def test_fault_injection_sigkill_at_random_points_then_resume_equals_uninterrupt
     full = time.perf_counter() - t0
     rng = random.Random(0)
     killed = 0
-    metrics = tmp_path / "b/hopper_medium-v2/td3bc/seed0/metrics.jsonl"
+    metrics = tmp_path / "b/hopper_tiny-v2/td3bc/seed0/metrics.jsonl"
 
     def lines() -> int:
         return len(metrics.read_text().splitlines()) if metrics.exists() else 0
@@ -209,8 +209,8 @@ def test_fault_injection_sigkill_at_random_points_then_resume_equals_uninterrupt
     assert killed >= 3  # most attempts really cut the run somewhere
     subprocess.run([*cmd, *argv(tmp_path / "b")], env=env, check=True, capture_output=True)
     strip = lambda rs: [{k: v for k, v in r.items() if k not in ("steps_per_s", "update_steps_per_s")} for r in rs]  # noqa: E731
-    a = read_records(tmp_path / "a/hopper_medium-v2/td3bc/seed0/metrics.jsonl", strict=True)
-    b = read_records(tmp_path / "b/hopper_medium-v2/td3bc/seed0/metrics.jsonl", strict=True)
+    a = read_records(tmp_path / "a/hopper_tiny-v2/td3bc/seed0/metrics.jsonl", strict=True)
+    b = read_records(tmp_path / "b/hopper_tiny-v2/td3bc/seed0/metrics.jsonl", strict=True)
     assert strip(a) == strip(b)
     assert [r["step"] for r in b if r["type"] == "eval"] == list(range(100, 1501, 100))
 
@@ -240,10 +240,10 @@ def test_datasets_are_validated_to_their_meaning(tmp_path, capsys, change, messa
         arr = {k: v[:1] for k, v in arr.items()}
     elif change == "empty_no_next":
         arr = {k: v[:0] for k, v in arr.items() if k != "next_observations"}
-    path = write_h5(tmp_path / "hopper_medium-v2.hdf5", arr)
+    path = write_h5(tmp_path / "hopper_tiny-v2.hdf5", arr)
     assert main(_argv(path, tmp_path / "runs")) == 2
     err = capsys.readouterr().err
-    assert message in err and "hopper_medium-v2.hdf5" in err, err
+    assert message in err and "hopper_tiny-v2.hdf5" in err, err
     assert not (tmp_path / "runs").exists()
 
 
@@ -251,7 +251,7 @@ def test_clip_actions_clips_and_says_how_many(tmp_path, capsys):
     arr = synthetic_arrays(n=300)
     arr["actions"][7, 1] = 5.0
     arr["actions"][9, 0] = -3.0
-    path = write_h5(tmp_path / "hopper_medium-v2.hdf5", arr)
+    path = write_h5(tmp_path / "hopper_tiny-v2.hdf5", arr)
     assert main([*_argv(path, tmp_path / "runs", 100), "--clip-actions"]) == 0
     assert "2 action values outside the env's action space were clipped" in capsys.readouterr().err
     cfg = json.loads((_folder(tmp_path / "runs") / "config.json").read_text())
@@ -261,7 +261,7 @@ def test_clip_actions_clips_and_says_how_many(tmp_path, capsys):
 def test_a_huge_declared_shape_is_refused_before_reading(tmp_path, capsys):
     import h5py
 
-    path = tmp_path / "hopper_medium-v2.hdf5"
+    path = tmp_path / "hopper_tiny-v2.hdf5"
     with h5py.File(path, "w") as f:
         for k, shape in (("observations", (10**9, 11)), ("actions", (10**9, 3)), ("rewards", (10**9,)),
                          ("terminals", (10**9,)), ("timeouts", (10**9,))):

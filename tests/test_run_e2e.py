@@ -16,7 +16,7 @@ TINY = ["--set", "hidden=[32,32]", "--set", "batch_size=32"]
 
 @pytest.fixture
 def tiny_file(tmp_path):
-    return write_h5(tmp_path / "hopper_medium-v2.hdf5", synthetic_arrays(n=400))
+    return write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
 
 
 def test_bench_run_prints_table_and_writes_run_folder(tmp_path, tiny_file, capsys):
@@ -26,8 +26,8 @@ def test_bench_run_prints_table_and_writes_run_folder(tmp_path, tiny_file, capsy
                "--no-progress", *TINY])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "final D4RL-normalised scores" in out and "td3bc" in out and "hopper_medium-v2" in out
-    folder = runs / "hopper_medium-v2" / "td3bc" / "seed1"
+    assert "final D4RL-normalised scores" in out and "td3bc" in out and "hopper_tiny-v2" in out
+    folder = runs / "hopper_tiny-v2" / "td3bc" / "seed1"
     cfg = json.loads((folder / "config.json").read_text())
     assert cfg["dataset"]["sha256"] and len(cfg["dataset"]["sha256"]) == 64
     assert cfg["dataset"]["path"] == str(tiny_file) and cfg["env_id"] == "Hopper-v4"
@@ -143,7 +143,7 @@ def test_every_algorithm_runs_end_to_end_and_logs_the_property_metrics(tmp_path,
     out = capsys.readouterr().out
     for a in algos:
         assert f" {a} " in out
-        recs = read_records(tmp_path / f"runs/hopper_medium-v2/{a}/seed0/metrics.jsonl")
+        recs = read_records(tmp_path / f"runs/hopper_tiny-v2/{a}/seed0/metrics.jsonl")
         main_train = [r for r in recs if r["type"] == "train" and r["phase"] == "main"]
         evals = [r for r in recs if r["type"] == "eval"]
         assert [e["step"] for e in evals] == [50, 100]
@@ -151,10 +151,10 @@ def test_every_algorithm_runs_end_to_end_and_logs_the_property_metrics(tmp_path,
         assert "policy/action_dist" in main_train[-1]
         if a in ("cql", "brs", "pbrs"):  # the Figure 1 metrics, same keys for every SAC-based algorithm
             assert {"shift/mean", "shift/std", "q/value_gap"} <= main_train[-1].keys()
-    pre = [r for r in read_records(tmp_path / "runs/hopper_medium-v2/pbrs/seed0/metrics.jsonl")
+    pre = [r for r in read_records(tmp_path / "runs/hopper_tiny-v2/pbrs/seed0/metrics.jsonl")
            if r.get("phase") == "pretrain"]
     assert pre and "behavior/nll" in pre[-1]  # smoke preset: 50 behaviour-pretraining updates
-    cfg = json.loads((tmp_path / "runs/hopper_medium-v2/pbrs/seed0/config.json").read_text())
+    cfg = json.loads((tmp_path / "runs/hopper_tiny-v2/pbrs/seed0/config.json").read_text())
     assert cfg["hparams"]["pretrain_steps"] == 50 and cfg["hparam_sources"]["pretrain_steps"] == "preset smoke"
 
 
@@ -165,7 +165,7 @@ def test_sweep_makes_one_labelled_run_per_value_and_report(tmp_path, tiny_file, 
                "--no-progress", "--report", *TINY, "--set", "pretrain_steps=5", "--set", "n_ood_actions=2"])
     assert rc == 0
     for v in ("0.3", "0.9"):
-        cfg = json.loads((tmp_path / f"runs/hopper_medium-v2/pbrs-c{v}/seed0/config.json").read_text())
+        cfg = json.loads((tmp_path / f"runs/hopper_tiny-v2/pbrs-c{v}/seed0/config.json").read_text())
         assert cfg["hparams"]["c"] == float(v) and cfg["label"] == f"pbrs c={v}"
     assert (tmp_path / "reports/runs/figure2.png").exists()
     assert main(["run", "--algo", "bc", "--sweep", "c=1", "--dataset", str(tiny_file)]) == 2
@@ -180,15 +180,15 @@ def test_jobs_runs_the_grid_in_processes_and_a_dying_cell_stops_nothing(tmp_path
             "--set", "td3bc.alpha=3.0", *TINY]
     assert main(argv) == 0
     out = capsys.readouterr()
-    assert "bc hopper_medium-v2 s0: score" in out.err and "td3bc hopper_medium-v2 s0: score" in out.err
+    assert "bc hopper_tiny-v2 s0: score" in out.err and "td3bc hopper_tiny-v2 s0: score" in out.err
     assert "td3bc" in out.out  # the final table
-    cfg = json.loads((runs / "hopper_medium-v2/td3bc/seed0/config.json").read_text())
+    cfg = json.loads((runs / "hopper_tiny-v2/td3bc/seed0/config.json").read_text())
     assert cfg["hparams"]["alpha"] == 3.0 and cfg["hparams"]["hidden"] == [32, 32] and cfg["steps"] == 100
-    assert (runs / "logs/hopper_medium-v2.td3bc.seed0.log").exists()
+    assert (runs / "logs/hopper_tiny-v2.td3bc.seed0.log").exists()
     # A cell whose process fails does not stop the others; its status says so.
     good = Cell("good", ["run", "--algo", "bc", "--dataset", str(tiny_file), "--steps", "50", "--eval-every", "50",
                          "--eval-episodes", "1", "--runs-dir", str(tmp_path / "r2"), "--no-progress", *TINY],
-                tmp_path / "r2/hopper_medium-v2/bc/seed0", tmp_path / "r2/logs/good.log")
+                tmp_path / "r2/hopper_tiny-v2/bc/seed0", tmp_path / "r2/logs/good.log")
     bad = Cell("bad", ["run", "--algo", "bc", "--dataset", str(tmp_path / "missing.hdf5")], tmp_path / "nowhere",
                tmp_path / "r2/logs/bad.log")
     lines = []
@@ -216,7 +216,7 @@ def test_tensorboard_and_offline_wandb_loggers(tmp_path, tiny_file, monkeypatch)
     assert main(["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--steps", "200", "--eval-every", "100",
                  "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress",
                  "--logger", "tensorboard,wandb", *TINY]) == 0
-    folder = runs / "hopper_medium-v2/td3bc/seed0"
+    folder = runs / "hopper_tiny-v2/td3bc/seed0"
     ea = EventAccumulator(str(folder / "tensorboard"))
     ea.Reload()
     tags = set(ea.Tags()["scalars"])
@@ -224,6 +224,31 @@ def test_tensorboard_and_offline_wandb_loggers(tmp_path, tiny_file, monkeypatch)
     assert [e.step for e in ea.Scalars("eval/score")] == [100, 200]
     assert list((folder / "wandb").glob("offline-run-*/*.wandb"))
     rec = read_records(folder / "metrics.jsonl")[0]  # every record names its run
-    assert (rec["algo"], rec["task"], rec["seed"], rec["run"]) == ("td3bc", "hopper_medium-v2", 0,
-                                                                   "hopper_medium-v2/td3bc/seed0")
+    assert (rec["algo"], rec["task"], rec["seed"], rec["run"]) == ("td3bc", "hopper_tiny-v2", 0,
+                                                                   "hopper_tiny-v2/td3bc/seed0")
     assert main(["run", "--algo", "bc", "--dataset", str(tiny_file), "--logger", "neptune"]) == 2
+
+
+def test_dataset_names_registry_task_and_minari_namespace(tmp_path, isolated_paths, capsys):
+    from offline_rl_bench.data.registry import dataset_label, load_path
+
+    f = write_h5(tmp_path / "hopper_medium-v2.hdf5", synthetic_arrays(n=400))
+    ds, _ = load_path(f)
+    assert dataset_label(ds, f) == ("hopper-medium-v2", "the file name hopper_medium-v2.hdf5 is registry task "
+                                                        "hopper-medium-v2's")
+    runs = tmp_path / "runs"
+    assert main(["run", "--algo", "bc", "--dataset", str(f), "--steps", "100", "--eval-every", "100",
+                 "--eval-episodes", "1", "--runs-dir", str(runs), "--no-progress", *TINY]) == 0
+    cfg = json.loads((runs / "hopper-medium-v2/bc/seed0/config.json").read_text())
+    assert cfg["task"] == "hopper-medium-v2" and "registry task" in cfg["dataset"]["task_from"]
+    g = write_h5(tmp_path / "my_data.hdf5", synthetic_arrays(n=400), env_id="Hopper-v4")
+    assert dataset_label(load_path(g)[0], g)[0] == "my_data"
+    from tests.conftest import write_minari
+
+    for env in ("hopper", "walker2d"):
+        write_minari(isolated_paths / "minari", f"mujoco/{env}/medium-v0", synthetic_arrays(
+            n=200, obs_dim=11 if env == "hopper" else 17, act_dim=3 if env == "hopper" else 6),
+            env_id="Hopper-v4" if env == "hopper" else "Walker2d-v4")
+    labels = {dataset_label(load_path(f"mujoco/{e}/medium-v0")[0], f"mujoco/{e}/medium-v0")[0]
+              for e in ("hopper", "walker2d")}
+    assert labels == {"mujoco-hopper-medium-v0", "mujoco-walker2d-medium-v0"}

@@ -26,11 +26,11 @@ def test_run_checkpoint_with_code_is_refused(tmp_path):
     from offline_rl_bench.cli import main
     from tests.conftest import synthetic_arrays, write_h5
 
-    data = write_h5(tmp_path / "hopper_medium-v2.hdf5", synthetic_arrays(n=300))
+    data = write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=300))
     argv = ["run", "--algo", "bc", "--dataset", str(data), "--steps", "100", "--eval-every", "100",
             "--eval-episodes", "1", "--runs-dir", str(tmp_path / "runs"), "--no-progress", "--set", "hidden=[16]"]
     assert main(argv) == 0
-    ckpt = tmp_path / "runs/hopper_medium-v2/bc/seed0/checkpoint.pt"
+    ckpt = tmp_path / "runs/hopper_tiny-v2/bc/seed0/checkpoint.pt"
     marker = tmp_path / "pwned"
     _craft(ckpt, marker)
     assert main([*argv[:6], "200", *argv[7:]]) == 2  # resume to 200 steps: reads the checkpoint

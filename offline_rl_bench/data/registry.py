@@ -165,3 +165,23 @@ def load_path(path: str | Path, env: str | None = None, clip_actions: bool = Fal
 def ref_scores_for(env_id: str) -> tuple[float, float] | None:
     fam = family_of(env_id)
     return ref_scores().get(fam) if fam else None
+
+
+def dataset_label(ds: Dataset, given: str | Path) -> tuple[str, str]:
+    """The task name a ``--dataset`` is reported under, and why:
+
+    - a Minari dataset: its id with the namespace kept (``mujoco/hopper/medium-v0`` ->
+      ``mujoco-hopper-medium-v0``), so that two envs' ``medium-v0`` do not share a label;
+    - a file named as a registry task's (``hopper_medium-v2.hdf5``, ``hopper_medium-replica.hdf5``):
+      that task, so its per-task settings and published columns apply (its sizes and env were
+      already checked against the task's env);
+    - otherwise the file's name."""
+    if ds.kind == "minari" and ds.meta.get("dataset_id"):
+        return str(ds.meta["dataset_id"]).replace("/", "-"), f"Minari id {ds.meta['dataset_id']}"
+    name = Path(given).name.removesuffix(".hdf5")
+    for t in all_tasks():
+        if t.path.name.removesuffix(".hdf5") == name and (t.kind == "replica") == (ds.kind == "replica"):
+            if ds.env_id and family_of(ds.env_id) != t.env:
+                break
+            return t.id, f"the file name {Path(given).name} is registry task {t.id}'s"
+    return name, "the file's name"
