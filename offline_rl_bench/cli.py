@@ -408,6 +408,19 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from offline_rl_bench.report.export import export
+    from offline_rl_bench.report.runs import load_runs
+
+    runs = load_runs(args.runs)
+    if not runs:
+        raise ConfigError(f"no run folders under {', '.join(args.runs)}")
+    out = Path(args.out or f"runs.{args.format}")
+    export(runs, out, args.format)
+    print(f"wrote {out}: one row per (task, algorithm, seed, evaluation step) of {len(runs)} run(s)")
+    return 0
+
+
 def cmd_verify(args) -> int:
     if args.claim == "cql-brs":
         from offline_rl_bench.verify.cql_brs import main as verify_cql_brs
@@ -466,6 +479,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("runs", nargs="+", help="run directories (searched recursively for config.json)")
     rp.add_argument("--out", help="output folder (default: reports/<name of the first runs dir>)")
     rp.set_defaults(func=cmd_report)
+
+    ex = sub.add_parser("export", help="every evaluation of run folders as one long table (csv or parquet)")
+    ex.add_argument("runs", nargs="+", help="run directories (searched recursively)")
+    ex.add_argument("--format", default="csv", choices=["csv", "parquet"])
+    ex.add_argument("--out", help="output file (default: runs.csv / runs.parquet)")
+    ex.set_defaults(func=cmd_export)
 
     v = sub.add_parser("verify", help="check the PBRS paper's claims numerically (exit 1 if a check fails)")
     v.add_argument("claim", choices=["cql-brs", "theorem1"],

@@ -264,7 +264,7 @@ class Run:
                 n = agent.num_updates
                 main_step = n - cfg.pretrain_steps
                 pre = main_step <= 0
-                if n % p.log_every == 0 or (pre and main_step == 0):
+                if n % p.log_every == 0 or (pre and main_step == 0) or n == total:  # always a record at the end
                     values = {k: float(v) for k, v in metrics.items()}  # the one host sync, at log points
                     now = time.perf_counter()
                     rate = (n - n0) / max(now - t0, 1e-9)

@@ -124,3 +124,24 @@ def test_prob_improvement_from_report(runs, tmp_path):
     assert p == pytest.approx(0.75) and lo <= p <= hi
     assert not math.isnan(res["aggregates"]["pbrs"]["IQM"][0])
     assert np.isclose(res["aggregates"]["cql"]["Mean"][0], 60.0)
+
+
+def test_per_seed_scores_and_long_export(tmp_path, capsys):
+    import csv
+
+    import pandas as pd
+
+    from offline_rl_bench.cli import main
+
+    root = tmp_path / "runs"
+    for seed, base in ((0, 10.0), (1, 20.0)):
+        write_run(root, "hopper-medium-v2", "cql", seed, [base, base + 2, base + 4])
+    assert main(["report", str(root), "--out", str(tmp_path / "rep")]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "rep/scores.csv")))
+    assert [(r["algo"], r["seed"], float(r["final_score"])) for r in rows] == [("cql", "0", 12.0), ("cql", "1", 22.0)]
+    assert main(["export", str(root), "--format", "parquet", "--out", str(tmp_path / "x.parquet")]) == 0
+    df = pd.read_parquet(tmp_path / "x.parquet")
+    assert len(df) == 6 and set(df.columns) >= {"task", "algo", "seed", "step", "score"}
+    assert df[df.seed == 1].score.tolist() == [20.0, 22.0, 24.0]
+    assert main(["export", str(root), "--out", str(tmp_path / "x.csv")]) == 0
+    assert len(list(csv.DictReader(open(tmp_path / "x.csv")))) == 6

@@ -10,6 +10,7 @@ import numpy as np
 
 from offline_rl_bench.errors import BenchError
 from offline_rl_bench.report import plots, stats
+from offline_rl_bench.report.export import final_scores_rows, write_csv
 from offline_rl_bench.report.runs import load_runs, protocol_label
 from offline_rl_bench.report.table import (
     build_table,
@@ -41,6 +42,7 @@ def build_report(roots: list[str], out: str | Path) -> dict:
     main_runs = [r for r in runs if " " not in r.algo]  # sweeps ("pbrs c=0.3") go to Figure 2 only
     tab = build_table(main_runs)
     write_tables(tab, out)
+    write_csv(final_scores_rows(runs), out / "scores.csv")
     figures = []
     if plots.learning_curves(main_runs, out / "learning_curves.png"):
         figures.append(("learning_curves.png", "Learning curves: D4RL-normalised score against gradient steps, "

@@ -1,0 +1,68 @@
+"""Run records in the shapes other tools read.
+
+- ``scores.csv`` (written by ``bench report``): one row per (task, algorithm, seed) with the
+  seed's final score, the input of rliable's runs x tasks matrices.
+- ``bench export RUNS... --format csv|parquet --out FILE``: long format, one row per (task,
+  algorithm, seed, evaluation step), for pandas or rliable without a join.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.report.runs import RunData
+
+EVAL_COLUMNS = ("task", "algo", "label", "seed", "step", "update", "score", "score_own", "return", "return_std",
+                "episodes", "preset", "dataset_kind", "run")
+
+
+def final_scores_rows(runs: list[RunData]) -> list[dict]:
+    rows = []
+    for r in runs:
+        rows.append({"task": r.task, "algo": r.config.get("algo", r.algo), "label": r.algo, "seed": r.seed,
+                     "status": r.status if not r.damage else f"damaged: {r.damage}",
+                     "final_score": r.final(), "final_score_own": r.final("score_own_mean"),
+                     "final_return": r.final("return_mean"), "steps": r.steps_done, "target_steps": r.target_steps,
+                     "evaluations": len(r.evals), "preset": r.preset, "dataset_kind": r.kind})
+    return rows
+
+
+def eval_rows(runs: list[RunData]) -> list[dict]:
+    rows = []
+    for r in runs:
+        for e in r.evals:
+            rows.append({"task": r.task, "algo": r.config.get("algo", r.algo), "label": r.algo, "seed": r.seed,
+                         "step": e["step"], "update": e.get("update"), "score": e.get("score_mean"),
+                         "score_own": e.get("score_own_mean"), "return": e.get("return_mean"),
+                         "return_std": e.get("return_std"), "episodes": len(e.get("returns", [])),
+                         "preset": r.preset, "dataset_kind": r.kind, "run": "/".join(r.path.parts[-3:])})
+    return rows
+
+
+def write_csv(rows: list[dict], path: Path, columns=None) -> Path:
+    columns = list(columns or (rows[0].keys() if rows else []))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns)
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in columns})
+    return path
+
+
+def export(runs: list[RunData], out: Path, fmt: str) -> Path:
+    rows = eval_rows(runs)
+    if fmt == "csv":
+        return write_csv(rows, out, EVAL_COLUMNS)
+    if fmt == "parquet":
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ConfigError('--format parquet needs pandas and pyarrow: pip install -e ".[export]"') from None
+        try:
+            pd.DataFrame(rows, columns=list(EVAL_COLUMNS)).to_parquet(out, index=False)
+        except ImportError as e:
+            raise ConfigError(f'--format parquet: {e}; pip install -e ".[export]"') from None
+        return out
+    raise ConfigError(f"--format {fmt}: choose csv or parquet")
