@@ -242,8 +242,9 @@ def cmd_list(args) -> int:
     from offline_rl_bench.data.policies import how_made
     from offline_rl_bench.data.registry import all_tasks, default_task
     from offline_rl_bench.paths import cache_dir, d4rl_dir
+    from offline_rl_bench.progress import summary_line, table_width
 
-    out = Console(width=None if sys.stdout.isatty() else 120)
+    out = Console(width=table_width())
     if args.fields:
         t = Table(title=f"{args.fields} hyperparameters (algorithms/{args.fields}.toml)")
         for col in ("field", "type", "meaning"):
@@ -258,7 +259,7 @@ def cmd_list(args) -> int:
     t.add_column("summary")
     for name, cls in ALGORITHMS.items():
         base = next((b.name for b in cls.__mro__[1:] if getattr(b, "name", "") in ("sac", "td3")), "-")
-        t.add_row(name, base if name not in ("sac", "td3") else "(is the backbone)", (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0])
+        t.add_row(name, base if name not in ("sac", "td3") else "(is the backbone)", summary_line(sys.modules[cls.__module__].__doc__))
     out.print(t)
     t = Table(title=f"tasks (default: {default_task()})")
     t.add_column("task", no_wrap=True)

@@ -17,6 +17,23 @@ from rich.text import Text
 console = Console(stderr=True)
 
 
+def table_width() -> int | None:
+    """Width for printed tables: ``$COLUMNS`` when set, the terminal's on a terminal, else 120."""
+    import os
+    import sys
+
+    cols = os.environ.get("COLUMNS", "")
+    if cols.isdigit() and int(cols) > 20:
+        return int(cols)
+    return None if sys.stdout.isatty() else 120
+
+
+def summary_line(doc: str | None) -> str:
+    """A module docstring's first paragraph, whole, on one line."""
+    para = (doc or "").strip().split("\n\n")[0]
+    return " ".join(para.split())
+
+
 class RateColumn(ProgressColumn):
     """Steps per second, measured by rich over its recent window."""
 

@@ -252,3 +252,14 @@ def test_dataset_names_registry_task_and_minari_namespace(tmp_path, isolated_pat
     labels = {dataset_label(load_path(f"mujoco/{e}/medium-v0")[0], f"mujoco/{e}/medium-v0")[0]
               for e in ("hopper", "walker2d")}
     assert labels == {"mujoco-hopper-medium-v0", "mujoco-walker2d-medium-v0"}
+
+
+def test_bench_list_gives_whole_summaries_and_fits_columns(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "400")
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "one changed hook, the critic regulariser." in out  # the first paragraph, not its first line
+    assert "hopper-medium-replica" in out and "made on use" in out
+    monkeypatch.setenv("COLUMNS", "90")
+    assert main(["list"]) == 0
+    assert max(len(x) for x in capsys.readouterr().out.splitlines()) <= 90

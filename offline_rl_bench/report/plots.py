@@ -71,7 +71,7 @@ def learning_curves(runs: list[RunData], path: Path) -> bool:
                title="algorithm")
     fig.suptitle(f"Learning curves: mean ± std over seeds ({protocol_label(runs)})", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    _save(fig, path, bbox_inches="tight")
     plt.close(fig)
     return True
 
@@ -83,9 +83,20 @@ def _color(algo: str) -> str:
     return f"C{ALGO_ORDER.index(base) % 10}" if base in ALGO_ORDER else "C9"
 
 
+def _save(fig, path: Path, **kw) -> None:
+    """PNG at 300 dpi and a PDF beside it, for papers."""
+    fig.savefig(path, dpi=300, **kw)
+    fig.savefig(path.with_suffix(".pdf"), **kw)
+
+
 def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs") -> bool:
     """PBRS paper Figure 1: shift b_k(s) mean and std (top), action-distance histograms (middle),
-    value gap between in-distribution and OOD actions (bottom), CQL vs PBRS, one column per task."""
+    value gap between in-distribution and OOD actions (bottom), CQL vs PBRS, one column per task.
+
+    The shift is drawn as the equivalent shift of the Bellman target in reward units, the
+    convention of ``bench verify theorem1`` too: PBRS's b_k(s) as it is added to the target, and
+    CQL's constant alpha/2 (in the backbone's mean((Q - y)^2) loss CQL(alpha) is BRS with
+    b = alpha/2; in the paper's 1/2-squared-error form it is b = alpha)."""
     plt = _plt()
     groups = defaultdict(lambda: defaultdict(list))
     for r in runs:
@@ -99,34 +110,39 @@ def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs") ->
     for j, task in enumerate(tasks):
         for algo in (a, b):
             rs = groups[task][algo]
-            for i, (key, ylabel) in enumerate((("shift/mean", "mean of b_k(s)"), ("shift/std", "std of b_k(s)"))):
-                x, m, s = _series(rs, key, "train")
+            alpha = rs[0].config.get("hparams", {}).get("cql_alpha")
+            name = f"{algo} ($\\alpha$ = {alpha:g}: $b = \\alpha/2$)" if algo == a and alpha is not None else algo
+            n = f", n = {len(rs)}"
+            for i, (key, ylabel) in enumerate((("shift/mean", r"mean of $b_k(s)$ (reward units)"),
+                                               ("shift/std", r"std of $b_k(s)$ over states"))):
+                x, m, sd = _series(rs, key, "train")
                 if len(x):
-                    axes[i, j].plot(x, m, color=colors[algo], label=algo)
-                    axes[i, j].fill_between(x, m - s, m + s, color=colors[algo], alpha=0.2)
+                    axes[i, j].plot(x, m, color=colors[algo], label=name + n)
+                    axes[i, j].fill_between(x, m - sd, m + sd, color=colors[algo], alpha=0.2)
                 axes[i, j].set_ylabel(ylabel)
             d = np.concatenate([r.evals[-1].get("action_dist_sample", []) for r in rs if r.evals])
             if len(d):
-                axes[2, j].hist(d, bins=40, alpha=0.55, color=colors[algo], label=f"{algo} (last evaluation)",
-                                density=True)
-            x, m, s = _series(rs, "q/value_gap", "train")
+                axes[2, j].hist(d, bins=40, histtype="step", lw=1.5, color=colors[algo], density=True,
+                                label=f"{algo} (last evaluation{n})")
+            x, m, sd = _series(rs, "q/value_gap", "train")
             if len(x):
-                axes[3, j].plot(x, m, color=colors[algo], label=algo)
-                axes[3, j].fill_between(x, m - s, m + s, color=colors[algo], alpha=0.2)
+                axes[3, j].plot(x, m, color=colors[algo], label=algo + n)
+                axes[3, j].fill_between(x, m - sd, m + sd, color=colors[algo], alpha=0.2)
+        axes[3, j].axhline(0.0, color="k", lw=0.8)
         axes[0, j].set_title(task, fontsize=10)
-        axes[2, j].set_xlabel("||a_hat - a||^2, a_hat ~ pi(.|s), (s, a) ~ D")
+        axes[2, j].set_xlabel(r"$\|\hat a - a\|^2$, $\hat a \sim \pi(\cdot|s)$, $(s, a) \sim D$")
         axes[2, j].set_ylabel("density")
-        axes[3, j].set_ylabel("E[Q(s,a) - E Q(s,a_ood)]")
+        axes[3, j].set_ylabel(r"$E[Q(s,a) - E_{a_{ood}} Q(s,a_{ood})]$")
         for i in (0, 1, 3):
             axes[i, j].set_xlabel("gradient steps")
         for ax in axes[:, j]:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best")
     used = [r for r in runs if r.algo in (a, b) and r.task in tasks]
-    fig.suptitle(f"Figure 1: CQL vs PBRS ({protocol_label(used)})\nrows: shift mean, shift std (CQL: its constant "
-                 f"alpha/2), action distance, value gap", fontsize=11)
+    fig.suptitle(f"Figure 1: CQL vs PBRS ({protocol_label(used)})\nrows: target shift mean and std, action distance, "
+                 f"value gap (a_ood half uniform, half from pi)", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
     return True
 
@@ -179,8 +195,7 @@ def figure2(runs: list[RunData], path: Path, algo: str = "pbrs", param: str = "c
     ax.legend(title=param, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=150, bbox_inches="tight")
-    fig.savefig(path.with_suffix(".pdf"), bbox_inches="tight")
+    _save(fig, path, bbox_inches="tight")
     plt.close(fig)
     return True
 
@@ -206,7 +221,7 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
     fig.suptitle("Aggregates over all tasks and seeds, 95% stratified-bootstrap CIs" + (f" ({label})" if label else ""),
                  fontsize=11)
     fig.tight_layout()
-    fig.savefig(path_bars, dpi=110)
+    _save(fig, path_bars)
     plt.close(fig)
     allv = np.concatenate([np.concatenate(list(v.values())) for v in per_algo.values()])
     pad = max(1.0, 0.05 * float(allv.max() - allv.min()))
@@ -214,12 +229,12 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
     fig, ax = plt.subplots(figsize=(6, 4))
     for a in algos:
         ax.plot(taus, stats.performance_profile(per_algo[a], taus), label=a, color=_color(a))
-    ax.set_xlabel("D4RL-normalised score tau")
-    ax.set_ylabel("fraction of runs with score > tau")
+    ax.set_xlabel(r"D4RL-normalised score $\tau$")
+    ax.set_ylabel(r"fraction of runs with score $> \tau$")
     ax.set_title("Performance profile (all tasks and seeds)" + (f"\n{label}" if label else ""), fontsize=11)
     ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path_profile, dpi=110)
+    _save(fig, path_profile)
     plt.close(fig)
     return res

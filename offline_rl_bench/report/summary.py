@@ -3,12 +3,13 @@ seeds, where a seed's score is the mean of its last 10 evaluations (PBRS paper s
 
 from __future__ import annotations
 
-import sys
 from collections import defaultdict
 
 import numpy as np
 from rich.console import Console
 from rich.table import Table
+
+from offline_rl_bench.progress import table_width
 
 
 def aggregate(results: list[dict]) -> list[dict]:
@@ -45,7 +46,7 @@ def print_summary(results: list[dict], protocol, console: Console | None = None)
         steps = f"{r['steps']:,}" + (" *" if r["steps"] < 1_000_000 else "")
         own = ([f"{r['own_mean']:.1f} ± {r['own_std']:.1f}" if r["own_mean"] is not None else "n/a"] if has_own else [])
         t.add_row(r["task"], r["algo"], str(r["seeds"]), steps, score, *own, f"{r['return_mean']:.1f} ± {r['return_std']:.1f}")
-    console = console or Console(width=None if sys.stdout.isatty() else 120)
+    console = console or Console(width=table_width())
     console.print(t)
     if any(r["steps"] < 1_000_000 for r in rows):
         console.print("* fewer steps than the paper's protocol (1M): not comparable to published scores")
