@@ -277,7 +277,7 @@ def cmd_list(args) -> int:
     out.print(t)
     out.print(f"D4RL files are looked for in {d4rl_dir()} (set D4RL_DATASET_DIR), named like "
               f"hopper_medium_replay-v2.hdf5.\nReplicas are generated into {cache_dir() / 'replicas'} "
-              f"(set OFFLINE_RL_BENCH_CACHE).", soft_wrap=True)
+              f"(set OFFLINE_RL_BENCH_CACHE).")
     with open(ALGORITHMS_DIR / "presets.toml", "rb") as f:
         presets = tomllib.load(f)
     t = Table(title="presets (algorithms/presets.toml)")
