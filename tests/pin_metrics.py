@@ -1,0 +1,51 @@
+"""Pinned metrics of a short, seeded sequence of updates for every algorithm (issue "Field":
+refactors keep behaviour unchanged). ``python -m tests.pin_metrics`` rewrites
+``tests/pinned_metrics.json``; do that only for a change meant to alter the numbers, and say so."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from offline_rl_bench.algos import ALGORITHMS
+from offline_rl_bench.core.config import resolve
+
+PINS = Path(__file__).with_name("pinned_metrics.json")
+OBS, ACT = 11, 3
+TINY = {"hidden": [32, 32], "batch_size": 16}
+
+
+def _batch(i: int, n: int = 16) -> dict:
+    g = torch.Generator().manual_seed(1000 + i)
+    return {"obs": torch.randn(n, OBS, generator=g), "act": torch.rand(n, ACT, generator=g) * 2 - 1,
+            "rew": torch.randn(n, generator=g), "next_obs": torch.randn(n, OBS, generator=g),
+            "done": (torch.rand(n, generator=g) < 0.1).float()}
+
+
+def run(name: str, updates: int = 8) -> list[dict]:
+    cls = ALGORITHMS[name]
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", TINY)
+    if cfg.pretrain_steps:
+        cfg.pretrain_steps = 3
+    if getattr(cfg, "bc_warmup_steps", 0):
+        cfg.bc_warmup_steps = 2
+    torch.manual_seed(0)
+    agent = cls(cfg, OBS, ACT)
+    agent.horizon = 10
+    out = []
+    for i in range(updates):
+        m = agent.update(_batch(i))
+        out.append({k: float(v) for k, v in sorted(m.items())})
+    return out
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    PINS.write_text(json.dumps({name: run(name) for name in ALGORITHMS}, indent=1, sort_keys=True))
+    print(f"wrote {PINS}")
+
+
+if __name__ == "__main__":
+    main()
