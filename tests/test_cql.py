@@ -39,8 +39,8 @@ def test_batched_cql_matches_one_forward_per_action_set(monkeypatch, lagrange):
                         lambda *a, **k: (torch.cat([s[0] for s in sets]), torch.cat([s[1] for s in sets])))
     q_data = agent.critic(batch["obs"], batch["act"])
     td = ((q_data - y) ** 2).mean(-1).sum()
-    penalty, _ = agent.critic_regulariser(batch, q_data, None, None)
-    suite = td + penalty
+    extra, _ = agent.critic_regulariser(batch, {}, q_data)
+    suite = td + extra["critic"]
     q1, q2 = _copy_member(agent.critic, 0, hidden), _copy_member(agent.critic, 1, hidden)
     # The Lagrange penalty is alpha alpha' (gap - tau) per critic; log alpha' starts at 1.0 (CORL's
     # Scalar(1.0)), so alpha' = e at the first step.

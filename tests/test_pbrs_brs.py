@@ -82,7 +82,8 @@ def test_pbrs_shift_feeds_the_clipped_kl_to_both_directions(monkeypatch):
     b = batch(n=5)
     kl = torch.tensor([-1.0, 0.0, 2.0, 9.0, 30.0])
     monkeypatch.setattr(agent, "kl_estimate", lambda obs: kl)
-    bp, bm = agent.shift(b)
+    bp, bm, m = agent.shift(b)
+    assert m["shift/kl_mean"] == kl.mean()
     want = torch.tensor([0.3 * math.log1p(math.exp(x)) for x in (0.0, 0.0, 2.0, 9.0, 10.0)])
     torch.testing.assert_close(bp, want)
     torch.testing.assert_close(bm, -want)
@@ -90,7 +91,7 @@ def test_pbrs_shift_feeds_the_clipped_kl_to_both_directions(monkeypatch):
 
 def test_pbrs_shift_takes_no_gradient_and_kl_uses_the_difference_of_logs():
     agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0)
-    bp, _ = agent.shift(batch())
+    bp, _, _ = agent.shift(batch())
     assert not bp.requires_grad
     # The paper's printed ratio of logs would give about 1 for identical policies; the KL gives 0.
     agent.behavior = TanhGaussianActor(OBS, ACT, [32, 32], style=agent.cfg.actor_style)
@@ -131,9 +132,10 @@ def test_brs_target_and_ood_gradient():
     agent = _agent(BRS, BRSConfig, "brs", b_plus=2.0, b_minus=-3.0)
     b = batch()
     torch.manual_seed(1)
-    y = agent.critic_target(b)
+    ctx = agent.prepare(b)
+    y, _ = agent.critic_target(b, ctx)
     torch.manual_seed(1)
-    y0 = super(BRS, agent).critic_target(b)
+    y0, _ = super(BRS, agent).critic_target(b, ctx)
     torch.testing.assert_close(y, y0 + 2.0)  # Eq. 3: r + b+ + gamma Q'
     q = torch.randn(2, 4, 16, requires_grad=True)
     loss = ood_loss(q, q.detach(), -3.0)

@@ -70,17 +70,21 @@ class BRS(SACAgent):
             raise ConfigError(f"{self.name}: ood_actions = '{cfg.ood_actions}' is unknown; choose policy or cql")
         super().__init__(cfg, obs_dim, act_dim)
 
-    def shift(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """(b+, b-) for the batch's states, each (B,): constants for BRS."""
+    def shift(self, batch) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """(b+, b-, metrics) for the batch's states, each (B,): constants for BRS."""
         b = batch["obs"].shape[0]
         ones = torch.ones(b, device=batch["obs"].device)
-        return self.cfg.b_plus * ones, self.cfg.b_minus * ones
+        return self.cfg.b_plus * ones, self.cfg.b_minus * ones, {}
 
-    def critic_target(self, batch):
-        self._b_plus, self._b_minus = self.shift(batch)  # computed once a step, used by both terms
-        return super().critic_target(batch) + self._b_plus  # Eq. 3
+    def prepare(self, batch):
+        b_plus, b_minus, m = self.shift(batch)  # once a step, used by both terms of Eq. 9
+        return {"b_plus": b_plus, "b_minus": b_minus, "shift_metrics": m}
 
-    def critic_regulariser(self, batch, q_data, pi_act, pi_logp):
+    def critic_target(self, batch, ctx):
+        y, m = super().critic_target(batch, ctx)
+        return y + ctx["b_plus"], m  # Eq. 3
+
+    def critic_regulariser(self, batch, ctx, q_data):
         weights = None
         if self.cfg.ood_actions == "cql":  # sec. 4.3: CQL(H)'s proposal and its softmax weights
             a_ood, logp = sample_action_sets(self.actor, batch["obs"], batch["next_obs"], self.cfg.n_ood_actions)
@@ -90,6 +94,7 @@ class BRS(SACAgent):
             with torch.no_grad():
                 a_ood, _ = self.actor(batch["obs"], n=self.cfg.n_ood_actions)  # (K, B, A), a ~ pi
             q_ood = self.critic(batch["obs"], a_ood)  # (E, K, B)
-        loss = ood_loss(q_ood, q_ood.detach(), self._b_minus, weights)  # Eq. 4 in Eq. 9
-        return loss, {"critic/ood_loss": loss, "q/ood_mean": q_ood.mean(),
-                      "shift/mean": self._b_plus.mean(), "shift/std": self._b_plus.std(unbiased=False)}
+        loss = ood_loss(q_ood, q_ood.detach(), ctx["b_minus"], weights)  # Eq. 4 in Eq. 9
+        b_plus = ctx["b_plus"]
+        return {"critic": loss}, {"critic/ood_loss": loss, "q/ood_mean": q_ood.mean(), "shift/mean": b_plus.mean(),
+                                  "shift/std": b_plus.std(unbiased=False), **ctx["shift_metrics"]}

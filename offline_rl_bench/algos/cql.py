@@ -80,23 +80,22 @@ class CQL(SACAgent):
     def extra_owners(self):
         return {"alpha_prime": ([self.log_alpha_prime], self.cfg.alpha_prime_lr)} if self.cfg.lagrange else {}
 
-    def critic_regulariser(self, batch, q_data, pi_act, pi_logp):
+    def critic_regulariser(self, batch, ctx, q_data):
         acts, logp = sample_action_sets(self.actor, batch["obs"], batch["next_obs"], self.cfg.n_actions)
         q_ood = self.critic(batch["obs"], acts)  # (E, 3N, B): one batched pass
         lse = cql_logsumexp(q_ood, logp, self.cfg.temperature)  # (E, B)
         gap = lse.mean(-1) - q_data.mean(-1)  # (E,) E_s[logsumexp] - E_D[Q]
         weight = torch.tensor(self.cfg.cql_alpha, device=gap.device)
+        losses = {}
         if self.cfg.lagrange:
             alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)
             weight = weight * alpha_prime.detach()
             # alpha' ascends on alpha' (penalty - tau): as a loss, its negative (Eq. 30)
-            self._alpha_prime_loss = -(alpha_prime * self.cfg.cql_alpha * (gap.detach() - self.cfg.target_action_gap)).mean()
+            losses["alpha_prime"] = -(alpha_prime * self.cfg.cql_alpha * (gap.detach() - self.cfg.target_action_gap)).mean()
             penalty = (weight * (gap - self.cfg.target_action_gap)).sum()
         else:
             penalty = (weight * gap).sum()
+        losses["critic"] = penalty
         shift = weight / 2  # the equivalent constant shift b+ = -b- in the mean((Q-y)^2) convention
-        return penalty, {"critic/cql_penalty": penalty, "critic/cql_gap": gap.mean(), "cql/alpha": weight,
-                         "q/ood_mean": q_ood.mean(), "shift/mean": shift, "shift/std": torch.zeros_like(shift)}
-
-    def extra_losses(self, batch):
-        return {"alpha_prime": self._alpha_prime_loss} if self.cfg.lagrange else {}
+        return losses, {"critic/cql_penalty": penalty, "critic/cql_gap": gap.mean(), "cql/alpha": weight,
+                        "q/ood_mean": q_ood.mean(), "shift/mean": shift, "shift/std": torch.zeros_like(shift)}

@@ -95,10 +95,5 @@ class PBRS(BRS):
 
     def shift(self, batch):
         kl = self.kl_estimate(batch["obs"])
-        self._kl = kl
         b = adaptive_shift(kl, self.cfg.c, self.cfg.g, self.cfg.kl_clip)  # Eq. 5
-        return b, -b  # Eq. 6
-
-    def critic_regulariser(self, batch, q_data, pi_act, pi_logp):
-        loss, m = super().critic_regulariser(batch, q_data, pi_act, pi_logp)
-        return loss, {**m, "shift/kl_mean": self._kl.mean()}
+        return b, -b, {"shift/kl_mean": kl.mean()}  # Eq. 6

@@ -27,7 +27,7 @@ class TD3BC(TD3Agent):
     name = "td3bc"
     Config = TD3BCConfig
 
-    def actor_objective(self, batch, pi_act):
+    def actor_objective(self, batch, ctx, pi_act):
         q = self.critic(batch["obs"], pi_act, detach_params=True, members=slice(0, 1))[0]  # (B,) Q_1(s, pi(s))
         lmbda = self.cfg.alpha / q.abs().mean().detach()  # Eq. 5
         bc_mse = ((pi_act - batch["act"]) ** 2).mean()

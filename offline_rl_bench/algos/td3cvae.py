@@ -62,16 +62,11 @@ class TD3CVAE(TD3Agent):
     def next_value(self, next_obs, next_act):
         # y = r + gamma (1 - d) [min_i Q'_i(s', a') - b(s', a')]
         b = self.bonus(next_obs, next_act)
-        self._target_bonus = b.mean()
-        return super().next_value(next_obs, next_act) - b
+        v, m = super().next_value(next_obs, next_act)
+        return v - b, {**m, "critic/target_bonus": b.mean()}
 
-    def actor_objective(self, batch, pi_act):
+    def actor_objective(self, batch, ctx, pi_act):
         q = self.critic(batch["obs"], pi_act, detach_params=True, members=slice(0, 1))[0]
         b = self.bonus(batch["obs"], pi_act)
         return -(q - b).mean(), {"actor/q_pi": q.mean(), "actor/bonus": b.mean()}
-
-    def losses(self, batch):
-        losses, metrics = super().losses(batch)
-        metrics["critic/target_bonus"] = self._target_bonus
-        return losses, metrics
 

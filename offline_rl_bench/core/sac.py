@@ -1,12 +1,20 @@
 """Soft Actor-Critic backbone (Haarnoja et al. 2018, arXiv 1812.05905) with strategy hooks.
 
-An offline algorithm on SAC overrides one or more of:
+An offline algorithm on SAC overrides one or more hooks. In a main-phase update they are called
+in this order, each with the step's context ``ctx`` (what :meth:`prepare` returned), and each
+returns its values with its metrics; nothing passes between hooks through attributes:
 
-- :meth:`SACAgent.critic_target`  the Bellman target y for dataset transitions;
-- :meth:`SACAgent.critic_regulariser`  an extra critic loss (CQL's penalty, BRS's OOD term);
-- :meth:`SACAgent.actor_objective`  the actor loss;
-- :meth:`SACAgent.extra_owners` / :meth:`Agent.pretrain_losses`  extra models and their
-  pretraining phase (PBRS's behaviour policy).
+1. :meth:`SACAgent.prepare` ``(batch) -> ctx``: per-step values several hooks need (BRS/PBRS:
+   the shifts b+ and b- of the batch's states);
+2. :meth:`SACAgent.critic_target` ``(batch, ctx) -> (y, metrics)``: the Bellman target of dataset
+   transitions, (B,);
+3. :meth:`SACAgent.critic_regulariser` ``(batch, ctx, q_data) -> (losses by owner, metrics)``: extra
+   losses on the critic's (and other owners') parameters, e.g. ``{"critic": CQL's penalty,
+   "alpha_prime": its Lagrange loss}``;
+4. :meth:`SACAgent.actor_objective` ``(batch, ctx, pi_act, pi_logp) -> (loss, metrics)``.
+
+Extra models are declared with :meth:`SACAgent.extra_owners` and trained in a pretraining phase
+by :meth:`Agent.pretrain_losses` (PBRS's behaviour policy).
 
 A BC warm-up is built in (``bc_warmup_steps``): for the first main-phase updates the actor
 maximises alpha H(pi) + log pi(a|s) on dataset actions instead of the SAC objective, as the CQL
@@ -81,25 +89,29 @@ class SACAgent(Agent):
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp()
 
-    # -- hooks -------------------------------------------------------------------------------
+    # -- hooks (called in this order; see the module docstring) -------------------------------
+    def prepare(self, batch) -> dict:
+        """Per-step values several hooks need; passed to each of them as ``ctx``."""
+        return {}
+
     @torch.no_grad()
-    def critic_target(self, batch) -> torch.Tensor:
+    def critic_target(self, batch, ctx) -> tuple[torch.Tensor, dict]:
         """y = r + gamma (1 - d) [min_i Q'_i(s', a') - alpha log pi(a'|s')], a' ~ pi(s'): (B,)."""
         next_act, next_logp = self.actor(batch["next_obs"])
         q_next = self.critic_targ(batch["next_obs"], next_act).min(0).values
         if self.cfg.backup_entropy:
             q_next = q_next - self.alpha * next_logp
-        return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * q_next
+        return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * q_next, {}
 
-    def critic_regulariser(self, batch, q_data: torch.Tensor, pi_act: torch.Tensor, pi_logp: torch.Tensor):
-        """Extra critic loss (0 for plain SAC) and its metrics. ``q_data``: (E, B)."""
-        return q_data.new_zeros(()), {}
+    def critic_regulariser(self, batch, ctx, q_data: torch.Tensor) -> tuple[dict, dict]:
+        """Extra losses by owner (none for plain SAC) and their metrics. ``q_data``: (E, B)."""
+        return {}, {}
 
     @property
     def in_bc_warmup(self) -> bool:
         return self.num_updates - self.cfg.pretrain_steps < self.cfg.bc_warmup_steps
 
-    def actor_objective(self, batch, pi_act: torch.Tensor, pi_logp: torch.Tensor):
+    def actor_objective(self, batch, ctx, pi_act: torch.Tensor, pi_logp: torch.Tensor):
         """SAC: E[alpha log pi(a|s) - min_i Q_i(s, a)], a ~ pi(s), critic weights detached; during
         the BC warm-up E[alpha log pi(a|s) - log pi(a_data|s)]."""
         if self.in_bc_warmup:
@@ -110,16 +122,18 @@ class SACAgent(Agent):
 
     # -- the update --------------------------------------------------------------------------
     def losses(self, batch):
-        y = self.critic_target(batch)  # (B,) or (E, B)
+        ctx = self.prepare(batch)
+        y, target_m = self.critic_target(batch, ctx)  # (B,)
         q = self.critic(batch["obs"], batch["act"])  # (E, B)
         td = ((q - y) ** 2).mean(-1).sum()  # each critic's mean squared TD error, summed
         pi_act, pi_logp = self.actor(batch["obs"])  # (B, A), (B,)
-        reg, reg_m = self.critic_regulariser(batch, q, pi_act, pi_logp)
-        actor_loss, actor_m = self.actor_objective(batch, pi_act, pi_logp)
-        losses = {"critic": td + reg, "actor": actor_loss}
+        extra, reg_m = self.critic_regulariser(batch, ctx, q)
+        actor_loss, actor_m = self.actor_objective(batch, ctx, pi_act, pi_logp)
+        losses = {"critic": td, "actor": actor_loss}
+        for owner, loss in extra.items():
+            losses[owner] = losses[owner] + loss if owner in losses else loss
         if self.cfg.auto_alpha:
             losses["alpha"] = -(self.log_alpha * (pi_logp.detach() + self.target_entropy)).mean()
-        losses.update(self.extra_losses(batch))
         metrics = {
             "critic/loss": losses["critic"],
             "critic/td_loss": td,
@@ -128,14 +142,11 @@ class SACAgent(Agent):
             "actor/loss": actor_loss,
             "actor/entropy": -pi_logp.mean(),
             "alpha/value": self.alpha,
+            **target_m,
             **reg_m,
             **actor_m,
         }
         return losses, metrics
-
-    def extra_losses(self, batch) -> dict:
-        """Losses of extra models trained alongside the main phase (none by default)."""
-        return {}
 
     def after_step(self) -> None:
         soft_update(self.critic_targ, self.critic, self.cfg.tau)

@@ -1,9 +1,18 @@
 """TD3 backbone (Fujimoto et al. 2018, arXiv 1802.09477) with strategy hooks.
 
-Hooks: :meth:`TD3Agent.critic_target`, :meth:`TD3Agent.actor_objective`, and extra models with a
-pretraining phase, as on the SAC backbone. Critic and (every ``policy_freq`` steps) actor losses
-share one backward pass; the actor's Q term goes through the critic with detached weights.
-Targets are updated on actor steps, as in TD3.
+Hooks, called in this order in a main-phase update, each with the step's context ``ctx``:
+
+1. :meth:`TD3Agent.prepare` ``(batch) -> ctx``;
+2. :meth:`TD3Agent.critic_target` ``(batch, ctx) -> (y, metrics)``, which bootstraps from
+   :meth:`TD3Agent.next_value` ``(next_obs, next_act) -> (value, metrics)`` (TD3-CVAE subtracts
+   its bonus there);
+3. on actor steps only (every ``policy_freq`` updates, :attr:`TD3Agent.is_actor_step`, derived
+   from the update count): :meth:`TD3Agent.actor_objective` ``(batch, ctx, pi_act) -> (loss,
+   metrics)``.
+
+Extra models and their pretraining phase as on the SAC backbone. Critic and actor losses share
+one backward pass; the actor's Q term goes through the critic with detached weights. Targets are
+updated on actor steps, as in TD3.
 """
 
 from __future__ import annotations
@@ -39,7 +48,6 @@ class TD3Agent(Agent):
         self.actor_targ = make_target(self.actor)
         self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics)
         self.critic_targ = make_target(self.critic)
-        self._actor_step = False
 
     def owners(self):
         return {"actor": (list(self.actor.parameters()), self.cfg.actor_lr),
@@ -48,43 +56,49 @@ class TD3Agent(Agent):
     def extra_owners(self) -> dict:
         return {}
 
+    @property
+    def is_actor_step(self) -> bool:
+        """TD3's delayed policy update: the actor (and the targets) step every ``policy_freq``
+        updates, counted from 1."""
+        return (self.num_updates + 1) % self.cfg.policy_freq == 0
+
+    def prepare(self, batch) -> dict:
+        return {}
+
     @torch.no_grad()
-    def critic_target(self, batch) -> torch.Tensor:
+    def critic_target(self, batch, ctx) -> tuple[torch.Tensor, dict]:
         """y = r + gamma (1 - d) V'(s', a'), a' = clip(pi'(s') + clip(eps, -c, c), -1, 1): (B,)."""
         next_act = self.actor_targ(batch["next_obs"])[0]
         noise = (torch.randn_like(next_act) * self.cfg.policy_noise).clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
         next_act = (next_act + noise).clamp(-1.0, 1.0)
-        return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * self.next_value(batch["next_obs"], next_act)
+        v, m = self.next_value(batch["next_obs"], next_act)
+        return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * v, m
 
-    def next_value(self, next_obs, next_act) -> torch.Tensor:
+    def next_value(self, next_obs, next_act) -> tuple[torch.Tensor, dict]:
         """The bootstrapped value of (s', a'): min_i Q'_i(s', a') for TD3."""
-        return self.critic_targ(next_obs, next_act).min(0).values
+        return self.critic_targ(next_obs, next_act).min(0).values, {}
 
-    def actor_objective(self, batch, pi_act: torch.Tensor):
+    def actor_objective(self, batch, ctx, pi_act: torch.Tensor):
         """TD3: -E[Q_1(s, pi(s))], critic weights detached."""
         q_pi = self.critic(batch["obs"], pi_act, detach_params=True, members=slice(0, 1))[0]
         return -q_pi.mean(), {"actor/q_pi": q_pi.mean()}
 
     def losses(self, batch):
-        y = self.critic_target(batch)
+        ctx = self.prepare(batch)
+        y, target_m = self.critic_target(batch, ctx)
         q = self.critic(batch["obs"], batch["act"])  # (E, B)
         td = ((q - y) ** 2).mean(-1).sum()
         losses = {"critic": td}
-        metrics = {"critic/loss": td, "q/data_mean": q.mean(), "q/target_mean": y.mean()}
-        self._actor_step = (self.num_updates + 1) % self.cfg.policy_freq == 0
-        if self._actor_step:
+        metrics = {"critic/loss": td, "q/data_mean": q.mean(), "q/target_mean": y.mean(), **target_m}
+        if self.is_actor_step:
             pi_act = self.actor(batch["obs"])[0]
-            actor_loss, m = self.actor_objective(batch, pi_act)
+            actor_loss, m = self.actor_objective(batch, ctx, pi_act)
             losses["actor"] = actor_loss
             metrics.update({"actor/loss": actor_loss, **m})
-        losses.update(self.extra_losses(batch))
         return losses, metrics
 
-    def extra_losses(self, batch) -> dict:
-        return {}
-
     def after_step(self) -> None:
-        if self._actor_step:
+        if self.is_actor_step:  # after_step runs before the update count moves on
             soft_update(self.critic_targ, self.critic, self.cfg.tau)
             soft_update(self.actor_targ, self.actor, self.cfg.tau)
 
