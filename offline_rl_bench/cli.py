@@ -81,9 +81,10 @@ def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
 
 def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
-    from offline_rl_bench.data.registry import dataset_label, default_task, get_task, load_path, load_task
+    from offline_rl_bench.data.registry import dataset_label, default_task, get_task, load_path
     from offline_rl_bench.loggers import parse_loggers
     from offline_rl_bench.progress import console, run_progress
+    from offline_rl_bench.replicas import load_task
     from offline_rl_bench.report.summary import print_summary
     from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance
     from offline_rl_bench.threads import choose_threads
@@ -239,10 +240,10 @@ def cmd_list(args) -> int:
 
     from offline_rl_bench.algos import ALGORITHMS, get_algo
     from offline_rl_bench.core.config import describe
-    from offline_rl_bench.data.policies import how_made
     from offline_rl_bench.data.registry import all_tasks, default_task
     from offline_rl_bench.paths import cache_dir, d4rl_dir
     from offline_rl_bench.progress import summary_line, table_width
+    from offline_rl_bench.replicas.policies import how_made
 
     out = Console(width=table_width())
     if args.fields:
@@ -290,8 +291,8 @@ def cmd_list(args) -> int:
 
 
 def cmd_data_random(args) -> int:
-    from offline_rl_bench.data.generate import make_random
     from offline_rl_bench.data.registry import env_families
+    from offline_rl_bench.replicas.generate import make_random
 
     env_id = env_families().get(args.env, args.env)
     if args.out:
@@ -317,9 +318,9 @@ def _replica_path(family: str, kind: str, version: str) -> Path:
 
 def _make_one(family: str, args) -> dict:
 
-    from offline_rl_bench.data.make import PRESETS, make_all
-    from offline_rl_bench.data.policies import made_dir
     from offline_rl_bench.data.registry import env_families
+    from offline_rl_bench.replicas.make import PRESETS, make_all
+    from offline_rl_bench.replicas.policies import made_dir
     from offline_rl_bench.threads import choose_threads
 
     choose_threads(1 if args.jobs > 1 and not args.threads else args.threads)
@@ -338,8 +339,8 @@ def _make_one(family: str, args) -> dict:
 
 
 def cmd_data_make(args) -> int:
-    from offline_rl_bench.data.make import PRESETS
     from offline_rl_bench.data.registry import env_families
+    from offline_rl_bench.replicas.make import PRESETS
 
     families = _csv(args.env)
     for f in families:
@@ -368,8 +369,8 @@ def cmd_data_make(args) -> int:
 
 
 def cmd_data_ship(args) -> int:
-    from offline_rl_bench.data.make import ship
-    from offline_rl_bench.data.policies import made_dir
+    from offline_rl_bench.replicas.make import ship
+    from offline_rl_bench.replicas.policies import made_dir
 
     bdir = made_dir(args.env, args.seed)
     if not (bdir / "manifest.json").exists():
@@ -382,7 +383,8 @@ def cmd_data_ship(args) -> int:
 
 def cmd_data_export(args) -> int:
     from offline_rl_bench.data.minari import write_minari
-    from offline_rl_bench.data.registry import get_task, load_path, load_task
+    from offline_rl_bench.data.registry import get_task, load_path
+    from offline_rl_bench.replicas import load_task
 
     if args.dataset:
         ds, env_id = load_path(args.dataset, args.env)

@@ -7,6 +7,8 @@ import json
 import os
 from pathlib import Path
 
+from offline_rl_bench.errors import DatasetError
+
 
 def atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
@@ -33,8 +35,6 @@ def safe_load(path: Path, map_location="cpu"):
     import pickle
 
     import torch
-
-    from offline_rl_bench.errors import DatasetError
 
     try:
         return torch.load(path, map_location=map_location, weights_only=True)

@@ -15,6 +15,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from offline_rl_bench.records import folder_result
+
 
 @dataclass
 class Cell:
@@ -59,8 +61,6 @@ def run_cells(cells: list[Cell], jobs: int, echo=print, poll_s: float = 0.5) -> 
 
 
 def _line(done: int, total: int, cell: Cell, rc: int, wall: float, elapsed: float) -> str:
-    from offline_rl_bench.records import folder_result
-
     head = f"[{done}/{total}] {cell.name}"
     if rc == 3:
         return f"{head}: DIVERGED (non-finite values; the run stopped there); see {cell.log}"

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 
+from offline_rl_bench.errors import ConfigError
+
 
 def choose_threads(requested: int | None) -> tuple[int, str]:
     """(threads, why) and set them in torch."""
@@ -17,8 +19,6 @@ def choose_threads(requested: int | None) -> tuple[int, str]:
 
     if requested is not None:
         if requested < 1:
-            from offline_rl_bench.errors import ConfigError
-
             raise ConfigError(f"--threads {requested}: must be >= 1")
         n, why = requested, "--threads"
     else:

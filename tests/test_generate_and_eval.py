@@ -3,9 +3,10 @@ import numpy as np
 
 from offline_rl_bench.cli import main
 from offline_rl_bench.data.d4rl import read_d4rl
-from offline_rl_bench.data.generate import make_random
-from offline_rl_bench.data.registry import get_task, load_task
+from offline_rl_bench.data.registry import get_task
 from offline_rl_bench.eval import evaluate
+from offline_rl_bench.replicas import load_task
+from offline_rl_bench.replicas.generate import make_random
 
 
 def test_random_replica_is_d4rl_layout_and_deterministic(tmp_path):
@@ -28,13 +29,19 @@ def test_random_replica_is_d4rl_layout_and_deterministic(tmp_path):
 
 
 def test_replica_task_is_generated_on_first_use(isolated_paths, monkeypatch):
-    import offline_rl_bench.data.generate as gen
+    import offline_rl_bench.replicas.generate as gen
 
-    monkeypatch.setattr(gen, "D4RL_SIZE", 800)
+    real = gen.read_manifest
+    monkeypatch.setattr(gen, "read_manifest", lambda pdir: {**real(pdir), "size": 800})  # the shipped hopper's, small
     task = get_task("hopper-random-replica")
     ds = load_task(task, progress=False)
     assert task.path.exists() and str(task.path).startswith(str(isolated_paths / "cache"))
     assert "replica" in task.path.name and len(ds) == 800 and ds.kind == "replica"
+    assert ds.meta["attrs"]["seed"] == real(gen.policy_dir("hopper"))["rollout_seeds"]["random"]
+    # an env without shipped policies still gets its random replica
+    monkeypatch.setattr(gen, "D4RL_SIZE", 600)
+    task = get_task("walker2d-random-replica")
+    assert len(load_task(task, progress=False)) == 600
 
 
 def test_bench_data_random_cli(tmp_path, capsys):

@@ -9,11 +9,11 @@ import pytest
 
 from offline_rl_bench.cli import main
 from offline_rl_bench.data.d4rl import read_d4rl
-from offline_rl_bench.data.generate import card_paths, make_from_policy, make_random, rollout_arrays, uniform_policy
-from offline_rl_bench.data.make import pick_expert, pick_medium
 from offline_rl_bench.data.minari import read_minari
 from offline_rl_bench.data.registry import get_task
 from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.replicas.generate import card_paths, make_from_policy, make_random, rollout_arrays, uniform_policy
+from offline_rl_bench.replicas.make import pick_expert, pick_medium
 
 KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
 
@@ -101,8 +101,8 @@ def test_expert_is_the_final_policy_unless_a_step_is_named():
 def test_medium_replay_is_re_simulated_exactly_from_its_pack(made):
     import h5py
 
-    from offline_rl_bench.data.generate import pack_replay, unpack_replay
     from offline_rl_bench.errors import DatasetError
+    from offline_rl_bench.replicas.generate import pack_replay, unpack_replay
 
     path = made / "replicas" / "hopper_medium_replay-replica.hdf5"
     with h5py.File(path) as f:
@@ -158,7 +158,7 @@ def test_minari_export_round_trip(made, tmp_path, monkeypatch):
 
 
 def test_behaviour_training_resumes_from_its_checkpoint(tmp_path):
-    from offline_rl_bench.data.behavior import train_behavior
+    from offline_rl_bench.replicas.behavior import train_behavior
 
     log = train_behavior("Hopper-v4", tmp_path, steps=400, checkpoint_every=200, start_steps=100,
                          eval_episodes=1, progress=False, overrides={"hidden": [32, 32], "batch_size": 32})

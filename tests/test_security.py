@@ -41,7 +41,7 @@ def test_run_checkpoint_with_code_is_refused(tmp_path):
 def test_policy_and_train_state_with_code_are_refused(tmp_path, loader):
     marker = tmp_path / "pwned"
     if loader == "load_actor":
-        from offline_rl_bench.data.behavior import load_actor
+        from offline_rl_bench.replicas.behavior import load_actor
 
         with pytest.raises(DatasetError, match="refused to load"):
             load_actor(_craft(tmp_path / "medium.pt", marker))
@@ -51,7 +51,7 @@ def test_policy_and_train_state_with_code_are_refused(tmp_path, loader):
         with pytest.raises(DatasetError, match="only weights are loaded, never code"):
             safe_load(_craft(tmp_path / "x.pt", marker))
     else:
-        from offline_rl_bench.data.behavior import train_behavior
+        from offline_rl_bench.replicas.behavior import train_behavior
 
         _craft(tmp_path / "train_state.pt", marker)
         with pytest.raises(DatasetError, match="train_state.pt: refused to load"):

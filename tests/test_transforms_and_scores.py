@@ -2,10 +2,9 @@ import numpy as np
 import pytest
 
 from offline_rl_bench.data.dataset import Dataset
-from offline_rl_bench.data.registry import ref_scores
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError
-from offline_rl_bench.eval.scores import final_score, normalized_score
+from offline_rl_bench.eval.scores import final_score, normalized_score, ref_scores
 from tests.conftest import synthetic_arrays
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from offline_rl_bench.envs import env_dims, make_env
 from offline_rl_bench.errors import DatasetError
 
 ARRAY_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -149,7 +150,6 @@ def as_flags(arr: np.ndarray, key: str, source: str) -> np.ndarray:
 def check_actions(dataset: Dataset, env_id: str, clip: bool = False) -> int:
     """Actions must lie in the env's action space. Out-of-range actions are an error, or, with
     ``clip``, clipped in place; returns how many values were clipped."""
-    from offline_rl_bench.envs import make_env
 
     env = make_env(env_id)
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
@@ -171,7 +171,6 @@ def check_actions(dataset: Dataset, env_id: str, clip: bool = False) -> int:
 
 def check_fits_env(dataset: Dataset, env_id: str) -> None:
     """Raise if the dataset's observation or action size does not match ``env_id``'s spaces."""
-    from offline_rl_bench.envs import env_dims
 
     obs_dim, act_dim = env_dims(env_id)
     if dataset.obs_dim != obs_dim or dataset.act_dim != act_dim:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from offline_rl_bench.data.dataset import Dataset, as_flags
+from offline_rl_bench.envs import make_env
 from offline_rl_bench.errors import DatasetError
 from offline_rl_bench.paths import minari_dir
 
@@ -141,7 +142,6 @@ def write_minari(ds: Dataset, dataset_id: str, root: Path | None = None, env_id:
     import gymnasium as gym
     import h5py
 
-    from offline_rl_bench.envs import make_env
 
     if not re.fullmatch(r"([\w.-]+/)*[\w.-]+-v\d+", dataset_id):
         raise DatasetError(f"Minari id '{dataset_id}' must look like namespace/name-v0")

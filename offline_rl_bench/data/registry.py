@@ -1,9 +1,8 @@
-"""The task registry (``datasets/tasks.toml``) and the one reference-score table
-(``datasets/ref_scores.csv``), plus ``load_dataset`` for a task id or a path."""
+"""The task registry (``datasets/tasks.toml``) and loading a dataset by task id or by path. (The one
+reference-score table, ``datasets/ref_scores.csv``, is read by ``eval/scores.py``.)"""
 
 from __future__ import annotations
 
-import csv
 import functools
 import tomllib
 from dataclasses import dataclass
@@ -20,13 +19,6 @@ from offline_rl_bench.paths import DATASETS_DIR, cache_dir, d4rl_dir
 def _registry() -> dict:
     with open(DATASETS_DIR / "tasks.toml", "rb") as f:
         return tomllib.load(f)
-
-
-@functools.cache
-def ref_scores() -> dict[str, tuple[float, float]]:
-    """env family -> (REF_MIN_SCORE, REF_MAX_SCORE), from D4RL's ``d4rl/infos.py``."""
-    with open(DATASETS_DIR / "ref_scores.csv", newline="") as f:
-        return {r["env"]: (float(r["ref_min_score"]), float(r["ref_max_score"])) for r in csv.DictReader(f)}
 
 
 def default_task() -> str:
@@ -95,16 +87,12 @@ def get_task(task_id: str) -> Task:
     )
 
 
-def load_task(task: Task, generate: bool = True, progress: bool = True, clip_actions: bool = False) -> Dataset:
-    """Read a task's dataset. A missing D4RL file is an error that says where it looked;
-    a missing replica is generated when the suite knows how (``generate``)."""
+def load_task(task: Task, progress: bool = True, clip_actions: bool = False) -> Dataset:
+    """Read a task's dataset file. A missing D4RL file is an error that says where it looked;
+    a missing replica is made by ``offline_rl_bench.replicas.load_task``, which calls this."""
     path = task.path
     if not path.exists():
-        if task.suite == "replica" and generate:
-            from offline_rl_bench.data.generate import make_replica
-
-            make_replica(task, path, progress=progress)
-        elif task.suite == "d4rl":
+        if task.suite == "d4rl":
             raise DatasetError(
                 f"task {task.id}: dataset file not found at {path} "
                 f"(looked in $D4RL_DATASET_DIR, else ~/.d4rl/datasets). D4RL files cannot be "
@@ -113,8 +101,7 @@ def load_task(task: Task, generate: bool = True, progress: bool = True, clip_act
                 f"`bench run --dataset PATH --env {task.gym_id}`, or on a replica made here: "
                 f"`bench run --task {task.env}-random-replica`. No other dataset is substituted."
             )
-        else:
-            raise DatasetError(f"task {task.id}: replica not found at {path}")
+        raise DatasetError(f"task {task.id}: replica not found at {path}")
     ds = read_d4rl(path, kind=task.kind)
     ds.kind = task.kind
     ds.env_id = task.gym_id
@@ -160,13 +147,6 @@ def load_path(path: str | Path, env: str | None = None, clip_actions: bool = Fal
     ds.meta["clipped_actions"] = check_actions(ds, env_id, clip_actions)
     ds.env_id = env_id
     return ds, env_id
-
-
-def ref_scores_for(env_id: str) -> tuple[float, float] | None:
-    fam = family_of(env_id)
-    return ref_scores().get(fam) if fam else None
-
-
 def dataset_label(ds: Dataset, given: str | Path) -> tuple[str, str]:
     """The task name a ``--dataset`` is reported under, and why:
 

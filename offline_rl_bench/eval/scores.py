@@ -3,9 +3,27 @@ reference returns of ``datasets/ref_scores.csv``; and the paper's final score.""
 
 from __future__ import annotations
 
+import csv
+import functools
+
 import numpy as np
 
-from offline_rl_bench.data.registry import ref_scores_for
+from offline_rl_bench.data.registry import family_of
+from offline_rl_bench.paths import DATASETS_DIR
+
+
+@functools.cache
+def ref_scores() -> dict[str, tuple[float, float]]:
+    """env family -> (REF_MIN_SCORE, REF_MAX_SCORE), from D4RL's ``d4rl/infos.py``, kept in the one
+    table ``datasets/ref_scores.csv``."""
+    with open(DATASETS_DIR / "ref_scores.csv", newline="") as f:
+        return {r["env"]: (float(r["ref_min_score"]), float(r["ref_max_score"])) for r in csv.DictReader(f)}
+
+
+def ref_scores_for(env_id: str) -> tuple[float, float] | None:
+    fam = family_of(env_id)
+    return ref_scores().get(fam) if fam else None
+
 
 #: PBRS paper sec. 5.2: "averaged over the final 10 evaluations".
 FINAL_EVALS = 10

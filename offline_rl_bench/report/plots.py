@@ -10,7 +10,7 @@ import numpy as np
 
 from offline_rl_bench.report import stats
 from offline_rl_bench.report.runs import RunData, protocol_label
-from offline_rl_bench.report.table import _algo_key, _task_key
+from offline_rl_bench.report.table import ALGO_ORDER, _algo_key, _task_key
 
 
 def _plt():
@@ -77,8 +77,6 @@ def learning_curves(runs: list[RunData], path: Path) -> bool:
 
 
 def _color(algo: str) -> str:
-    from offline_rl_bench.report.table import ALGO_ORDER
-
     base = algo.split()[0]
     return f"C{ALGO_ORDER.index(base) % 10}" if base in ALGO_ORDER else "C9"
 

@@ -75,8 +75,9 @@ def main() -> int:
     p.add_argument("--d3rlpy-python", required=True, help="python of an environment with d3rlpy 2.8.1")
     p.add_argument("--algos", default="td3bc,iql,cql")
     a = p.parse_args()
-    from offline_rl_bench.data.registry import get_task, load_task
+    from offline_rl_bench.data.registry import get_task
     from offline_rl_bench.records import read_records
+    from offline_rl_bench.replicas import load_task
 
     task = get_task(TASK)
     load_task(task)  # make the replica if it is not there yet

@@ -10,16 +10,19 @@ import platform
 import shutil
 from pathlib import Path
 
+import gymnasium
+import mujoco
 import numpy as np
+import torch
 
-from offline_rl_bench.data.behavior import load_actor, train_behavior
-from offline_rl_bench.data.generate import D4RL_SIZE, card_paths, make_kind, pack_replay
-from offline_rl_bench.data.policies import SHIPPED_FILES, made_dir, read_manifest, shipped_dir
 from offline_rl_bench.data.registry import get_task, replica_targets
 from offline_rl_bench.envs import make_env
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval import evaluate
 from offline_rl_bench.fsutil import atomic_write_json, safe_load
+from offline_rl_bench.replicas.behavior import load_actor, train_behavior
+from offline_rl_bench.replicas.generate import D4RL_SIZE, card_paths, make_kind, pack_replay
+from offline_rl_bench.replicas.policies import SHIPPED_FILES, made_dir, read_manifest, shipped_dir
 
 #: Budgets. `d4rl` is D4RL's (1M SAC steps, 1M transitions per dataset); `small` finishes on a
 #: 2-core CPU in well under an hour and reaches a medium-level policy, not an expert.
@@ -99,10 +102,6 @@ def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_e
         replay["timeouts"][-1] = True  # the replay is cut at the medium checkpoint: an episode cut
     pack = pack_replay(replay, env_seed=seed)
     np.savez_compressed(bdir / "medium_replay.npz", **pack)
-    import gymnasium
-    import mujoco
-    import torch
-
     manifest = {
         "env": family, "env_id": env_id, "size": size,
         "behavior": {"seed": seed, "train_steps": log[-1]["step"], "checkpoint_every": checkpoint_every,

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from offline_rl_bench.errors import DatasetError
 from offline_rl_bench.paths import DATASETS_DIR, cache_dir
 
 #: The files a policy folder ships (``bench data ship``).
@@ -40,8 +41,6 @@ def policy_dir(env: str) -> Path | None:
 
 
 def read_manifest(pdir: Path) -> dict:
-    from offline_rl_bench.errors import DatasetError
-
     path = pdir / "manifest.json"
     try:
         return json.loads(path.read_text())

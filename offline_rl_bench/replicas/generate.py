@@ -15,16 +15,25 @@ step limit is one too).
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
+import gymnasium
+import h5py
+import mujoco
 import numpy as np
 import torch
 
 from offline_rl_bench.data.d4rl import write_d4rl
 from offline_rl_bench.data.dataset import episode_returns, file_sha256
+from offline_rl_bench.data.registry import family_of, get_task
 from offline_rl_bench.envs import make_env, make_vec_env
+from offline_rl_bench.errors import DatasetError
+from offline_rl_bench.eval import evaluate
 from offline_rl_bench.progress import progress_bar
+from offline_rl_bench.replicas.behavior import load_actor
+from offline_rl_bench.replicas.policies import policy_dir, read_manifest
 
 #: D4RL's dataset size: 1M transitions.
 D4RL_SIZE = 1_000_000
@@ -120,9 +129,6 @@ def write_replica(path: Path, arrays: dict, attrs: dict, policy_state: dict | No
     """Write a replica in D4RL layout (policy weights under ``metadata/policy/*``) and its card.
     ``target`` (``{"medium_data_return": [lo, hi]}`` or ``{"expert_min_return": x}``) is checked
     and the result written in the card."""
-    import gymnasium
-    import mujoco
-
     arrays = dict(arrays)
     infos = {k.split("/", 1)[1]: arrays.pop(k) for k in [k for k in arrays if k.startswith("infos/")]}
     meta = {f"policy/{k}": v.detach().cpu().numpy() for k, v in (policy_state or {}).items()}
@@ -182,9 +188,6 @@ def make_random(env_id: str, path: Path, size: int = D4RL_SIZE, seed: int = 0, p
 
 def make_from_policy(env_id: str, path: Path, policy_path: Path, kind: str, size: int = D4RL_SIZE, seed: int = 0,
                      progress: bool = True, extra_attrs: dict | None = None, target: dict | None = None) -> Path:
-    from offline_rl_bench.data.behavior import load_actor
-    from offline_rl_bench.eval import evaluate
-
     agent, ckpt = load_actor(policy_path)
     arrays = rollout_arrays(env_id, actor_policy(agent), size, seed, progress=progress,
                             label=f"{kind} {env_id}")
@@ -220,8 +223,6 @@ def pack_replay(arrays: dict, env_seed: int) -> dict[str, np.ndarray]:
 
 
 def _digest(x: np.ndarray) -> str:
-    import hashlib
-
     return hashlib.sha256(np.ascontiguousarray(x, dtype=np.float32).tobytes()).hexdigest()
 
 
@@ -229,8 +230,6 @@ def unpack_replay(env_id: str, pack, source: str = "<pack>", progress: bool = Tr
     """Re-simulate a packed replay in ``env_id``: each episode is reset with its seed and stepped
     with the stored actions. MuJoCo is deterministic, so the result is the original data; the
     digests check that, and a mismatch (another MuJoCo build, say) is an error naming the file."""
-    from offline_rl_bench.errors import DatasetError
-
     env = make_env(env_id)
     acts, lens, seeds = pack["actions"], pack["episode_lengths"], pack["episode_seeds"]
     n = int(lens.sum())
@@ -276,8 +275,6 @@ def unpack_replay(env_id: str, pack, source: str = "<pack>", progress: bool = Tr
 
 
 def _mujoco_version() -> str:
-    import mujoco
-
     return mujoco.__version__
 
 
@@ -288,9 +285,6 @@ def make_replica(task, path: Path, progress: bool = True, size: int | None = Non
     (``datasets/policies/<env>/``, else one made by ``bench data make``): ``random`` always;
     ``medium``, ``expert``, ``medium-replay`` and ``medium-expert`` from the folder's
     ``manifest.json`` (rollout seeds, size), policies and packed replay."""
-    from offline_rl_bench.data.policies import policy_dir
-    from offline_rl_bench.errors import DatasetError
-
     pdir = policy_dir(task.env)
     if pdir is None:
         if task.dataset == "random":
@@ -306,8 +300,6 @@ def make_kind(env_id: str, kind: str, path: Path, pdir: Path, progress: bool = T
               paths: dict | None = None) -> Path:
     """One replica of ``kind`` from the policy folder ``pdir`` (``paths``: where the other kinds are
     or go, for medium-expert, which concatenates medium and expert)."""
-    from offline_rl_bench.data.policies import read_manifest
-
     man = read_manifest(pdir)
     size = size or man["size"]
     seeds = man["rollout_seeds"]
@@ -331,8 +323,6 @@ def make_kind(env_id: str, kind: str, path: Path, pdir: Path, progress: bool = T
                       f"re-simulated from its shipped actions and episode seeds",
             "policy_train_steps": man["medium"]["step"], **refs, **rule})
     if kind == "medium-expert":
-        from offline_rl_bench.data.registry import family_of, get_task
-
         family = family_of(env_id)
         parts = []
         for k in ("medium", "expert"):
@@ -345,8 +335,6 @@ def make_kind(env_id: str, kind: str, path: Path, pdir: Path, progress: bool = T
 
 
 def _concat_replicas(medium: Path, expert: Path, path: Path, env_id: str, attrs: dict) -> Path:
-    import h5py
-
     arrays = {}
     with h5py.File(medium) as fm, h5py.File(expert) as fe:
         for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts",

@@ -10,6 +10,7 @@ resumes where it stopped.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -146,8 +147,6 @@ def train_behavior(env_id: str, out_dir: Path, steps: int, seed: int = 0, start_
 
 
 def save_actor(agent: SACAgent, path: Path, env_id: str, step: int, ev: dict, seed: int) -> None:
-    import dataclasses
-
     state = {"actor": agent.actor.state_dict(), "config": dataclasses.asdict(agent.cfg), "obs_dim": agent.obs_dim,
              "act_dim": agent.act_dim, "env_id": env_id, "step": step, "seed": seed,
              "return_mean": float(ev["return_mean"]), "return_std": float(ev["return_std"])}
