@@ -85,7 +85,7 @@ class CQL(SACAgent):
         q_ood = self.critic(batch["obs"], acts)  # (E, 3N, B): one batched pass
         lse = cql_logsumexp(q_ood, logp, self.cfg.temperature)  # (E, B)
         gap = lse.mean(-1) - q_data.mean(-1)  # (E,) E_s[logsumexp] - E_D[Q]
-        weight = torch.tensor(self.cfg.cql_alpha, device=gap.device)
+        weight = gap.new_full((), self.cfg.cql_alpha)  # on the device, no host-to-device copy
         losses = {}
         if self.cfg.lagrange:
             alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)
