@@ -330,12 +330,13 @@ def _make_one(family: str, args) -> dict:
     every = args.checkpoint_every or budget["checkpoint_every"]
     command = (f"bench data make --env {family} --preset {args.preset} --train-steps {steps} --checkpoint-every "
                f"{every} --seed {args.seed}" + (f" --expert-step {args.expert_step}" if args.expert_step else "")
+               + (f" --medium-step {args.medium_step}" if args.medium_step else "")
                + (f" --size {args.size}" if args.size else ""))
     return make_all(family, gym_id, train_steps=steps, size=args.size or budget["size"], checkpoint_every=every,
                     seed=args.seed, device=args.device, progress=args.jobs == 1 and not args.no_progress,
                     dataset_path=lambda kind: _replica_path(family, kind, args.env_version),
                     out_dir=made_dir(family if args.env_version == "v4" else f"{family}-{args.env_version}", args.seed),
-                    expert_step=args.expert_step, command=command)
+                    expert_step=args.expert_step, medium_step=args.medium_step, command=command)
 
 
 def cmd_data_make(args) -> int:
@@ -518,6 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--jobs", type=int, default=1, help="envs generated in parallel processes (1 torch thread each)")
     dm.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; 1 with --jobs)")
     dm.add_argument("--expert-step", type=int, help="take the checkpoint at this step as the expert (default: the final one)")
+    dm.add_argument("--medium-step", type=int, help="take the checkpoint at this step as the medium policy (default: the rule)")
     dm.add_argument("--no-progress", action="store_true")
     dm.set_defaults(func=cmd_data_make)
 

@@ -35,15 +35,24 @@ PRESETS = {
 KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert")
 
 
-def pick_medium(log: list[dict], targets: dict | None = None) -> tuple[dict, str]:
-    """D4RL's recipe: the checkpoint whose measured return is closest to a third of the final
-    policy's. Where that checkpoint returns less than the bottom of the env's medium-data range
-    (``targets``, from ``datasets/tasks.toml``), the checkpoint nearest D4RL's own medium data
-    level is taken instead, and the rule says why. Returns (checkpoint, rule)."""
-    final = log[-1]["return_mean"]
-    candidates = log[:-1] or log
+def pick_medium(log: list[dict], targets: dict | None = None, expert: dict | None = None,
+                step: int | None = None) -> tuple[dict, str]:
+    """D4RL's recipe: the checkpoint whose measured return is closest to a third of the expert
+    policy's (the final one, unless another was chosen). Where that checkpoint returns less than
+    the bottom of the env's medium-data range (``targets``, from ``datasets/tasks.toml``), the
+    checkpoint nearest D4RL's own medium data level is taken instead, and the rule says why.
+    ``step`` names the checkpoint outright (recorded). Returns (checkpoint, rule)."""
+    expert = expert or log[-1]
+    if step is not None:
+        hit = [e for e in log if e["step"] == step]
+        if not hit:
+            raise ConfigError(f"--medium-step {step}: no checkpoint at that step; steps: {[e['step'] for e in log]}")
+        return hit[0], (f"the checkpoint at step {step:,} (return {hit[0]['return_mean']:.0f}), chosen by "
+                        f"--medium-step")
+    final = expert["return_mean"]
+    candidates = [e for e in log if e["step"] != expert["step"]] or log
     third = min(candidates, key=lambda e: (abs(e["return_mean"] - final / 3), e["step"]))
-    rule = (f"D4RL's recipe: the checkpoint nearest a third of the final policy's return "
+    rule = (f"D4RL's recipe: the checkpoint nearest a third of the expert policy's return "
             f"({final:.0f} / 3 = {final / 3:.0f})")
     if not targets or third["return_mean"] >= targets["medium_data_return"][0]:
         return third, rule
@@ -52,7 +61,7 @@ def pick_medium(log: list[dict], targets: dict | None = None) -> tuple[dict, str
     pick = min(candidates, key=lambda e: (abs(e["return_mean"] - level), e["step"]))
     return pick, (f"{rule} is step {third['step']:,} (return {third['return_mean']:.0f}), below the medium data "
                   f"range [{lo}, {hi}]: D4RL's medium data is about {level / targets['d4rl_expert_return']:.2f} of "
-                  f"its expert level, not a third, and the final policy here returns {final:.0f}. So the checkpoint "
+                  f"its expert level, not a third, and the expert policy here returns {final:.0f}. So the checkpoint "
                   f"nearest D4RL's medium data level ({level}) was chosen instead: step {pick['step']:,} "
                   f"(return {pick['return_mean']:.0f})")
 
@@ -82,15 +91,16 @@ def measure_references(env_id: str, expert_path: Path, episodes: int = 10) -> di
 
 def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_every: int, seed: int = 0,
              out_dir: Path | None = None, device: str = "cpu", progress: bool = True,
-             dataset_path=None, expert_step: int | None = None, command: str = "") -> dict:
+             dataset_path=None, expert_step: int | None = None, medium_step: int | None = None,
+             command: str = "") -> dict:
     """Train (or resume) the behaviour SAC, write the policy folder, then the five replicas.
     ``dataset_path(kind) -> Path`` says where each file goes."""
     bdir = out_dir or made_dir(family, seed)
     log = train_behavior(env_id, bdir, train_steps, seed=seed, checkpoint_every=checkpoint_every,
                          start_steps=min(5_000, train_steps // 4), device=device, progress=progress)
     targets = replica_targets(family)
-    medium, medium_rule = pick_medium(log, targets)
     expert, expert_rule = pick_expert(log, expert_step)
+    medium, medium_rule = pick_medium(log, targets, expert, medium_step)
     shutil.copyfile(bdir / medium["path"], bdir / "medium.pt")
     shutil.copyfile(bdir / expert["path"], bdir / "expert.pt")
     refs = measure_references(env_id, bdir / "expert.pt")
