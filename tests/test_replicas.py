@@ -89,6 +89,16 @@ def test_medium_falls_back_to_d4rls_level_when_a_third_is_too_low():
     assert pick["step"] == 3 and "below the medium data range [1000, 2000]" in rule and "1400" in rule
 
 
+def test_medium_by_step_and_a_third_of_the_chosen_expert():
+    log = [{"step": s, "return_mean": r} for s, r in [(1, 300.0), (2, 1100.0), (3, 3300.0), (4, 1500.0)]]
+    pick, rule = pick_medium(log, step=1)
+    assert pick["step"] == 1 and "--medium-step" in rule
+    pick, rule = pick_medium(log, expert=log[2])  # a third of 3300 is nearest 1100; the expert itself is excluded
+    assert pick["step"] == 2 and "3300 / 3" in rule
+    with pytest.raises(ConfigError, match="--medium-step 9: no checkpoint"):
+        pick_medium(log, step=9)
+
+
 def test_expert_is_the_final_policy_unless_a_step_is_named():
     log = [{"step": s, "return_mean": r} for s, r in [(1, 300.0), (2, 3300.0), (3, 2500.0)]]
     assert pick_expert(log) == (log[-1], "D4RL's recipe: the final policy")
