@@ -1,0 +1,39 @@
+"""The committed reports are rebuilt, number for number, by `bench report` from the committed run
+records (config.json, transforms.json and metrics.jsonl of each run; no checkpoints)."""
+
+import shutil
+import subprocess
+
+import pytest
+
+from offline_rl_bench.paths import ROOT
+from offline_rl_bench.report.build import build_report
+
+REPORTS = {"cpu-hopper": "reports/cpu-hopper/runs"}
+
+
+def _tracked_copy(rel: str, dst):
+    """The run records as committed: git's tracked files (a working tree may hold runs still going)."""
+    try:
+        files = subprocess.run(["git", "ls-files", rel], cwd=ROOT, capture_output=True, text=True,
+                               check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):
+        files = [str(p.relative_to(ROOT)) for p in (ROOT / rel).rglob("*") if p.is_file()]
+    for f in files:
+        (dst / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(ROOT / f, dst / f)
+    return dst / rel, files
+
+
+@pytest.mark.parametrize("name", list(REPORTS))
+def test_committed_report_is_rebuilt_from_the_committed_runs(name, tmp_path):
+    runs, files = _tracked_copy(REPORTS[name], tmp_path / "src")
+    assert files, f"no committed run records under {REPORTS[name]}"
+    assert not [f for f in files if f.endswith(".pt")], "checkpoints are not committed"
+    assert {f.rsplit("/", 1)[-1] for f in files} <= {"config.json", "transforms.json", "metrics.jsonl"}
+    out = tmp_path / "out"
+    res = build_report([runs], out)
+    committed = ROOT / "reports" / name
+    for table in ("table.md", "table.csv", "scores.csv"):
+        assert (out / table).read_text() == (committed / table).read_text(), table
+    assert set(res["figures"]) <= {p.name for p in committed.glob("*.png")}
