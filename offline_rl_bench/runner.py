@@ -200,7 +200,8 @@ class Run:
         reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
         agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
         agent.horizon = p.steps  # learning-rate schedules run over the main phase
-        buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed)
+        buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed,
+                              next_actions=self.Algo.needs_next_actions)
         total = cfg.pretrain_steps + p.steps
 
         if self.ckpt_path.exists():

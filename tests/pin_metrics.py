@@ -21,7 +21,8 @@ def _batch(i: int, n: int = 16) -> dict:
     g = torch.Generator().manual_seed(1000 + i)
     return {"obs": torch.randn(n, OBS, generator=g), "act": torch.rand(n, ACT, generator=g) * 2 - 1,
             "rew": torch.randn(n, generator=g), "next_obs": torch.randn(n, OBS, generator=g),
-            "done": (torch.rand(n, generator=g) < 0.1).float()}
+            "done": (torch.rand(n, generator=g) < 0.1).float(),
+            "next_act": torch.rand(n, ACT, generator=g) * 2 - 1}  # drawn last: the other tensors are as before
 
 
 def run(name: str, updates: int = 8) -> list[dict]:

@@ -28,7 +28,8 @@ def batch(seed: int = 0, n: int = 16):
     g = torch.Generator().manual_seed(seed)
     return {"obs": torch.randn(n, OBS, generator=g), "act": torch.rand(n, ACT, generator=g) * 2 - 1,
             "rew": torch.randn(n, generator=g), "next_obs": torch.randn(n, OBS, generator=g),
-            "done": (torch.rand(n, generator=g) < 0.1).float()}
+            "done": (torch.rand(n, generator=g) < 0.1).float(),
+            "next_act": torch.rand(n, ACT, generator=g) * 2 - 1}  # drawn last: the other tensors are as before
 
 
 def run_updates(agent, k: int = 6, seed: int = 0):

@@ -22,7 +22,7 @@ def _batch(n=256, seed=0):
     g = torch.Generator().manual_seed(seed)
     return {"obs": torch.randn(n, OBS, generator=g), "act": torch.rand(n, ACT, generator=g) * 2 - 1,
             "rew": 3 * torch.randn(n, generator=g), "next_obs": torch.randn(n, OBS, generator=g),
-            "done": (torch.rand(n, generator=g) < 0.05).float()}
+            "done": (torch.rand(n, generator=g) < 0.05).float(), "next_act": torch.rand(n, ACT, generator=g) * 2 - 1}
 
 
 def _one_update(agent, b, bf16: bool):

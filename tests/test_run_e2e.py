@@ -135,7 +135,7 @@ def test_minari_dataset_trains_and_evaluates(tmp_path, isolated_paths, capsys):
 
 
 def test_every_algorithm_runs_end_to_end_and_logs_the_property_metrics(tmp_path, tiny_file, capsys):
-    algos = ["cql", "iql", "td3cvae", "brs", "pbrs", "td3bc", "bc"]
+    algos = ["cql", "iql", "td3cvae", "brs", "pbrs", "td3bc", "bc", "rebrac", "sacn", "edac"]
     rc = main(["run", "--algo", ",".join(algos), "--dataset", str(tiny_file), "--preset", "smoke",
                "--steps", "100", "--eval-every", "50", "--log-every", "50", "--runs-dir", str(tmp_path / "runs"),
                "--no-progress", *TINY, "--set", "td3cvae.vae_hidden=[32]", "--set", "cql.n_actions=3"])

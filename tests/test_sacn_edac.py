@@ -43,3 +43,33 @@ def test_edac_term_trains_the_critics_only_and_its_settings_follow_corl():
     assert layers[0].weight.grad is not None and layers[0].weight.grad.abs().sum() > 0
     assert layers[-1].bias.grad is None  # the output bias does not move grad_a Q
     assert all(p.grad is None for p in agent.actor.parameters())
+
+
+def test_rebrac_next_actions_penalties_and_layer_norm():
+    import numpy as np
+
+    from offline_rl_bench.algos.rebrac import ReBRAC, ReBRACConfig
+    from offline_rl_bench.core.buffer import TensorBuffer
+    from offline_rl_bench.data.dataset import Dataset
+    from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
+    from tests.conftest import synthetic_arrays
+
+    ds = Dataset(**synthetic_arrays(n=100, episode_len=25))
+    buf = TensorBuffer(ds, StateNormalizer.fit(ds.observations, False), RewardTransform.fit(ds, "none"),
+                       torch.device("cpu"), seed=0, next_actions=True)
+    idx = torch.tensor([0, 23, 24, 99])  # inside an episode, before an end, an episode's last row, the file's last
+    b = buf.take(idx)
+    want = ds.actions[[1, 24, 24, 99]]
+    np.testing.assert_array_equal(b["next_act"].numpy(), want)
+    cfg, _ = resolve(ReBRACConfig, "rebrac", "hopper-medium-replay-v2", {"hidden": [16, 16], "batch_size": 4})
+    assert (cfg.actor_bc_coef, cfg.critic_bc_coef, cfg.batch_size) == (0.05, 0.5, 4)
+    assert resolve(ReBRACConfig, "rebrac", "walker2d-expert-v2")[0].critic_bc_coef == 0.5
+    torch.manual_seed(0)
+    agent = ReBRAC(cfg, OBS, ACT)
+    assert agent.critic.net.norms is not None and agent.critic_targ.net.norms is not None
+    torch.manual_seed(1)
+    y, m = agent.critic_target(b, {})
+    torch.manual_seed(1)
+    y0, _ = super(ReBRAC, agent).critic_target(b, {})  # TD3's target, with the same smoothing noise
+    # the penalty lowers the target by beta_critic ||a' - a'_data||^2 (times gamma, where not done)
+    assert torch.all(y <= y0 + 1e-6) and m["critic/bc_penalty"] > 0

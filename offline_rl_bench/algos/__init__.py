@@ -8,13 +8,14 @@ from offline_rl_bench.algos.cql import CQL
 from offline_rl_bench.algos.edac import EDAC
 from offline_rl_bench.algos.iql import IQL
 from offline_rl_bench.algos.pbrs import PBRS
+from offline_rl_bench.algos.rebrac import ReBRAC
 from offline_rl_bench.algos.sac import SACAgent
 from offline_rl_bench.algos.sacn import SACN
 from offline_rl_bench.algos.td3bc import TD3BC
 from offline_rl_bench.algos.td3cvae import TD3CVAE
 from offline_rl_bench.errors import ConfigError
 
-ALGORITHMS = {cls.name: cls for cls in (BC, TD3BC, CQL, IQL, TD3CVAE, BRS, PBRS, SACN, EDAC, SACAgent)}
+ALGORITHMS = {cls.name: cls for cls in (BC, TD3BC, CQL, IQL, TD3CVAE, ReBRAC, SACN, EDAC, BRS, PBRS, SACAgent)}
 
 
 def get_algo(name: str):

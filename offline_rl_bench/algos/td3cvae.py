@@ -59,10 +59,10 @@ class TD3CVAE(TD3Agent):
         params = {k: v.detach() for k, v in self.vae.named_parameters()}
         return self.cfg.bonus_scale * functional_call(self.vae, params, (obs, act))
 
-    def next_value(self, next_obs, next_act):
+    def next_value(self, batch, next_act):
         # y = r + gamma (1 - d) [min_i Q'_i(s', a') - b(s', a')]
-        b = self.bonus(next_obs, next_act)
-        v, m = super().next_value(next_obs, next_act)
+        b = self.bonus(batch["next_obs"], next_act)
+        v, m = super().next_value(batch, next_act)
         return v - b, {**m, "critic/target_bonus": b.mean()}
 
     def actor_objective(self, batch, ctx, pi_act):

@@ -24,6 +24,8 @@ class Agent(nn.Module):
     #: Filled by subclasses; used by the registry and the CLI.
     name: str = ""
     Config: type = None  # type: ignore[assignment]
+    #: Whether batches carry ``next_act``, the dataset's action at s' (ReBRAC).
+    needs_next_actions: bool = False
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):
         super().__init__()

@@ -4,8 +4,8 @@ Hooks, called in this order in a main-phase update, each with the step's context
 
 1. :meth:`TD3Agent.prepare` ``(batch) -> ctx``;
 2. :meth:`TD3Agent.critic_target` ``(batch, ctx) -> (y, metrics)``, which bootstraps from
-   :meth:`TD3Agent.next_value` ``(next_obs, next_act) -> (value, metrics)`` (TD3-CVAE subtracts
-   its bonus there);
+   :meth:`TD3Agent.next_value` ``(batch, next_act) -> (value, metrics)`` (TD3-CVAE subtracts its
+   bonus there, ReBRAC its critic BC penalty);
 3. on actor steps only (every ``policy_freq`` updates, :attr:`TD3Agent.is_actor_step`, derived
    from the update count): :meth:`TD3Agent.actor_objective` ``(batch, ctx, pi_act) -> (loss,
    metrics)``.
@@ -46,8 +46,11 @@ class TD3Agent(Agent):
         super().__init__(cfg, obs_dim, act_dim)
         self.actor = DeterministicActor(obs_dim, act_dim, cfg.hidden)
         self.actor_targ = make_target(self.actor)
-        self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.n_critics)
+        self.critic = self.make_critic(obs_dim, act_dim)
         self.critic_targ = make_target(self.critic)
+
+    def make_critic(self, obs_dim: int, act_dim: int) -> EnsembleCritic:
+        return EnsembleCritic(obs_dim, act_dim, self.cfg.hidden, self.cfg.n_critics)
 
     def owners(self):
         return {"actor": (list(self.actor.parameters()), self.cfg.actor_lr),
@@ -71,12 +74,12 @@ class TD3Agent(Agent):
         next_act = self.actor_targ(batch["next_obs"])[0]
         noise = (torch.randn_like(next_act) * self.cfg.policy_noise).clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
         next_act = (next_act + noise).clamp(-1.0, 1.0)
-        v, m = self.next_value(batch["next_obs"], next_act)
+        v, m = self.next_value(batch, next_act)
         return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * v, m
 
-    def next_value(self, next_obs, next_act) -> tuple[torch.Tensor, dict]:
+    def next_value(self, batch, next_act) -> tuple[torch.Tensor, dict]:
         """The bootstrapped value of (s', a'): min_i Q'_i(s', a') for TD3."""
-        return self.critic_targ(next_obs, next_act).min(0).values, {}
+        return self.critic_targ(batch["next_obs"], next_act).min(0).values, {}
 
     def actor_objective(self, batch, ctx, pi_act: torch.Tensor):
         """TD3: -E[Q_1(s, pi(s))], critic weights detached."""

@@ -17,9 +17,10 @@ class EnsembleCritic(nn.Module):
     ``(K, B, d)`` sampled actions give ``(E, K, B)`` values in one pass.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], n_critics: int = 2):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], n_critics: int = 2,
+                 layer_norm: bool = False):
         super().__init__()
-        self.net = EnsembleMLP(obs_dim + act_dim, 1, hidden, n_critics)
+        self.net = EnsembleMLP(obs_dim + act_dim, 1, hidden, n_critics, layer_norm=layer_norm)
         self.n_critics = n_critics
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor, detach_params: bool = False,

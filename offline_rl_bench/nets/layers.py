@@ -73,6 +73,22 @@ class EnsembleLinear(nn.Module):
         return f"in={self.in_dim}, out={self.out_dim}, ensemble={self.ensemble}"
 
 
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over the features of each member, with per-member affine parameters (E, 1, H)."""
+
+    def __init__(self, dim: int, ensemble: int, eps: float = 1e-5):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(ensemble, 1, dim))
+        self.bias = nn.Parameter(torch.zeros(ensemble, 1, dim))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False, members: slice | None = None) -> torch.Tensor:
+        w, b = (self.weight.detach(), self.bias.detach()) if detach_params else (self.weight, self.bias)
+        if members is not None:
+            w, b = w[members], b[members]
+        return torch.nn.functional.layer_norm(x, x.shape[-1:], eps=self.eps) * w + b
+
+
 class EnsembleMLP(nn.Module):
     """E MLPs evaluated together: ``(B, in)`` or ``(E, B, in)`` -> ``(E, B, out)``.
 
@@ -81,15 +97,19 @@ class EnsembleMLP(nn.Module):
     which lets the backbone sum all losses and take a single backward pass.
     """
 
-    def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int], ensemble: int):
+    def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int], ensemble: int, layer_norm: bool = False):
         super().__init__()
         dims = [in_dim, *hidden, out_dim]
         self.layers = nn.ModuleList(EnsembleLinear(a, b, ensemble) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        # ReBRAC's critics: Linear -> ReLU -> LayerNorm in every hidden layer
+        self.norms = nn.ModuleList(EnsembleLayerNorm(h, ensemble) for h in hidden) if layer_norm else None
         self.ensemble = ensemble
 
     def forward(self, x: torch.Tensor, detach_params: bool = False, members: slice | None = None) -> torch.Tensor:
         """``members`` (a slice) evaluates only those ensemble members, e.g. ``slice(0, 1)``."""
         *body, head = self.layers
-        for layer in body:
+        for i, layer in enumerate(body):
             x = layer(x, detach_params, members).relu_()  # in place: bmm's backward needs inputs, not outputs
+            if self.norms is not None:
+                x = self.norms[i](x, detach_params, members)
         return fp32_head(lambda h: head(h, detach_params, members), x)
