@@ -81,6 +81,7 @@ def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
 
 def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
+    from offline_rl_bench.core.config import resolve
     from offline_rl_bench.data.registry import dataset_label, default_task, get_task, load_path
     from offline_rl_bench.loggers import parse_loggers
     from offline_rl_bench.progress import console, run_progress
@@ -91,6 +92,8 @@ def cmd_run(args) -> int:
 
     threads, threads_why = choose_threads(args.threads)
     algos = _csv(args.algo)
+    if len(set(algos)) != len(algos):
+        raise ConfigError(f"--algo {args.algo}: an algorithm is repeated")
     for a in algos:
         get_algo(a)
     seeds = parse_seeds(args.seeds)
@@ -133,6 +136,9 @@ def cmd_run(args) -> int:
                       f"transitions without a successor state were dropped")
     budget = preset.get("overrides", {})
     variants = sweep_variants(args.sweep, algos, overrides)
+    for a, _label, over in variants:  # every variant's settings checked before anything runs
+        layers = [(f"preset {args.preset}", budget.get(a, {}))] if budget.get(a) else []
+        resolve(get_algo(a).Config, a, task_name, over, layers=layers)
     if args.jobs > 1:
         return _run_parallel(args, variants, seeds, task_name, protocol)
     prov = dataset_provenance(ds)
@@ -196,10 +202,14 @@ def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
     console.print(f"[bold]{len(cells)} runs[/] in {args.jobs} processes, one torch thread each; "
                   f"logs in {Path(args.runs_dir) / 'logs'}")
     status = run_cells(cells, args.jobs, echo=lambda line: console.print(line, highlight=False, soft_wrap=True))
-    results = [folder_result(c.out) for c in cells if status.get(c.name) == 0]
+    results = [folder_result(c.out) for c in cells if status.get(c.name) in (0, 3)]
     if results:
         print_summary(results, protocol)
-    failed = [c for c in cells if status.get(c.name) != 0]
+    diverged = [c for c in cells if status.get(c.name) == 3]
+    failed = [c for c in cells if status.get(c.name) not in (0, 3)]
+    for c in diverged:
+        console.print(f"diverged: {c.name}; it is not resumed (rerun that cell alone with --restart to start it "
+                      f"again); log {c.log}")
     for c in failed:
         console.print(f"failed: {c.name} (exit {status.get(c.name)}); log {c.log}; run the same command again "
                       f"to resume it")
@@ -208,7 +218,7 @@ def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
 
         res = build_report([args.runs_dir], Path("reports") / Path(args.runs_dir).resolve().name)
         print(f"report: {res['out'] / 'index.html'}")
-    return 1 if failed else 0
+    return 1 if failed else 3 if diverged else 0
 
 
 def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list[tuple[str, str, dict]]:
@@ -229,6 +239,7 @@ def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list
         if key not in {f.name for f in dataclasses.fields(get_algo(a).Config)}:
             raise ConfigError(f"--sweep {sweep}: algorithm '{a}' has no field '{key}'")
         for raw in _csv(values):
+            check_name(f"{key}{raw}", f"--sweep value '{raw}'")  # it becomes part of a folder name
             _, v = parse_override(f"{key}={raw}")
             out.append((a, f"{a} {key}={raw}", {**overrides[a], key: v}))
     return out
@@ -331,6 +342,7 @@ def _make_one(family: str, args) -> dict:
     command = (f"bench data make --env {family} --preset {args.preset} --train-steps {steps} --checkpoint-every "
                f"{every} --seed {args.seed}" + (f" --expert-step {args.expert_step}" if args.expert_step else "")
                + (f" --medium-step {args.medium_step}" if args.medium_step else "")
+               + (f" --env-version {args.env_version}" if args.env_version != "v4" else "")
                + (f" --size {args.size}" if args.size else ""))
     return make_all(family, gym_id, train_steps=steps, size=args.size or budget["size"], checkpoint_every=every,
                     seed=args.seed, device=args.device, progress=args.jobs == 1 and not args.no_progress,
@@ -370,9 +382,13 @@ def cmd_data_make(args) -> int:
 
 
 def cmd_data_ship(args) -> int:
+    from offline_rl_bench.data.registry import env_families
     from offline_rl_bench.replicas.make import ship
     from offline_rl_bench.replicas.policies import made_dir
 
+    if args.env not in env_families():
+        raise ConfigError(f"--env {args.env}: ship takes an env family ({', '.join(env_families())}); only v4 "
+                          f"folders are shipped, since the replicas are v4 tasks")
     bdir = made_dir(args.env, args.seed)
     if not (bdir / "manifest.json").exists():
         raise ConfigError(f"{bdir}: no made policy folder (manifest.json) for --env {args.env} --seed {args.seed}; "
@@ -448,7 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dataset", help="a D4RL-layout .hdf5 file, or a Minari dataset directory or id, instead of --task")
     r.add_argument("--env", help="gymnasium env for --dataset (default: what the dataset says), e.g. Hopper-v4 or hopper")
     r.add_argument("--seeds", default="0", help="comma-separated seeds (default: 0)")
-    r.add_argument("--preset", default="paper", help="protocol: paper (1M steps, default), quick, smoke")
+    r.add_argument("--preset", default="paper", help="protocol: paper (1M steps, default), cpu, quick, smoke "
+                                                     "(algorithms/presets.toml)")
     r.add_argument("--steps", type=int, help="gradient steps (overrides the preset)")
     r.add_argument("--eval-every", type=int, help="evaluate every N steps (overrides the preset)")
     r.add_argument("--eval-episodes", type=int, help="episodes per evaluation (overrides the preset)")

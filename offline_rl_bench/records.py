@@ -72,9 +72,14 @@ def folder_result(out: Path, config: dict | None = None) -> dict:
     """The summary row of one run folder: final score (mean of the last 10 evaluations), return,
     own-reference score, steps evaluated."""
     config = config if config is not None else json.loads((Path(out) / "config.json").read_text())
-    evals = [r for r in read_records(Path(out) / "metrics.jsonl") if r.get("type") == "eval"]
-    score_key = "score_mean" if evals and evals[-1].get("score_mean") is not None else "return_mean"
+    recs = read_records(Path(out) / "metrics.jsonl")
+    evals = [r for r in recs if r.get("type") == "eval"]
+    # normalised when the env has reference scores (a diverged evaluation stores null scores)
+    score_key = "score_mean" if any(e.get("score_mean") is not None for e in evals) else "return_mean"
+    status = config.get("status") or ("diverged" if any(r.get("type") == "status" and r.get("status") == "diverged"
+                                                        for r in recs) else "")
     return {
+        "status": status or "ok",
         "algo": config.get("label") or config["algo"], "task": config["task"], "seed": config["seed"],
         "steps": evals[-1]["step"] if evals else 0,
         "final_score": final_score([e[score_key] for e in evals]) if evals else float("nan"),

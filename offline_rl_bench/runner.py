@@ -16,8 +16,10 @@ step are dropped first (they are recomputed identically), so no record is duplic
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import math
+import os
 import platform
 import sys
 import time
@@ -158,22 +160,24 @@ class Run:
             if self.ckpt_path.exists():
                 raise RunError(f"{self.out}: checkpoint.pt without config.json: what it was trained with is unknown, "
                                f"so it is not resumed. {fix}")
-            return
+            return None
         try:
             old = json.loads(path.read_text())
             if not isinstance(old, dict):
                 raise ValueError("not a JSON object")
         except (ValueError, OSError) as e:
             raise RunError(f"{path}: damaged ({e}); the run is not resumed. {fix}") from None
-        if old.get("status") == "diverged":
-            raise RunError(f"{self.out}: this run diverged ({old.get('status_reason', 'non-finite values')}); resuming "
-                           f"would repeat it. {fix}")
         diff = [k for k in _MUST_MATCH if old.get(k) != self.config.get(k)]
         if diff:
             raise RunError(
                 f"{self.out}: this run folder holds a run with a different {', '.join(diff)}; "
                 f"it is not overwritten. Use another --runs-dir, or delete the folder to start again."
             )
+        if old.get("steps") != self.config["steps"] and getattr(self.cfg, "actor_lr_schedule", "constant") != "constant":
+            raise RunError(f"{self.out}: this run's learning-rate schedule runs over its {old.get('steps'):,} steps; "
+                           f"a run of {self.config['steps']:,} steps would follow another schedule, so it is not "
+                           f"extended. Use another --runs-dir for the longer run.")
+        return old
 
     def eval_records(self) -> list[dict]:
         return [r for r in read_records(self.metrics_path) if r.get("type") == "eval"]
@@ -192,7 +196,9 @@ class Run:
 
     def _execute(self, progress=None) -> dict:
         spec, cfg, p = self.spec, self.cfg, self.spec.protocol
-        self._check_existing()
+        old = self._check_existing()
+        if old and old.get("status") == "diverged":  # finished, as diverged: reported, never resumed
+            return {**folder_result(self.out, old), "status": "diverged", "reason": old.get("status_reason", "")}
         torch.manual_seed(spec.seed)
         np.random.seed(spec.seed)
         ds = spec.dataset
@@ -294,6 +300,9 @@ class Run:
                     if not math.isfinite(ev["return_mean"]):
                         return self._diverged(log, n, main_step, f"evaluation return {ev['return_mean']} at step "
                                                                  f"{main_step:,}")
+                    bad = [k for k, v in metrics.items() if not math.isfinite(float(v))]  # between train records
+                    if bad:
+                        return self._diverged(log, n, main_step, f"{bad[0]} = {float(metrics[bad[0]])} at update {n:,}")
                     scores.append(_shown_score(ev))
                     self._checkpoint(agent, buffer, main_step)
                     other_s += time.perf_counter() - te
@@ -305,7 +314,8 @@ class Run:
         return self.result()
 
     def _diverged(self, log, update: int, main_step: int, reason: str) -> dict:
-        """End the run: a status record, ``status: diverged`` in config.json, and a result that says so."""
+        """End the run: a status record, ``status: diverged`` in config.json, and a result that says so.
+        (Losses are checked at every train record and every evaluation.)"""
         log.write({"type": "status", "step": max(main_step, 0), "update": update, "status": "diverged",
                    "reason": reason})
         self.config.update(status="diverged", status_reason=reason)
@@ -357,19 +367,27 @@ class FolderLock:
         self.f = None
 
     def __enter__(self):
-        import fcntl
-        import os
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.f = open(self.path, "a+")
-        try:
-            fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self.f.seek(0)
-            holder = self.f.read().strip() or "unknown"
+
+        for _ in range(10):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.f = open(self.path, "a+")
+            try:
+                fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                self.f.seek(0)
+                holder = self.f.read().strip() or "unknown"
+                self.f.close()
+                raise RunError(f"{self.path.parent}: another process (pid {holder}) is writing this run folder; "
+                               f"nothing was changed. Wait for it to finish, or stop it.") from None
+            try:  # the folder may have been moved aside (--restart) between open and lock: lock the new one
+                same = os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            fcntl.flock(self.f, fcntl.LOCK_UN)
             self.f.close()
-            raise RunError(f"{self.path.parent}: another process (pid {holder}) is writing this run folder; "
-                           f"nothing was changed. Wait for it to finish, or stop it.") from None
         self.f.seek(0)
         self.f.truncate()
         self.f.write(str(os.getpid()))
@@ -377,7 +395,7 @@ class FolderLock:
         return self
 
     def __exit__(self, *exc):
-        import fcntl
+
 
         fcntl.flock(self.f, fcntl.LOCK_UN)
         self.f.close()

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from offline_rl_bench.cli import main
+from offline_rl_bench.records import read_records
 from offline_rl_bench.runner import FolderLock
 from tests.conftest import synthetic_arrays, write_h5
 
@@ -269,3 +270,50 @@ def test_a_huge_declared_shape_is_refused_before_reading(tmp_path, capsys):
     assert main(_argv(path, tmp_path / "runs")) == 2
     err = capsys.readouterr().err
     assert "GiB in memory" in err and "observations (1000000000, 11)" in err
+
+
+def test_divergence_found_at_an_evaluation_ends_as_diverged_not_a_traceback(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    argv = ["run", "--algo", "bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
+            "--eval-episodes", "1", "--log-every", "150", "--runs-dir", str(runs), "--no-progress", *TINY,
+            "--set", "actor_lr=1e30"]
+    assert main(argv) == 3
+    err = capsys.readouterr().err
+    assert "diverged" in err and "Traceback" not in err
+    assert json.loads((_folder(runs) / "config.json").read_text())["status"] == "diverged"
+
+
+def test_a_diverged_folder_is_reported_and_the_rest_of_the_grid_runs(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    bad = _argv(data, runs, 400, "td3bc", "--set", "actor_lr=1e6", "--set", "critic_lr=1e6")
+    assert main(bad) == 3
+    capsys.readouterr()
+    grid = _argv(data, runs, 200, "td3bc,bc", "--set", "td3bc.actor_lr=1e6", "--set", "td3bc.critic_lr=1e6")
+    assert main(grid) == 3  # td3bc is reported as diverged, not retrained; bc runs
+    out = capsys.readouterr()
+    assert "diverged" in out.out + out.err
+    assert [r["step"] for r in read_records(_folder(runs, "bc") / "metrics.jsonl") if r["type"] == "eval"] == [100, 200]
+
+
+def test_a_scheduled_run_is_not_extended_onto_another_schedule(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs, 100, "iql")) == 0
+    assert main(_argv(data, runs, 200, "iql")) == 2
+    assert "learning-rate schedule runs over its 100 steps" in capsys.readouterr().err
+    assert main(_argv(data, runs, 100, "bc")) == 0 and main(_argv(data, runs, 200, "bc")) == 0  # no schedule: extends
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--algo", "bc,pbrs", "--set", "pbrs.g=bogus"], "g = 'bogus' is out of range: g must be one of softplus, identity"),
+    (["--algo", "bc,bc"], "an algorithm is repeated"),
+    (["--algo", "pbrs", "--sweep", "c=../../x"], "--sweep value '../../x'"),
+    (["--algo", "edac", "--set", "n_critics=1"], "the diversity term needs at least 2 critics"),
+    (["--algo", "brs", "--set", "b_minus=2.0"], "b_minus must be <= 0"),
+])
+def test_every_variant_is_checked_before_anything_runs(tmp_path, data, capsys, extra, message):
+    runs = tmp_path / "runs"
+    argv = ["run", "--dataset", str(data), "--steps", "100", "--eval-every", "100", "--eval-episodes", "1",
+            "--runs-dir", str(runs), "--no-progress", *TINY, *extra]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not runs.exists() and not (tmp_path / "x").exists()

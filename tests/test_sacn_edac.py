@@ -29,6 +29,7 @@ def test_edac_term_trains_the_critics_only_and_its_settings_follow_corl():
     cfg, _ = resolve(EDACConfig, "edac", "hopper-medium-replay-v2", {"hidden": [16, 16], "batch_size": 8})
     assert (cfg.n_critics, cfg.eta) == (50, 1.0)
     assert resolve(EDACConfig, "edac", "walker2d-medium-expert-v2")[0].eta == 5.0
+    assert resolve(EDACConfig, "edac", "hopper-medium-expert-v2")[0].eta == 1.0  # CORL hopper/medium_expert_v2.yaml
     assert resolve(SACNConfig, "sacn", "hopper-medium-v2")[0].n_critics == 500
     assert resolve(SACNConfig, "sacn", "halfcheetah-expert-v2")[0].n_critics == 10
     cfg.n_critics = 4

@@ -19,11 +19,16 @@ import torch
 
 from offline_rl_bench.algos.sacn import SACN, SACNConfig
 from offline_rl_bench.core.config import doc
+from offline_rl_bench.errors import ConfigError
 
 
 @dataclass
 class EDACConfig(SACNConfig):
     eta: float = doc("Weight eta of the ensemble gradient-diversity term (Eq. 5).")
+
+    def check(self) -> None:
+        if self.n_critics < 2:
+            raise ConfigError(f"edac: n_critics = {self.n_critics}: the diversity term needs at least 2 critics")
 
 
 def diversity_loss(critic, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -43,6 +48,7 @@ def diversity_loss(critic, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor
 class EDAC(SACN):
     name = "edac"
     Config = EDACConfig
+
 
     def critic_regulariser(self, batch, ctx, q_data):
         es = diversity_loss(self.critic, batch["obs"], batch["act"])

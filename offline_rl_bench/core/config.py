@@ -125,6 +125,8 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
         raise ConfigError(f"{path}: [defaults] lacks field(s) {', '.join(missing)}")
     cfg = cls(**values)
     check_ranges(cfg, sources)
+    if hasattr(cfg, "check"):  # an algorithm's own constraints between fields
+        cfg.check()
     return cfg, sources
 
 
@@ -134,10 +136,17 @@ _NONNEG_INT = {"pretrain_steps", "bc_warmup_steps", "latent_dim"}
 _UNIT_OPEN = {"expectile"}  # (0, 1)
 
 
+#: Text fields and the values they take (checked when a config is resolved, not when training starts).
+CHOICES = {"g": ("softplus", "identity"), "ood_actions": ("policy", "cql"), "actor_style": ("default", "corl"),
+           "reward_transform": ("none", "affine", "return_range"), "actor_lr_schedule": ("constant", "cosine")}
+
+
 def _violated(name: str, v) -> str | None:
     """The range ``v`` breaks for field ``name`` ("must be >= 1"), or None."""
     import math
 
+    if name in CHOICES:
+        return None if v in CHOICES[name] else f"one of {', '.join(CHOICES[name])}"
     if isinstance(v, float) and not math.isfinite(v):
         return "a finite number"
     if name == "hidden":
@@ -150,7 +159,8 @@ def _violated(name: str, v) -> str | None:
              (name == "tau", name == "tau" and 0.0 < v <= 1.0, "in (0, 1]"),
              (name in _UNIT_OPEN, name in _UNIT_OPEN and 0.0 < v < 1.0, "in (0, 1)"),
              (name in _POSITIVE, name in _POSITIVE and v > 0, "> 0"),
-             (name in _NONNEG, name in _NONNEG and v >= 0, ">= 0")]
+             (name in _NONNEG, name in _NONNEG and v >= 0, ">= 0"),
+             (name == "b_minus", name == "b_minus" and v <= 0, "<= 0 (a downward shift, Eq. 4)")]
     for applies, ok, rule in rules:
         if applies and not ok:
             return rule
@@ -158,7 +168,8 @@ def _violated(name: str, v) -> str | None:
 
 
 _POSITIVE = {"temperature", "ood_temperature", "kl_clip", "max_weight", "noise_clip", "init_alpha"}
-_NONNEG = {"c", "cql_alpha", "alpha", "policy_noise", "behavior_entropy", "vae_beta", "bonus_scale"}
+_NONNEG = {"c", "cql_alpha", "alpha", "policy_noise", "behavior_entropy", "vae_beta", "bonus_scale", "eta",
+           "actor_bc_coef", "critic_bc_coef", "b_plus"}
 
 
 def check_ranges(cfg, sources: dict) -> None:

@@ -76,18 +76,20 @@ MAX_MEMORY_SHARE = 0.5
 def _check_sizes(f, path: Path) -> None:
     """Shapes and memory before any array is read: a file that declares 10^9 rows is refused
     with its shapes named, not met with a MemoryError."""
-    shapes = {}
+    shapes, need = {}, 0
     for key in (*REQUIRED_KEYS, "next_observations"):
         if key in f and hasattr(f[key], "shape"):
             shapes[key] = f[key].shape
-    need = sum(4 * int(np.prod(s)) for s in shapes.values())  # float32 after conversion
+            # as read (its stored type), its float32 copy, and the training buffer's copy
+            need += int(np.prod(f[key].shape)) * (f[key].dtype.itemsize + 4 + 4)
     try:
         phys = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
         return
     if need > MAX_MEMORY_SHARE * phys:
         listed = ", ".join(f"{k} {tuple(s)}" for k, s in shapes.items())
-        raise DatasetError(f"{path}: the arrays would need {need / 2**30:.1f} GiB in memory, more than half of this "
+        raise DatasetError(f"{path}: reading and training on the arrays would need about {need / 2**30:.1f} GiB, more "
+                           f"than half of this "
                            f"machine's {phys / 2**30:.1f} GiB ({listed}); is the file's shape declaration right?")
 
 
@@ -135,7 +137,7 @@ def read_d4rl(path: str | Path, kind: str = "d4rl-layout") -> Dataset:
         # The successor of transition i is row i+1 unless the episode ended there by timeout
         # (then row i+1 is the next episode's reset) or i is the file's last row.
         next_obs = np.concatenate([obs[1:], obs[-1:]], axis=0)
-        keep = ~timeouts
+        keep = ~(timeouts & ~terminals)  # a terminal row needs no successor, even if also a timeout
         keep[-1] = keep[-1] and bool(terminals[-1])
         # A dropped timeout transition still ends its episode: move the boundary back one row.
         ends_dropped = ~keep

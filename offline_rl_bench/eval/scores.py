@@ -40,6 +40,9 @@ def normalized_score(env_id: str, returns):
 
 
 def final_score(eval_scores) -> float:
-    """Mean of the last 10 evaluation scores (fewer if the run had fewer)."""
+    """Mean of the last 10 evaluation scores (fewer if the run had fewer). A missing or non-finite
+    score (a diverged evaluation, stored as null) makes the result NaN: never a number."""
     s = list(eval_scores)[-FINAL_EVALS:]
-    return float(np.mean(s)) if s else float("nan")
+    if not s or any(not isinstance(x, int | float) or not np.isfinite(x) for x in s):
+        return float("nan")
+    return float(np.mean(s))

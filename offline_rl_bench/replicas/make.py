@@ -148,7 +148,9 @@ def ship(family: str, bdir: Path) -> Path:
     for kind in KINDS:
         jpath = card_paths(get_task(f"{family}-{kind}-replica").path)[0]
         if jpath.exists():
-            cards[kind] = json.loads(jpath.read_text())
+            card = json.loads(jpath.read_text())
+            if card.get("env_id") == man["env_id"]:  # cards of this folder's env (not another version's)
+                cards[kind] = card
     (out / "README.md").write_text(policy_readme(man, json.loads((bdir / "checkpoints.json").read_text()), cards))
     return out
 

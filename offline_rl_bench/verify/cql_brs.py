@@ -138,9 +138,10 @@ def run(seed: int = 0) -> dict:
     with torch.no_grad():
         loss_gap = float((cql_loss(s) - brs_loss(s, a, -a)).abs())
     tol = 1e-10 * max(1.0, scale)
+    breaks_break = all(d > 1e3 * tol for _, d, eq in rows if not eq)  # a check that cannot see a difference fails
     return {"rows": rows, "grad_scale": scale, "tolerance": tol, "loss_value_gap": loss_gap,
             "n_params": int(g_cql.numel()), "alpha": a,
-            "ok": rows[0][1] <= tol and rows[1][1] <= tol}
+            "ok": rows[0][1] <= tol and rows[1][1] <= tol and breaks_break}
 
 
 def _uniform(s: Setup, a: float) -> torch.Tensor:
@@ -203,8 +204,9 @@ def agents_run(seed: int = 0, alpha: float = 10.0, n: int = 10, obs_dim: int = 1
         scale = float(g_cql.abs().max())
         rows.append((name, float((g_cql - g_brs).abs().max()), float((w_cql - w_brs).abs().max()), must_equal))
     tol = 1e-10 * max(1.0, scale)
+    ok = all(d <= tol for _, d, _, eq in rows if eq) and all(d > 1e3 * tol for _, d, _, eq in rows if not eq)
     return {"rows": rows, "grad_scale": scale, "tolerance": tol, "alpha": alpha, "n": n,
-            "n_params": int(g_cql.numel()), "ok": all(d <= tol for _, d, _, eq in rows if eq)}
+            "n_params": int(g_cql.numel()), "ok": ok}
 
 
 def main(seed: int = 0) -> int:
@@ -226,7 +228,7 @@ def main(seed: int = 0) -> int:
     for c in CONDITIONS:
         print(f"    - {c}")
     ok = r["ok"] and ok_agents
-    print("PASS" if ok else "FAIL: an equal case is not equal to float64 precision")
+    print("PASS" if ok else "FAIL: an equal case is not equal to float64 precision, or a breaking case does not break")
     return 0 if ok else 1
 
 

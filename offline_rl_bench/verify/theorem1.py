@@ -22,9 +22,14 @@ random MDP (rewards N(0, 1), Dirichlet transitions), a* = argmax Q* by value ite
 behaviour policy whose support excludes a*, a random Q_0, an alpha, and for ``gradient`` a step
 size; each model is iterated ``iters`` times and every (iteration, state) is an instance.
 
-The exit status is 1 if the operator model gives a single counterexample (the theorem as
-stated would be false); counterexamples under ``gradient`` are a finding, printed with one
-example, not a failure.
+Under ``operator`` the theorem follows in one line from the update itself (Q(s, a*) moves by
+-alpha, every in-data value by more than -alpha, so the odds against a* rise): that run is a
+check of the implementation and of the counting, not new evidence. The substance is the
+``gradient`` model, the update CQL code performs, where the theorem's conclusion fails in about
+a third of the instances that meet its condition. The exit status is 1 if the operator model
+gives a counterexample (the implementation would be wrong) or if the gradient model gives none
+(the search would be too weak to tell the two apart); the gradient counterexamples themselves
+are the finding, printed with one example.
 
 The second panel of the plot shows, on one fixed example, what PBRS's adaptive shift
 b_k = c softplus(clip(KL(pi_k || pi_hat_beta), 0, u)) does in place of the constant alpha
@@ -282,7 +287,9 @@ def main(out: str = "reports/theorem1", cases: int = 20_000, iters: int = 30, se
           f"{op.condition:,} instances where its condition held). Under plain gradient steps on J_CQL it does "
           f"not: pi(a*) rose in {gr.failed:,} of {gr.condition:,} such instances "
           f"({100 * gr.failed / max(gr.condition, 1):.1f}%).")
-    ok = op.condition > 0 and op.failed == 0
-    print("PASS: no counterexample under the operator update" if ok else
-          "FAIL: a counterexample under the operator update, or the condition never held")
+    print("  (under the operator the theorem holds by construction, in one line; the gradient model is the update "
+          "CQL code performs)")
+    ok = op.condition > 0 and op.failed == 0 and gr.failed > 0
+    print("PASS: no counterexample under the operator update; counterexamples under gradient steps, as shown" if ok
+          else "FAIL: a counterexample under the operator update, no condition met, or no gradient counterexample")
     return 0 if ok else 1
