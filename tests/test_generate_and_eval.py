@@ -40,6 +40,7 @@ def test_replica_task_is_generated_on_first_use(isolated_paths, monkeypatch):
     assert ds.meta["attrs"]["seed"] == real(gen.policy_dir("hopper"))["rollout_seeds"]["random"]
     # an env without shipped policies still gets its random replica
     monkeypatch.setattr(gen, "D4RL_SIZE", 600)
+    monkeypatch.setattr(gen, "policy_dir", lambda env: None)
     task = get_task("walker2d-random-replica")
     assert len(load_task(task, progress=False)) == 600
 

@@ -131,8 +131,10 @@ def test_divergence_stops_the_run_with_a_status_and_strict_json(tmp_path, data, 
     recs = [json.loads(x, parse_constant=no_bare_nan) for x in (f / "metrics.jsonl").read_text().splitlines()]
     assert recs[-1]["type"] == "status" and recs[-1]["status"] == "diverged"
     assert max(r["update"] for r in recs) < 400  # it stopped, it did not train to the end
-    assert main(argv) == 2  # a diverged run is not resumed
-    assert "this run diverged" in capsys.readouterr().err
+    n = len((f / "metrics.jsonl").read_text().splitlines())
+    assert main(argv) == 3  # a diverged run is reported again, never resumed
+    assert "diverged" in capsys.readouterr().err
+    assert len((f / "metrics.jsonl").read_text().splitlines()) == n
 
 
 def test_report_labels_damaged_folders_and_goes_on(tmp_path, data, capsys):
@@ -269,7 +271,7 @@ def test_a_huge_declared_shape_is_refused_before_reading(tmp_path, capsys):
             f.create_dataset(k, shape=shape, dtype="f4", chunks=True)  # declared, not stored
     assert main(_argv(path, tmp_path / "runs")) == 2
     err = capsys.readouterr().err
-    assert "GiB in memory" in err and "observations (1000000000, 11)" in err
+    assert "GiB, more than half of this machine's" in err and "observations (1000000000, 11)" in err
 
 
 def test_divergence_found_at_an_evaluation_ends_as_diverged_not_a_traceback(tmp_path, data, capsys):
