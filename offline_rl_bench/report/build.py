@@ -142,7 +142,7 @@ figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
 <h2>Aggregates</h2>
 <p>Over the tasks every algorithm has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.{e(ci_note)}</p>
 <table><tr><th>algorithm</th><th>IQM [95% CI]</th><th>mean [95% CI]</th><th>optimality gap [95% CI]</th></tr>{agg_rows}</table>
-<table><tr><th>probability of improvement</th><th>estimate [95% CI]</th></tr>{pi_rows}</table>
+{"<table><tr><th>probability of improvement</th><th>estimate [95% CI]</th></tr>" + pi_rows + "</table>" if pi_rows else ""}
 <h2>Figures</h2>{figs}{"<p>Not drawn:</p><ul>" + omitted_html + "</ul>" if omitted_html else ""}
 </body></html>
 """
