@@ -16,69 +16,6 @@ from offline_rl_bench.errors import BenchError, ConfigError
 from offline_rl_bench.paths import ALGORITHMS_DIR
 
 
-def _csv(text: str) -> list[str]:
-    return [t.strip() for t in text.split(",") if t.strip()]
-
-
-def load_preset(name: str) -> dict:
-    with open(ALGORITHMS_DIR / "presets.toml", "rb") as f:
-        presets = tomllib.load(f)
-    if name not in presets:
-        raise ConfigError(f"unknown preset '{name}'; known: {', '.join(presets)} (algorithms/presets.toml)")
-    return presets[name]
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``0,1,2`` -> [0, 1, 2]; each a non-negative integer, no repeats."""
-    out = []
-    for t in _csv(text):
-        if not t.isdigit():
-            raise ConfigError(f"--seeds {text}: '{t}' is not a non-negative integer")
-        out.append(int(t))
-    if not out:
-        raise ConfigError(f"--seeds '{text}': give at least one seed, e.g. --seeds 0,1,2")
-    if len(set(out)) != len(out):
-        raise ConfigError(f"--seeds {text}: a seed is repeated")
-    return out
-
-
-def check_name(name: str, what: str) -> str:
-    """A task label becomes a folder name: no path separators, no '..', nothing absolute."""
-    import re
-
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._+-]*", name) or ".." in name:
-        raise ConfigError(f"{what} '{name}': a task name may hold only letters, digits and . _ + - (no path "
-                          f"separators or '..'), since it names the run folder; pass --task NAME to choose one")
-    return name
-
-
-def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
-    """``--set key=v`` applies to every algorithm that has the field; ``--set algo.key=v`` to one."""
-    import dataclasses
-
-    from offline_rl_bench.algos import get_algo
-    from offline_rl_bench.core.config import parse_override
-
-    per = {a: {} for a in algos}
-    for item in items:
-        key, value = parse_override(item)
-        if "." in key:
-            algo, key = key.split(".", 1)
-            if algo not in per:
-                raise ConfigError(f"--set {item}: '{algo}' is not among --algo {','.join(algos)}")
-            per[algo][key] = value  # an unknown field is reported by the config resolver
-            continue
-        hit = False
-        for a in algos:
-            if key in {f.name for f in dataclasses.fields(get_algo(a).Config)}:
-                per[a][key] = value
-                hit = True
-        if not hit:
-            raise ConfigError(f"--set {item}: no algorithm among {','.join(algos)} has a field '{key}' "
-                              f"(`bench list --fields ALGO` lists them)")
-    return per
-
-
 def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
     from offline_rl_bench.core.config import resolve
@@ -88,14 +25,18 @@ def cmd_run(args) -> int:
     from offline_rl_bench.replicas import load_task
     from offline_rl_bench.report.summary import print_summary
     from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance
+    from offline_rl_bench.sweep.spec import (
+        check_name,
+        load_preset,
+        parse_algos,
+        parse_seeds,
+        split_overrides,
+        sweep_variants,
+    )
     from offline_rl_bench.threads import choose_threads
 
     threads, threads_why = choose_threads(args.threads)
-    algos = _csv(args.algo)
-    if len(set(algos)) != len(algos):
-        raise ConfigError(f"--algo {args.algo}: an algorithm is repeated")
-    for a in algos:
-        get_algo(a)
+    algos = parse_algos(args.algo)
     seeds = parse_seeds(args.seeds)
     preset = load_preset(args.preset)
 
@@ -140,7 +81,7 @@ def cmd_run(args) -> int:
         layers = [(f"preset {args.preset}", budget.get(a, {}))] if budget.get(a) else []
         resolve(get_algo(a).Config, a, task_name, over, layers=layers)
     if args.jobs > 1:
-        return _run_parallel(args, variants, seeds, task_name, protocol)
+        return _run_parallel(args, task_name)
     prov = dataset_provenance(ds)
     # Seed-major: every algorithm's first seed before any second seed, so that a grid cut short
     # still compares all algorithms.
@@ -166,83 +107,57 @@ def cmd_run(args) -> int:
     return 3 if diverged else 0
 
 
-def _toml_literal(v) -> str:
-    import json
+def _run_parallel(args, task_name: str) -> int:
+    """``bench run --jobs N``: the grid as one ``bench run`` subprocess per cell on the local
+    executor (sweep/), failed cells tried again by the next run of the same command."""
+    from offline_rl_bench.sweep.driver import run_grid
+    from offline_rl_bench.sweep.executors import LocalExecutor
+    from offline_rl_bench.sweep.spec import GridSpec
 
-    return json.dumps(v)  # numbers, booleans, strings and lists of them read back as TOML literals
-
-
-def _run_parallel(args, variants, seeds, task_name: str, protocol) -> int:
-    """The grid as one ``bench run`` subprocess per cell, ``--jobs`` at a time (parallel.py)."""
-    from offline_rl_bench.parallel import Cell, run_cells
-    from offline_rl_bench.progress import console
-    from offline_rl_bench.records import folder_result, run_folder
-    from offline_rl_bench.report.summary import print_summary
-
-    common = ["--preset", args.preset, "--runs-dir", args.runs_dir, "--device", args.device, "--threads", "1",
-              "--precision", args.precision, *(["--restart"] if args.restart else []),
-              *(["--clip-actions"] if args.clip_actions else []), "--logger", args.logger,
-              "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
-              "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
-    common += ["--dataset", args.dataset, "--task", task_name] if args.dataset else ["--task", task_name]
-    if args.env:
-        common += ["--env", args.env]
-    sweep_key = args.sweep.split("=", 1)[0] if args.sweep else None
-    cells = []
-    for seed in seeds:  # seed-major, as the in-process grid
-        for algo, label, over in variants:
-            sets = [f"{algo}.{k}={_toml_literal(v)}" for k, v in over.items() if k != sweep_key]
-            extra = ["--sweep", f"{sweep_key}={label.split('=', 1)[1]}"] if label else []
-            out = run_folder(args.runs_dir, task_name, algo, label, seed)
-            name = f"{label or algo} {task_name} s{seed}"
-            log = Path(args.runs_dir) / "logs" / f"{task_name}.{out.parent.name}.seed{seed}.log"
-            argv = ["run", "--algo", algo, "--seeds", str(seed), *common, *extra,
-                    *(x for item in sets for x in ("--set", item))]
-            cells.append(Cell(name, argv, out, log))
-    console.print(f"[bold]{len(cells)} runs[/] in {args.jobs} processes, one torch thread each; "
-                  f"logs in {Path(args.runs_dir) / 'logs'}")
-    status = run_cells(cells, args.jobs, echo=lambda line: console.print(line, highlight=False, soft_wrap=True))
-    results = [folder_result(c.out) for c in cells if status.get(c.name) in (0, 3)]
-    if results:
-        print_summary(results, protocol)
-    diverged = [c for c in cells if status.get(c.name) == 3]
-    failed = [c for c in cells if status.get(c.name) not in (0, 3)]
-    for c in diverged:
-        console.print(f"diverged: {c.name}; it is not resumed (rerun that cell alone with --restart to start it "
-                      f"again); log {c.log}")
-    for c in failed:
-        console.print(f"failed: {c.name} (exit {status.get(c.name)}); log {c.log}; run the same command again "
-                      f"to resume it")
-    if args.report:
-        from offline_rl_bench.report.build import build_report
-
-        res = build_report([args.runs_dir], Path("reports") / Path(args.runs_dir).resolve().name)
-        print(f"report: {res['out'] / 'index.html'}")
-    return 1 if failed else 3 if diverged else 0
+    spec = GridSpec(groups=[{"algo": args.algo, "task": task_name, "seeds": args.seeds, "sweep": args.sweep,
+                             "set": args.set or []}],
+                    preset=args.preset, runs_dir=args.runs_dir, steps=args.steps, eval_every=args.eval_every,
+                    eval_episodes=args.eval_episodes, log_every=args.log_every, device=args.device,
+                    precision=args.precision, logger=args.logger, clip_actions=args.clip_actions,
+                    dataset=args.dataset, env=args.env)
+    return run_grid(spec, LocalExecutor(args.jobs), report=args.report, restart=args.restart,
+                    progress=not args.no_progress, record_failures=False)
 
 
-def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list[tuple[str, str, dict]]:
-    """(algo, label, overrides) per run variant. ``--sweep c=0.3,0.5`` makes one variant per value
-    for each selected algorithm that has the field (label ``pbrs c=0.3``)."""
-    import dataclasses
+def cmd_sweep(args) -> int:
+    from offline_rl_bench.sweep.driver import run_grid
+    from offline_rl_bench.sweep.executors import make_executor
+    from offline_rl_bench.sweep.spec import GridSpec, read_grid_file
 
-    from offline_rl_bench.algos import get_algo
-    from offline_rl_bench.core.config import parse_override
-
-    if not sweep:
-        return [(a, "", overrides[a]) for a in algos]
-    if "=" not in sweep:
-        raise ConfigError(f"--sweep {sweep}: expected field=v1,v2,...")
-    key, values = sweep.split("=", 1)
-    out = []
-    for a in algos:
-        if key not in {f.name for f in dataclasses.fields(get_algo(a).Config)}:
-            raise ConfigError(f"--sweep {sweep}: algorithm '{a}' has no field '{key}'")
-        for raw in _csv(values):
-            check_name(f"{key}{raw}", f"--sweep value '{raw}'")  # it becomes part of a folder name
-            _, v = parse_override(f"{key}={raw}")
-            out.append((a, f"{a} {key}={raw}", {**overrides[a], key: v}))
-    return out
+    grid_flags = ("algo", "task", "seeds", "sweep", "set")
+    if args.grid:
+        given = [f"--{f}" for f in grid_flags if getattr(args, f) is not None]
+        if given:
+            raise ConfigError(f"{args.grid}: give the grid in the file or by flags, not both ({', '.join(given)})")
+        spec, ex = read_grid_file(args.grid)
+    else:
+        if args.algo is None:
+            raise ConfigError("bench sweep: give a grid file (bench sweep GRID.toml) or --algo (and --task, --seeds)")
+        spec = GridSpec(groups=[{"algo": args.algo, "task": args.task, "seeds": args.seeds or "0",
+                                 "sweep": args.sweep, "set": args.set or []}])
+        ex = {}
+    for flag in ("preset", "runs_dir", "steps", "eval_every", "eval_episodes", "log_every", "device", "precision",
+                 "logger", "dataset", "env"):
+        if getattr(args, flag) is not None:
+            setattr(spec, flag, getattr(args, flag))
+    if args.clip_actions:
+        spec.clip_actions = True
+    for flag in ("jobs", "address", "cpus_per_cell", "gpus_per_cell"):
+        if getattr(args, flag) is not None:
+            ex[flag] = getattr(args, flag)
+    name = args.executor or ex.pop("name", "local")
+    ex.pop("name", None)
+    executor = make_executor(name, **ex)
+    try:
+        return run_grid(spec, executor, dry_run=args.dry_run, retry_failed=args.retry_failed,
+                        report=not args.no_report, report_out=args.report_out, progress=not args.no_progress)
+    finally:
+        executor.close()
 
 
 def cmd_list(args) -> int:
@@ -354,8 +269,9 @@ def _make_one(family: str, args) -> dict:
 def cmd_data_make(args) -> int:
     from offline_rl_bench.data.registry import env_families
     from offline_rl_bench.replicas.make import PRESETS
+    from offline_rl_bench.sweep.spec import csv_list
 
-    families = _csv(args.env)
+    families = csv_list(args.env)
     for f in families:
         if f not in env_families():
             raise ConfigError(f"--env {f}: unknown env family; choose from {', '.join(env_families())}")
@@ -491,6 +407,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the (algorithm, seed) grid in N processes with one torch thread each (default 1)")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
+
+    sw = sub.add_parser("sweep", help="a grid of runs (tasks x algorithms x seeds x values) on a local process pool "
+                                      "or a Ray cluster; resumable, ends with bench report")
+    sw.add_argument("grid", nargs="?", help="a grid file (TOML; README, Sweeps), instead of --algo/--task/--seeds")
+    sw.add_argument("--algo", help="comma-separated algorithms")
+    sw.add_argument("--task", help="comma-separated task ids (default: the registry's default)")
+    sw.add_argument("--seeds", help="comma-separated seeds (default: 0)")
+    sw.add_argument("--sweep", metavar="FIELD=V1,V2", help="one cell per value, e.g. --sweep c=0.3,0.5,0.7,0.9")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a hyperparameter (repeatable)")
+    sw.add_argument("--dataset", help="one D4RL-layout file or Minari dataset instead of registry tasks")
+    sw.add_argument("--env", help="gymnasium env for --dataset")
+    sw.add_argument("--preset", help="protocol (default: paper; algorithms/presets.toml)")
+    sw.add_argument("--steps", type=int, help="gradient steps (overrides the preset)")
+    sw.add_argument("--eval-every", type=int, help="evaluate every N steps (overrides the preset)")
+    sw.add_argument("--eval-episodes", type=int, help="episodes per evaluation (overrides the preset)")
+    sw.add_argument("--log-every", type=int, help="write a train record every N steps")
+    sw.add_argument("--device", help="cpu or cuda (default: cpu)")
+    sw.add_argument("--precision", choices=["fp32", "bf16"], help="fp32 (default) or bf16")
+    sw.add_argument("--logger", help="record sinks: jsonl (always), tensorboard, wandb")
+    sw.add_argument("--clip-actions", action="store_true", help="clip dataset actions into the env's action space")
+    sw.add_argument("--runs-dir", help="where run folders go (default: runs); on a cluster, storage every node sees")
+    sw.add_argument("--executor", choices=["local", "ray"], help="local (default: a process pool) or ray")
+    sw.add_argument("--jobs", type=int, help="local executor: cells at a time, one torch thread each (default 1)")
+    sw.add_argument("--address", help="ray: the cluster (auto, or ray://HOST:10001; default: start a local one)")
+    sw.add_argument("--cpus-per-cell", type=float, help="ray: CPUs each cell declares (default 1)")
+    sw.add_argument("--gpus-per-cell", type=float, help="ray: GPUs each cell declares, fractions allowed (default 0)")
+    sw.add_argument("--dry-run", action="store_true", help="print the grid (cells, state, estimated cost); run nothing")
+    sw.add_argument("--retry-failed", action="store_true",
+                    help="run again the cells that failed or diverged in an earlier sweep")
+    sw.add_argument("--no-report", action="store_true", help="do not write bench report of the grid at the end")
+    sw.add_argument("--report-out", help="report folder (default: reports/<name of --runs-dir>)")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.set_defaults(func=cmd_sweep)
 
     ls = sub.add_parser("list", help="algorithms, tasks (and which files are present), presets")
     ls.add_argument("--fields", metavar="ALGO", help="list one algorithm's hyperparameter fields")

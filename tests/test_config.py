@@ -2,9 +2,9 @@ import pytest
 
 from offline_rl_bench.algos import ALGORITHMS, get_algo
 from offline_rl_bench.algos.td3bc import TD3BCConfig
-from offline_rl_bench.cli import load_preset, split_overrides
 from offline_rl_bench.core.config import algo_toml, parse_override, resolve
 from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.sweep.spec import load_preset, split_overrides
 
 
 @pytest.mark.parametrize("algo", list(ALGORITHMS))

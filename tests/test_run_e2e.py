@@ -172,7 +172,8 @@ def test_sweep_makes_one_labelled_run_per_value_and_report(tmp_path, tiny_file, 
 
 
 def test_jobs_runs_the_grid_in_processes_and_a_dying_cell_stops_nothing(tmp_path, tiny_file, capsys):
-    from offline_rl_bench.parallel import Cell, run_cells
+    from offline_rl_bench.sweep.executors import LocalExecutor
+    from offline_rl_bench.sweep.spec import Cell
 
     runs = tmp_path / "runs"
     argv = ["run", "--algo", "bc,td3bc", "--dataset", str(tiny_file), "--steps", "100", "--eval-every", "50",
@@ -191,10 +192,10 @@ def test_jobs_runs_the_grid_in_processes_and_a_dying_cell_stops_nothing(tmp_path
                 tmp_path / "r2/hopper_tiny-v2/bc/seed0", tmp_path / "r2/logs/good.log")
     bad = Cell("bad", ["run", "--algo", "bc", "--dataset", str(tmp_path / "missing.hdf5")], tmp_path / "nowhere",
                tmp_path / "r2/logs/bad.log")
-    lines = []
-    status = run_cells([bad, good], jobs=2, echo=lines.append)
-    assert status == {"bad": 2, "good": 0}
-    assert any("bad: FAILED (exit 2)" in x for x in lines) and any("good: score" in x for x in lines)
+    done = []
+    status = LocalExecutor(jobs=2, poll_s=0.1).run([bad, good], lambda c, rc, wall, host: done.append((c.name, rc)))
+    assert status == {"bad": 2, "good": 0} and sorted(done) == [("bad", 2), ("good", 0)]
+    assert (tmp_path / "r2/hopper_tiny-v2/bc/seed0/checkpoint.pt").exists()
     assert "missing.hdf5" in (tmp_path / "r2/logs/bad.log").read_text()
 
 

@@ -1,0 +1,197 @@
+"""``bench sweep`` (and ``bench run --jobs``): classify a grid's cells, run the ones left on an
+executor, record failures, print one line per finished cell, and report the whole grid.
+
+A cell that raises or diverges does not stop the grid. A raised cell is recorded in
+``<runs-dir>/logs/<cell>.failed.json`` (exit status, reason, host, time) and skipped by later
+sweeps until ``--retry-failed``; a diverged cell's folder says so (config.json ``status``) and
+``--retry-failed`` starts it again with ``--restart`` (the old folder is moved aside, not deleted).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.fsutil import atomic_write_json
+from offline_rl_bench.progress import console, table_width
+from offline_rl_bench.records import read_records
+from offline_rl_bench.report.build import build_report
+from offline_rl_bench.report.summary import print_summary
+from offline_rl_bench.sweep.spec import (
+    Cell,
+    GridSpec,
+    build_cells,
+    cell_result,
+    classify,
+    measured_rates,
+    remaining_seconds,
+    will_run,
+)
+
+
+def failure_reason(log: Path, start: int = 0) -> str:
+    """The error a cell's log ends with (its ``error:`` line, or a traceback's last line)."""
+    try:
+        with open(log, "rb") as f:
+            f.seek(start)
+            lines = [x.strip() for x in f.read().decode("utf-8", "replace").splitlines() if x.strip()]
+    except OSError:
+        return "(no log)"
+    for x in reversed(lines):
+        if x.startswith("error:"):
+            return x[len("error:"):].strip()
+    return lines[-1][:500] if lines else "(the log is empty: the process was killed before it wrote anything)"
+
+
+def _minutes(s: float) -> str:
+    return "?" if math.isnan(s) else f"{s / 60:,.1f}"
+
+
+def _span(s: float) -> str:
+    return f"{s / 60:,.1f} min" if s < 7200 else f"{s / 3600:,.1f} h"
+
+
+def print_plan(cells: list[Cell], rates: dict, slots: int, retry_failed: bool, executor: str, preset: str) -> None:
+    t = Table(title=f"grid: {len(cells)} cells", width=table_width())
+    for col in ("cell", "state", "updates done", "est. min left"):
+        t.add_column(col, justify="right" if col != "cell" else "left")
+    for c in cells:
+        state = c.state + (" (retried)" if c.state in ("failed", "diverged") and retry_failed else "")
+        t.add_row(c.name, state, f"{c.done_updates:,}/{c.total_updates:,}",
+                  _minutes(remaining_seconds(c, rates, retry_failed)))
+    out = Console(width=table_width())
+    out.print(t)
+    left = [remaining_seconds(c, rates, retry_failed) for c in cells]
+    known = sum(x for x in left if not math.isnan(x))
+    unknown = sorted({c.algo for c, x in zip(cells, left, strict=True) if math.isnan(x)})
+    counts = {s: sum(c.state == s for c in cells) for s in ("done", "partial", "new", "failed", "diverged")}
+    print(", ".join(f"{n} {s}" for s, n in counts.items() if n) + f"; {sum(will_run(c, retry_failed) for c in cells)}"
+          f" to run on the {executor} executor, {slots} at a time")
+    rated = ", ".join(f"{a} {r:,.1f}/s" for a, r in sorted(rates.items()))
+    if unknown and not known:
+        print(f"estimated: unknown: no measured rate for {', '.join(unknown)} (no runs of them with preset "
+              f"{preset} under the runs dir, and none in algorithms/presets.toml)")
+        return
+    print(f"estimated: {_span(known)} of cell time, about {_span(known / max(slots, 1))} of wall-clock "
+          f"(updates/s, evaluations included: {rated})"
+          + (f"; not counted: {', '.join(unknown)}, with no measured rate" if unknown else ""))
+
+
+def _rate(cell: Cell) -> float | None:
+    train = [r for r in read_records(cell.out / "metrics.jsonl") if r.get("type") == "train"]
+    return train[-1].get("steps_per_s") if train else None
+
+
+def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool = False, report: bool = True,
+             report_out: str | None = None, restart: bool = False, progress: bool = True,
+             record_failures: bool = True) -> int:
+    """Run what is left of the grid; exit status 0 (all finished), 3 (some diverged), 1 (some failed).
+    ``record_failures=False`` (``bench run --jobs``): a failed cell is tried again by the next run of
+    the same command, and no failure record is written."""
+    if executor.name == "ray" and spec.device.startswith("cuda") and not executor.gpus:
+        raise ConfigError(f"--device {spec.device} on Ray needs --gpus-per-cell above 0: Ray hides the GPUs from a "
+                          f"task that declares none (e.g. --gpus-per-cell 0.25 puts four cells on one GPU)")
+    cells, protocol = build_cells(spec, absolute=executor.name != "local")
+    for c in cells:
+        classify(c)
+    bad = [c for c in cells if c.state == "mismatch"]
+    if bad and not restart:
+        shown = "\n  ".join(c.reason for c in bad[:10]) + (f"\n  ... and {len(bad) - 10} more" if len(bad) > 10 else "")
+        raise ConfigError(f"{len(bad)} cell folder(s) hold runs with other settings; nothing was run:\n  {shown}\n"
+                          f"Use another --runs-dir, or move those folders aside.")
+    runs_dir = cells[0].out.parents[2] if cells else Path(spec.runs_dir)
+    rates = measured_rates(runs_dir, spec.preset)
+    if dry_run:
+        print_plan(cells, rates, executor.slots, retry_failed, executor.name, spec.preset)
+        return 0
+    executor.check(runs_dir)
+    todo = [c for c in cells if restart or will_run(c, retry_failed)]
+    for c in todo:
+        if restart or c.state == "diverged":
+            c.argv = [*c.argv, "--restart"]
+        c.failure_path.unlink(missing_ok=True)
+    skipped = [c for c in cells if c not in todo and c.state in ("failed", "diverged")]
+    console.print(f"[bold]{len(cells)} cells[/]: {sum(c.state == 'done' for c in cells)} done, {len(todo)} to run "
+                  f"({sum(c.state == 'partial' for c in todo)} resume), {len(skipped)} failed or diverged earlier and "
+                  f"not retried (--retry-failed); {executor.name} executor, {executor.slots} at a time, one torch "
+                  f"thread each; logs in {runs_dir / 'logs'}")
+    est = {c.name: remaining_seconds(c, rates, True) for c in todo}
+    starts = {c.name: c.log.stat().st_size if c.log.exists() else 0 for c in todo}
+    t0, spent, done_est, finished = time.perf_counter(), 0.0, 0.0, []
+    bar = Progress(TextColumn("[bold]grid"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                   TextColumn("{task.fields[eta]}"), console=console, disable=not (progress and console.is_terminal))
+    tid = bar.add_task("grid", total=len(todo), eta="")
+
+    def on_done(cell: Cell, rc: int, wall: float, host: str) -> None:
+        nonlocal spent, done_est
+        finished.append(cell)
+        head = f"[{len(finished)}/{len(todo)}] {cell.name}"
+        if rc == 0:
+            r = cell_result(cell)
+            rate = _rate(cell)
+            own = f" (own refs {r['final_score_own']:.1f})" if r and r.get("final_score_own") is not None else ""
+            line = (f"{head}: score {r['final_score']:.1f}{own} at {r['steps']:,} steps, "
+                    f"{rate or float('nan'):,.1f} steps/s, {wall / 60:.1f} min on {host}" if r else
+                    f"{head}: finished, but its folder cannot be read; see {cell.log}")
+        elif rc == 3:
+            line = f"{head}: DIVERGED (non-finite values; the run stopped there), {wall / 60:.1f} min; see {cell.log}"
+        else:
+            reason = failure_reason(cell.log, starts[cell.name])
+            cell.reason = reason
+            if record_failures:
+                atomic_write_json(cell.failure_path, {"cell": cell.name, "exit": rc, "reason": reason, "host": host,
+                                                      "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                                                      "argv": cell.argv})
+            line = f"{head}: FAILED (exit {rc}) on {host}: {reason}; see {cell.log}"
+        if not math.isnan(est[cell.name]):
+            spent += wall
+            done_est += est[cell.name]
+        left = sum(est[c.name] for c in todo if c not in finished and not math.isnan(est[c.name]))
+        scale = spent / done_est if done_est > 0 else 1.0
+        eta = f"about {scale * left / max(executor.slots, 1) / 60:,.0f} min left" if left else ""
+        elapsed = (time.perf_counter() - t0) / 60
+        bar.update(tid, advance=1, eta=eta)
+        bar.console.print(f"{line}; {len(finished)}/{len(todo)} in {elapsed:.1f} min" + (f", {eta}" if eta else ""),
+                          highlight=False, soft_wrap=True)
+
+    try:
+        with bar:
+            status = executor.run(todo, on_done) if todo else {}
+    except KeyboardInterrupt:
+        console.print(f"interrupted after {len(finished)}/{len(todo)} cells: every cell keeps its last checkpoint; "
+                      f"run the same command again to continue the grid")
+        raise
+    finally:
+        executor.close()
+    results, failed, diverged = [], [], []
+    for c in cells:
+        rc = status.get(c.name)
+        if rc is None:
+            rc = {"done": 0, "diverged": 3, "failed": 1}.get(c.state, 1)
+        r = cell_result(c) if rc in (0, 3) else None
+        if r:
+            results.append(r)
+        (diverged if rc == 3 else failed if rc != 0 else []).append(c)
+    if results:
+        print_summary(results, protocol)
+    again = "`--retry-failed` " if record_failures else "the same command "
+    for c in diverged:
+        try:
+            why = json.loads((c.out / "config.json").read_text()).get("status_reason", "")
+        except (OSError, ValueError):
+            why = c.reason
+        console.print(f"diverged: {c.name}: {why}; {again}starts it again with --restart (the folder is moved "
+                      f"aside, not deleted); log {c.log}")
+    for c in failed:
+        console.print(f"failed: {c.name}: {c.reason}; log {c.log}; {again}runs it again")
+    if report and results:
+        res = build_report([runs_dir], report_out or Path("reports") / runs_dir.resolve().name)
+        print(f"report: {res['out'] / 'index.html'}")
+    return 1 if failed else 3 if diverged else 0
