@@ -128,17 +128,26 @@ def _plot(curves) -> None:
     plt.close(fig)
 
 
+def _welch(a: np.ndarray, b: np.ndarray) -> float:
+    se = np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
+    return float((a.mean() - b.mean()) / se) if se > 0 else float("nan")
+
+
 def _write(rows) -> None:
     lines = [f"# Conformance: offline-rl-bench against d3rlpy 2.8.1 on {TASK}", "",
              f"{STEPS:,} gradient steps, evaluation every {EVAL_EVERY} steps with {EPISODES} episodes (the same "
              f"start states on both sides), {len(SEEDS)} seeds each; final score = mean of the last 10 evaluations "
-             "(D4RL-normalised). Update rates exclude evaluation; one torch thread, one process at a time.", "",
-             "| algorithm | suite final (per seed) | d3rlpy final (per seed) | difference of means | suite steps/s | "
-             "d3rlpy steps/s |", "|---|---|---|---|---|---|"]
+             "(D4RL-normalised); ± is the std over seeds (ddof 0, as the suite's tables). The difference's t is "
+             "Welch's (sample stds): |t| below about 2.8 (4 degrees of freedom, 5%) is no evidence of a difference "
+             "at 3 seeds. Update rates exclude evaluation; one torch thread, one process of this script at a time, "
+             "but the runs shared the 2 cores with 2-3 other 1-thread training processes (the suite's table runs and "
+             "behaviour SAC): the two columns compare with each other, not with DESIGN.md's quiet-machine rates.", "",
+             "| algorithm | suite final (per seed) | d3rlpy final (per seed) | difference of means (Welch t) | "
+             "suite steps/s | d3rlpy steps/s |", "|---|---|---|---|---|---|"]
     for algo, fs, fd, rs, rd in rows:
         lines.append(f"| {algo} | {fs.mean():.1f} ± {fs.std():.1f} ({', '.join(f'{x:.1f}' for x in fs)}) | "
                      f"{fd.mean():.1f} ± {fd.std():.1f} ({', '.join(f'{x:.1f}' for x in fd)}) | "
-                     f"{fs.mean() - fd.mean():+.1f} | {rs:.1f} | {rd:.1f} |")
+                     f"{fs.mean() - fd.mean():+.1f} ({_welch(fs, fd):+.2f}) | {rs:.1f} | {rd:.1f} |")
     lines += ["", "Settings matched (the suite's flags and d3rlpy's arguments are in `tests/conformance/compare.py`, "
               "MATCH): network sizes, learning rates, batch 256, discount 0.99, target rate, TD3+BC alpha 2.5 with "
               "smoothing 0.2 / 0.5 and actor every 2 steps, IQL expectile 0.7, beta 3, weight clip 100 and a cosine "
