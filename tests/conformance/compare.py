@@ -135,6 +135,9 @@ def _welch(a: np.ndarray, b: np.ndarray) -> float:
 
 def _write(rows) -> None:
     lines = [f"# Conformance: offline-rl-bench against d3rlpy 2.8.1 on {TASK}", "",
+             "Made by `tox -e conformance`, i.e. `python tests/conformance/compare.py --d3rlpy-python "
+             "D3RLPY_VENV/bin/python` with d3rlpy 2.8.1, torch 2.13.0 and gymnasium[mujoco] 1.0.0 in that venv; "
+             "a rerun re-reads finished runs on both sides (delete `d3rlpy/` and `runs/` to redo them).", "",
              f"{STEPS:,} gradient steps, evaluation every {EVAL_EVERY} steps with {EPISODES} episodes (the same "
              f"start states on both sides), {len(SEEDS)} seeds each; final score = mean of the last 10 evaluations "
              "(D4RL-normalised); ± is the std over seeds (ddof 0, as the suite's tables). The difference's t is "
