@@ -4,7 +4,8 @@
 - ``tensorboard``: event files in ``<run folder>/tensorboard/`` (the ``tensorboard`` package,
   ``pip install -e ".[tensorboard]"``); every numeric train metric under its own name
   (``critic/loss``), evaluations as ``eval/score``, ``eval/return``, ``eval/score_own``. A resumed
-  run purges the events after its checkpoint, as metrics.jsonl drops its records.
+  run purges the events after its checkpoint, as metrics.jsonl drops its records. A text entry
+  ``run`` names the run (run id, algorithm, task, seed, preset) in TensorBoard's Text tab.
 - ``wandb``: one W&B run per run folder, named by the run id, the config attached; offline unless
   ``WANDB_MODE`` says otherwise (no network is assumed), files under ``<run folder>/wandb/``
   (``pip install -e ".[wandb]"``).
@@ -45,10 +46,14 @@ def _scalars(rec: dict) -> dict[str, float]:
 
 
 class TensorBoardLogger:
-    def __init__(self, folder: Path, resume_update: int | None):
+    def __init__(self, folder: Path, resume_update: int | None, run_id: str = "", config: dict | None = None):
         from torch.utils.tensorboard import SummaryWriter
 
         self.w = SummaryWriter(log_dir=str(folder / "tensorboard"), purge_step=resume_update)
+        cfg = config or {}
+        who = {"run": run_id, "algo": cfg.get("label") or cfg.get("algo"), "task": cfg.get("task"),
+               "seed": cfg.get("seed"), "preset": cfg.get("preset")}
+        self.w.add_text("run", "  \n".join(f"**{k}**: {v}" for k, v in who.items()), resume_update or 0)
 
     def log(self, rec: dict) -> None:
         for k, v in _scalars(rec).items():
@@ -80,7 +85,7 @@ class Loggers:
     def __init__(self, names: list[str], folder: Path, run_id: str, config: dict, resume_update: int | None):
         self.sinks = []
         if "tensorboard" in names:
-            self.sinks.append(TensorBoardLogger(folder, resume_update))
+            self.sinks.append(TensorBoardLogger(folder, resume_update, run_id, config))
         if "wandb" in names:
             self.sinks.append(WandbLogger(folder, run_id.replace("/", "."), config))
 

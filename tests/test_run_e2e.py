@@ -223,6 +223,8 @@ def test_tensorboard_and_offline_wandb_loggers(tmp_path, tiny_file, monkeypatch)
     tags = set(ea.Tags()["scalars"])
     assert {"critic/loss", "actor/bc_mse", "eval/score", "eval/return"} <= tags
     assert [e.step for e in ea.Scalars("eval/score")] == [100, 200]
+    text = ea.Tensors("run/text_summary")[0].tensor_proto.string_val[0].decode()
+    assert "**algo**: td3bc" in text and "**seed**: 0" in text and "hopper_tiny-v2/td3bc/seed0" in text
     assert list((folder / "wandb").glob("offline-run-*/*.wandb"))
     rec = read_records(folder / "metrics.jsonl")[0]  # every record names its run
     assert (rec["algo"], rec["task"], rec["seed"], rec["run"]) == ("td3bc", "hopper_tiny-v2", 0,

@@ -3,6 +3,7 @@ PBRS properties) and Figure 2 (the ablation over c), and rliable-style aggregate
 
 from __future__ import annotations
 
+import textwrap
 from collections import defaultdict
 from pathlib import Path
 
@@ -12,6 +13,13 @@ from offline_rl_bench.report import stats
 from offline_rl_bench.report.runs import RunData, protocol_label
 from offline_rl_bench.report.table import ALGO_ORDER, _algo_key, _task_key
 
+
+
+def _fit(fig, text: str, fontsize: float) -> str:
+    """``text`` wrapped to the figure's width (about 0.6 fontsize-wide characters per point),
+    so that no title is cut at the figure's edge."""
+    width = max(20, int(fig.get_figwidth() * 72 / (0.6 * fontsize)))
+    return "\n".join(textwrap.fill(part, width) for part in text.split("\n"))
 
 def _plt():
     import matplotlib
@@ -69,7 +77,7 @@ def learning_curves(runs: list[RunData], path: Path) -> bool:
             seen.setdefault(lab.split(" (")[0], h)
     fig.legend(list(seen.values()), list(seen), loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False,
                title="algorithm")
-    fig.suptitle(f"Learning curves: mean ± std over seeds ({protocol_label(runs)})", fontsize=11)
+    fig.suptitle(_fit(fig, f"Learning curves: mean ± std over seeds ({protocol_label(runs)})", 11), fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     _save(fig, path, bbox_inches="tight")
     plt.close(fig)
@@ -137,9 +145,10 @@ def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs") ->
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best")
     used = [r for r in runs if r.algo in (a, b) and r.task in tasks]
-    fig.suptitle(f"Figure 1: CQL vs PBRS ({protocol_label(used)})\nrows: target shift mean and std, action distance, "
-                 f"value gap (a_ood half uniform, half from pi)", fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    title = _fit(fig, f"Figure 1: CQL vs PBRS ({protocol_label(used)}). Rows: target shift mean and std, action "
+                      f"distance, value gap (a_ood half uniform, half from pi)", 11)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.012 * (title.count("\n") + 2)))
     _save(fig, path)
     plt.close(fig)
     return True
