@@ -13,9 +13,10 @@ from offline_rl_bench.algos.sac import SACAgent
 from offline_rl_bench.algos.sacn import SACN
 from offline_rl_bench.algos.td3bc import TD3BC
 from offline_rl_bench.algos.td3cvae import TD3CVAE
+from offline_rl_bench.algos.uwac import UWAC
 from offline_rl_bench.errors import ConfigError
 
-ALGORITHMS = {cls.name: cls for cls in (BC, TD3BC, CQL, IQL, TD3CVAE, ReBRAC, SACN, EDAC, BRS, PBRS, SACAgent)}
+ALGORITHMS = {cls.name: cls for cls in (BC, TD3BC, CQL, IQL, TD3CVAE, ReBRAC, SACN, EDAC, UWAC, BRS, PBRS, SACAgent)}
 
 
 def get_algo(name: str):

@@ -131,14 +131,16 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
 
 
 #: Allowed ranges of shared field names (checked for every algorithm, whatever set the value).
-_POSITIVE_INT = {"batch_size", "n_critics", "n_actions", "n_ood_actions", "kl_samples", "policy_freq"}
-_NONNEG_INT = {"pretrain_steps", "bc_warmup_steps", "latent_dim"}
+_POSITIVE_INT = {"batch_size", "n_critics", "n_actions", "n_ood_actions", "kl_samples", "policy_freq", "mc_samples",
+                 "target_actions", "mmd_samples"}
+_NONNEG_INT = {"pretrain_steps", "bc_warmup_steps", "latent_dim", "mmd_warmup_steps"}
 _UNIT_OPEN = {"expectile"}  # (0, 1)
 
 
 #: Text fields and the values they take (checked when a config is resolved, not when training starts).
 CHOICES = {"g": ("softplus", "identity"), "ood_actions": ("policy", "cql"), "actor_style": ("default", "corl"),
-           "reward_transform": ("none", "affine", "return_range"), "actor_lr_schedule": ("constant", "cosine")}
+           "reward_transform": ("none", "affine", "return_range"), "actor_lr_schedule": ("constant", "cosine"),
+           "weight_form": ("exp", "inverse"), "mmd_kernel": ("gaussian", "laplacian")}
 
 
 def _violated(name: str, v) -> str | None:
@@ -167,9 +169,10 @@ def _violated(name: str, v) -> str | None:
     return None
 
 
-_POSITIVE = {"temperature", "ood_temperature", "kl_clip", "max_weight", "noise_clip", "init_alpha"}
+_POSITIVE = {"temperature", "ood_temperature", "kl_clip", "max_weight", "noise_clip", "init_alpha", "beta",
+             "mmd_sigma"}
 _NONNEG = {"c", "cql_alpha", "alpha", "policy_noise", "behavior_entropy", "vae_beta", "bonus_scale", "eta",
-           "actor_bc_coef", "critic_bc_coef", "b_plus"}
+           "actor_bc_coef", "critic_bc_coef", "b_plus", "clip_bottom", "clip_top", "mmd_thresh", "soft_min"}
 
 
 def check_ranges(cfg, sources: dict) -> None:

@@ -8,10 +8,12 @@ returns its values with its metrics; nothing passes between hooks through attrib
    the shifts b+ and b- of the batch's states);
 2. :meth:`SACAgent.critic_target` ``(batch, ctx) -> (y, metrics)``: the Bellman target of dataset
    transitions, (B,);
-3. :meth:`SACAgent.critic_regulariser` ``(batch, ctx, q_data) -> (losses by owner, metrics)``: extra
+3. :meth:`SACAgent.td_weight` ``(batch, ctx) -> (B,) or None``: a weight on each transition's TD
+   residual, ``((Q - y) w)^2`` (UWAC's inverse-uncertainty weight); None: unweighted;
+4. :meth:`SACAgent.critic_regulariser` ``(batch, ctx, q_data) -> (losses by owner, metrics)``: extra
    losses on the critic's (and other owners') parameters, e.g. ``{"critic": CQL's penalty,
    "alpha_prime": its Lagrange loss}``;
-4. :meth:`SACAgent.actor_objective` ``(batch, ctx, pi_act, pi_logp) -> (loss, metrics)``.
+5. :meth:`SACAgent.actor_objective` ``(batch, ctx, pi_act, pi_logp) -> (loss, metrics)``.
 
 Extra models are declared with :meth:`SACAgent.extra_owners` and trained in a pretraining phase
 by :meth:`Agent.pretrain_losses` (PBRS's behaviour policy).
@@ -103,6 +105,10 @@ class SACAgent(Agent):
             q_next = q_next - self.alpha * next_logp
         return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * q_next, {}
 
+    def td_weight(self, batch, ctx) -> torch.Tensor | None:
+        """A weight per transition on the TD residual (none for plain SAC)."""
+        return None
+
     def critic_regulariser(self, batch, ctx, q_data: torch.Tensor) -> tuple[dict, dict]:
         """Extra losses by owner (none for plain SAC) and their metrics. ``q_data``: (E, B)."""
         return {}, {}
@@ -125,7 +131,8 @@ class SACAgent(Agent):
         ctx = self.prepare(batch)
         y, target_m = self.critic_target(batch, ctx)  # (B,)
         q = self.critic(batch["obs"], batch["act"])  # (E, B)
-        td = ((q - y) ** 2).mean(-1).sum()  # each critic's mean squared TD error, summed
+        w = self.td_weight(batch, ctx)
+        td = (((q - y) if w is None else (q - y) * w) ** 2).mean(-1).sum()  # each critic's, summed
         pi_act, pi_logp = self.actor(batch["obs"])  # (B, A), (B,)
         extra, reg_m = self.critic_regulariser(batch, ctx, q)
         actor_loss, actor_m = self.actor_objective(batch, ctx, pi_act, pi_logp)

@@ -18,9 +18,10 @@ class EnsembleCritic(nn.Module):
     """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int], n_critics: int = 2,
-                 layer_norm: bool = False):
+                 layer_norm: bool = False, dropout: float = 0.0, spectral_norm: bool = False):
         super().__init__()
-        self.net = EnsembleMLP(obs_dim + act_dim, 1, hidden, n_critics, layer_norm=layer_norm)
+        self.net = EnsembleMLP(obs_dim + act_dim, 1, hidden, n_critics, layer_norm=layer_norm, dropout=dropout,
+                               spectral_norm=spectral_norm)
         self.n_critics = n_critics
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor, detach_params: bool = False,
@@ -31,6 +32,13 @@ class EnsembleCritic(nn.Module):
         x = torch.cat([obs, act], dim=-1).reshape(-1, obs.shape[-1] + act.shape[-1])
         q = self.net(x, detach_params, members)  # (E', prod(lead), 1)
         return q.view(q.shape[0], *lead)
+
+    def mc_moments(self, obs: torch.Tensor, act: torch.Tensor, n: int, detach_params: bool = False):
+        """Mean and (unbiased) variance over ``n`` dropout passes, each ``(E, *lead)``: the ``n``
+        passes run as one batch of ``n`` copies (UWAC's ``multiple``)."""
+        q = self(obs.expand(n, *obs.shape) if obs.shape[:-1] == act.shape[:-1] else obs, act.expand(n, *act.shape),
+                 detach_params)  # (E, n, *lead)
+        return q.mean(1), q.var(1)
 
 
 class ValueNet(nn.Module):

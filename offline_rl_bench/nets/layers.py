@@ -47,15 +47,30 @@ class EnsembleLinear(nn.Module):
     """E linear layers in one module: ``(E, B, in) -> (E, B, out)``; a ``(B, in)`` input is
     shared by all members. Each member is initialised like ``nn.Linear``."""
 
-    def __init__(self, in_dim: int, out_dim: int, ensemble: int):
+    def __init__(self, in_dim: int, out_dim: int, ensemble: int, spectral_norm: bool = False):
         super().__init__()
         self.in_dim, self.out_dim, self.ensemble = in_dim, out_dim, ensemble
         bound = 1.0 / math.sqrt(in_dim)
         self.weight = nn.Parameter(torch.empty(ensemble, in_dim, out_dim).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(ensemble, 1, out_dim).uniform_(-bound, bound))
+        self.spectral_norm = spectral_norm
+        if spectral_norm:  # the power-iteration vector of each member, as torch's spectral_norm keeps
+            self.register_buffer("sn_u", nn.functional.normalize(torch.randn(ensemble, out_dim), dim=-1))
+
+    def _normalised(self, w: torch.Tensor) -> torch.Tensor:
+        """W / sigma(W) per member (Miyato et al. 2018): one power iteration per forward, as
+        ``torch.nn.utils.spectral_norm`` in training mode; sigma = v^T W u with u, v constants."""
+        with torch.no_grad():
+            v = nn.functional.normalize(torch.einsum("eio,eo->ei", w, self.sn_u), dim=-1)
+            u = nn.functional.normalize(torch.einsum("eio,ei->eo", w, v), dim=-1)
+            self.sn_u = u  # a new tensor, not in place: earlier graphs of this step keep theirs
+        sigma = torch.einsum("ei,eio,eo->e", v, w, u)
+        return w / sigma[:, None, None]
 
     def forward(self, x: torch.Tensor, detach_params: bool = False, members: slice | None = None) -> torch.Tensor:
         w, b = (self.weight.detach(), self.bias.detach()) if detach_params else (self.weight, self.bias)
+        if self.spectral_norm:
+            w = self._normalised(w)
         if members is not None:
             w, b = w[members], b[members]
         if w.shape[0] == 1:  # one member: a plain addmm
@@ -97,10 +112,14 @@ class EnsembleMLP(nn.Module):
     which lets the backbone sum all losses and take a single backward pass.
     """
 
-    def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int], ensemble: int, layer_norm: bool = False):
+    def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int], ensemble: int, layer_norm: bool = False,
+                 dropout: float = 0.0, spectral_norm: bool = False):
         super().__init__()
         dims = [in_dim, *hidden, out_dim]
-        self.layers = nn.ModuleList(EnsembleLinear(a, b, ensemble) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        self.layers = nn.ModuleList(EnsembleLinear(a, b, ensemble, spectral_norm)
+                                    for a, b in zip(dims[:-1], dims[1:], strict=True))
+        # UWAC's critics: dropout after every hidden activation, on in every forward (MC dropout)
+        self.dropout = dropout
         # ReBRAC's critics: Linear -> ReLU -> LayerNorm in every hidden layer
         self.norms = nn.ModuleList(EnsembleLayerNorm(h, ensemble) for h in hidden) if layer_norm else None
         self.ensemble = ensemble
@@ -112,4 +131,6 @@ class EnsembleMLP(nn.Module):
             x = layer(x, detach_params, members).relu_()  # in place: bmm's backward needs inputs, not outputs
             if self.norms is not None:
                 x = self.norms[i](x, detach_params, members)
+            if self.dropout:
+                x = nn.functional.dropout(x, self.dropout, training=True)
         return fp32_head(lambda h: head(h, detach_params, members), x)

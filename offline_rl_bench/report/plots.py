@@ -14,7 +14,6 @@ from offline_rl_bench.report.runs import RunData, protocol_label
 from offline_rl_bench.report.table import ALGO_ORDER, _algo_key, _task_key
 
 
-
 def _fit(fig, text: str, fontsize: float) -> str:
     """``text`` wrapped to the figure's width (about 0.6 fontsize-wide characters per point),
     so that no title is cut at the figure's edge."""
