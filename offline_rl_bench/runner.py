@@ -179,6 +179,24 @@ class Run:
                            f"extended. Use another --runs-dir for the longer run.")
         return old
 
+    def _records_without_checkpoint(self, steps: int) -> dict | None:
+        """A folder with records but no checkpoint.pt (a committed run: records kept, checkpoint
+        not): finished at ``steps`` -> its result, read, not retrained; evaluations that stop
+        short -> an error, since nothing can continue them and retraining would overwrite them;
+        no evaluation yet -> None (the run starts again)."""
+        try:
+            evals = [r for r in read_records(self.metrics_path, strict=True) if r["type"] == "eval"]
+        except DamagedRecords as e:
+            raise RunError(f"{e}. The records cannot be trusted. Use --restart to move the folder aside and start "
+                           f"again.") from None
+        if not evals:
+            return None
+        if evals[-1]["step"] >= steps:
+            return self.result()
+        raise RunError(f"{self.out}: evaluations up to step {evals[-1]['step']:,} of {steps:,} but no checkpoint.pt "
+                       f"to continue from (a run copied without its checkpoint); it is not retrained over its "
+                       f"records. Use --restart to move the folder aside and start again, or another --runs-dir.")
+
     def eval_records(self) -> list[dict]:
         return [r for r in read_records(self.metrics_path) if r.get("type") == "eval"]
 
@@ -199,6 +217,10 @@ class Run:
         old = self._check_existing()
         if old and old.get("status") == "diverged":  # finished, as diverged: reported, never resumed
             return {**folder_result(self.out, old), "status": "diverged", "reason": old.get("status_reason", "")}
+        if old and not self.ckpt_path.exists():
+            done = self._records_without_checkpoint(p.steps)
+            if done:
+                return done
         torch.manual_seed(spec.seed)
         np.random.seed(spec.seed)
         ds = spec.dataset

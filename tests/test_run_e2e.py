@@ -98,6 +98,24 @@ def test_resume_refuses_a_different_config(tmp_path, tiny_file):
     assert (tmp_path / "tiny/td3bc/seed0/metrics.jsonl").read_text() == before  # nothing lost
 
 
+def test_a_finished_run_without_its_checkpoint_is_read_not_retrained(tmp_path, tiny_file):
+    """Committed runs keep config.json and metrics.jsonl, not checkpoint.pt: running them again
+    re-reads them; one that stops short is refused rather than retrained over its records."""
+    from offline_rl_bench.errors import RunError
+
+    ds = read_d4rl(tiny_file)
+    first = Run(_spec(ds, tmp_path, steps=100)).execute()
+    folder = tmp_path / "tiny/td3bc/seed0"
+    (folder / "checkpoint.pt").unlink()
+    before = (folder / "metrics.jsonl").read_bytes()
+    again = Run(_spec(ds, tmp_path, steps=100)).execute()
+    assert again["final_score"] == first["final_score"] and (folder / "metrics.jsonl").read_bytes() == before
+    assert not (folder / "checkpoint.pt").exists()  # nothing was trained
+    with pytest.raises(RunError, match="no checkpoint.pt to continue from"):
+        Run(_spec(ds, tmp_path, steps=200)).execute()
+    assert (folder / "metrics.jsonl").read_bytes() == before
+
+
 @pytest.mark.parametrize("argv,message", [
     (["run", "--algo", "nope"], "unknown algorithm 'nope'"),
     (["run", "--task", "hopper-mediun-v2"], "unknown task 'hopper-mediun-v2'"),

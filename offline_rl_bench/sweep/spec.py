@@ -342,7 +342,7 @@ def classify(cell: Cell) -> Cell:
     recs = read_records(cell.out / "metrics.jsonl")
     cell.done_updates = max((r["update"] for r in recs), default=0)
     evals = [r for r in recs if r.get("type") == "eval"]
-    finished = bool(evals) and evals[-1]["step"] >= cell.expected["steps"] and (cell.out / "checkpoint.pt").exists()
+    finished = bool(evals) and evals[-1]["step"] >= cell.expected["steps"]  # with or without its checkpoint
     cell.state = "done" if finished else "partial"
     if finished:
         cell.done_updates = cell.total_updates
