@@ -147,11 +147,22 @@ def cmd_sweep(args) -> int:
             setattr(spec, flag, getattr(args, flag))
     if args.clip_actions:
         spec.clip_actions = True
+    file_name = ex.pop("name", "local")
+    name = args.executor or file_name
+    if name != file_name:
+        ex = {}  # the file's settings are for its own executor
     for flag in ("jobs", "address", "cpus_per_cell", "gpus_per_cell"):
         if getattr(args, flag) is not None:
             ex[flag] = getattr(args, flag)
-    name = args.executor or ex.pop("name", "local")
-    ex.pop("name", None)
+    given = {"jobs": "--jobs", "address": "--address", "cpus_per_cell": "--cpus-per-cell",
+             "gpus_per_cell": "--gpus-per-cell"}
+    foreign = [given[k] for k in ex if (name == "local") != (k == "jobs")]
+    if foreign:
+        raise ConfigError(f"{', '.join(foreign)}: not a setting of the {name} executor (local takes --jobs; ray "
+                          f"takes --address, --cpus-per-cell, --gpus-per-cell and runs as many cells as the "
+                          f"cluster's resources allow)")
+    if args.no_report and args.report_out:
+        raise ConfigError("--report-out with --no-report: choose one")
     executor = make_executor(name, **ex)
     try:
         return run_grid(spec, executor, dry_run=args.dry_run, retry_failed=args.retry_failed,

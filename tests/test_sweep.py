@@ -170,3 +170,58 @@ def test_killed_driver_rerun_runs_no_cell_twice_and_loses_none(tmp_path, tiny_fi
         steps = [e["step"] for e in read_records(runs / f"hopper_tiny-v2/{a}/seed{s}/metrics.jsonl")
                  if e["type"] == "eval"]
         assert steps == [100, 200, 300, 400], (a, s, steps)  # none lost, none duplicated
+
+
+def test_grid_files_are_checked_for_types_and_emptiness(tmp_path, tiny_file, capsys):
+    cases = [
+        ('algo = "bc"\n[executor]\njobs = "2"\n', "'jobs' must be int"),
+        ('algo = "bc"\nruns_dir = 5\n', "'runs_dir' must be str"),
+        ('algo = "bc"\nsweep = 3\n', "'sweep' must be str"),
+        ('algo = "bc"\nsteps = true\n', "'steps' must be int"),
+        ('algo = "bc"\ngrid = []\n', "the grid has no cells"),
+        ('algo = "bc"\ntask = []\n', "'task' is an empty list"),
+        ('algo = "bc"\nset = [1]\n', "'set' must be a list"),
+        ('algo = "bc"\nsweep = "actor_lr="\n', "no values"),
+        ('algo = "bc"\nsweep = "actor_lr=0.001,1e-3"\n', "is the same value as"),
+        ('algo = "bc"\nprecision = "fp16"\n', "--precision fp16"),
+        ('algo = "bc"\nlogger = "nope"\n', "unknown logger"),
+    ]
+    for i, (text, message) in enumerate(cases):
+        grid = tmp_path / f"g{i}.toml"
+        head = f'dataset = "{tiny_file}"\n' + ("" if "runs_dir" in text else f'runs_dir = "{tmp_path / "runs"}"\n')
+        grid.write_text(head + text)
+        assert main(["sweep", str(grid), "--dry-run"]) == 2, text
+        assert message in capsys.readouterr().err, text
+    # a string is one --set item, as algo, task and seeds take strings
+    grid = tmp_path / "ok.toml"
+    grid.write_text(f'dataset = "{tiny_file}"\nalgo = "bc"\nset = "actor_lr=0.002"\nruns_dir = "{tmp_path / "r"}"\n')
+    assert main(["sweep", str(grid), "--dry-run"]) == 0
+    # executor flags of the other executor are refused before anything starts
+    assert main(grid_argv(tiny_file, tmp_path / "r", "--executor", "ray", "--jobs", "2")) == 2
+    assert "--jobs: not a setting of the ray executor" in capsys.readouterr().err
+
+
+def test_cell_state_follows_the_folder_over_stale_failure_records_and_checks_the_dataset(tmp_path, tiny_file,
+                                                                                           capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    runs = tmp_path / "runs"
+    argv = ["sweep", "--algo", "bc", "--dataset", str(tiny_file), "--seeds", "0", "--steps", "60", "--eval-every", "30",
+            "--eval-episodes", "1", "--runs-dir", str(runs), "--no-progress", "--no-report", *TINY]
+    assert main(argv) == 0
+    failed = runs / "logs/hopper_tiny-v2.bc.seed0.failed.json"
+    failed.write_text(json.dumps({"argv": ["whatever"], "reason": "old"}))  # a record of other arguments
+    assert main(argv) == 0 and "1 done" in " ".join(capsys.readouterr().err.split())
+    assert not failed.exists()  # the folder is finished: the stale record is removed
+    # the same task label on another file: the finished cell is not taken as this grid's result
+    (tmp_path / "other").mkdir()
+    other = write_h5(tmp_path / "other" / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400, seed=5))
+    argv[argv.index(str(tiny_file))] = str(other)
+    assert main(argv) == 2
+    assert "is not the file it was trained on" in capsys.readouterr().err
+    # a cut run whose checkpoint was not kept cannot resume: refused up front, not failed mid-grid
+    argv[argv.index(str(other))] = str(tiny_file)
+    longer = [*argv]
+    longer[longer.index("--steps") + 1] = "90"
+    (runs / "hopper_tiny-v2/bc/seed0/checkpoint.pt").unlink()
+    assert main(longer) == 2
+    assert "no checkpoint.pt to continue from" in capsys.readouterr().err

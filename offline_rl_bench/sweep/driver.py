@@ -111,7 +111,7 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
     if dry_run:
         print_plan(cells, rates, executor.slots, retry_failed, executor.name, spec.preset)
         return 0
-    executor.check(runs_dir)
+    executor.check(runs_dir / "logs")  # the logs and failure records go there; run folders beside it
     todo = [c for c in cells if restart or will_run(c, retry_failed)]
     for c in todo:
         if restart or c.state == "diverged":
@@ -167,7 +167,7 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
     except KeyboardInterrupt:
         console.print(f"interrupted after {len(finished)}/{len(todo)} cells: every cell keeps its last checkpoint; "
                       f"run the same command again to continue the grid")
-        raise
+        return 130
     finally:
         executor.close()
     results, failed, diverged = [], [], []
@@ -192,6 +192,6 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
     for c in failed:
         console.print(f"failed: {c.name}: {c.reason}; log {c.log}; {again}runs it again")
     if report and results:
-        res = build_report([runs_dir], report_out or Path("reports") / runs_dir.resolve().name)
+        res = build_report([runs_dir], report_out or spec.report_out or Path("reports") / runs_dir.resolve().name)
         print(f"report: {res['out'] / 'index.html'}")
     return 1 if failed else 3 if diverged else 0

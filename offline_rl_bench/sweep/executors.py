@@ -230,8 +230,6 @@ def _ray_cell(argv: list[str], log: str) -> tuple[int, float, str, int]:
 def make_executor(name: str, jobs: int = 1, address: str | None = None, cpus_per_cell: float = 1.0,
                   gpus_per_cell: float = 0.0):
     if name == "local":
-        if address:
-            raise ConfigError("--address is for --executor ray")
         return LocalExecutor(jobs)
     if name == "ray":
         return RayExecutor(address, cpus_per_cell, gpus_per_cell)

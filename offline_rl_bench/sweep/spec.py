@@ -22,12 +22,18 @@ import re
 import statistics
 import tomllib
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
+
+import torch
 
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.config import parse_override, resolve
+from offline_rl_bench.data.dataset import file_sha256
 from offline_rl_bench.data.registry import dataset_label, default_task, get_task, load_path
 from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.eval import run_eval_seed
+from offline_rl_bench.loggers import parse_loggers
 from offline_rl_bench.paths import ALGORITHMS_DIR
 from offline_rl_bench.records import folder_result, read_records, run_folder
 
@@ -62,11 +68,11 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
-def check_name(name: str, what: str) -> str:
-    """A task label becomes a folder name: no path separators, no '..', nothing absolute."""
+def check_name(name: str, what: str, hint: str = "; pass --task NAME to choose one") -> str:
+    """A label that becomes (part of) a folder name: no path separators, no '..', nothing absolute."""
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._+-]*", name) or ".." in name:
-        raise ConfigError(f"{what} '{name}': a task name may hold only letters, digits and . _ + - (no path "
-                          f"separators or '..'), since it names the run folder; pass --task NAME to choose one")
+        raise ConfigError(f"{what} '{name}': it may hold only letters, digits and . _ + - (no path separators "
+                          f"or '..'), since it names a run folder{hint}")
     return name
 
 
@@ -104,13 +110,20 @@ def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list
     if "=" not in sweep:
         raise ConfigError(f"--sweep {sweep}: expected field=v1,v2,...")
     key, values = sweep.split("=", 1)
+    raws = csv_list(values)
+    if not raws:
+        raise ConfigError(f"--sweep {sweep}: no values; give them as field=v1,v2,...")
+    parsed = [parse_override(f"{key}={raw}")[1] for raw in raws]
+    for i, v in enumerate(parsed):
+        if v in parsed[:i]:
+            raise ConfigError(f"--sweep {sweep}: '{raws[i]}' is the same value as '{raws[parsed.index(v)]}'; each "
+                              f"value would be a run folder of the same settings")
     out = []
     for a in algos:
         if key not in {f.name for f in dataclasses.fields(get_algo(a).Config)}:
             raise ConfigError(f"--sweep {sweep}: algorithm '{a}' has no field '{key}'")
-        for raw in csv_list(values):
-            check_name(f"{key}{raw}", f"--sweep value '{raw}'")  # it becomes part of a folder name
-            _, v = parse_override(f"{key}={raw}")
+        for raw, v in zip(raws, parsed, strict=True):
+            check_name(f"{key}{raw}", f"--sweep value '{raw}'", hint=" (sweep over numbers or words)")
             out.append((a, f"{a} {key}={raw}", {**overrides[a], key: v}))
     return out
 
@@ -143,6 +156,7 @@ class Cell:
     total_updates: int = 0  # pretraining + main steps
     expected: dict = field(default_factory=dict)  # config.json fields this cell's run must have
     schedule: bool = False  # a learning-rate schedule over the run's steps: steps may not change
+    data_path: str = ""  # the dataset file (its sha256 must match an existing run's)
     state: str = "new"
     done_updates: int = 0
     reason: str = ""
@@ -178,21 +192,37 @@ class GridSpec:
     clip_actions: bool = False
     dataset: str | None = None  # one dataset file instead of registry tasks (its label is the task)
     env: str | None = None
+    report_out: str | None = None  # where bench report of the grid goes (default: reports/<runs-dir name>)
     source: str = "flags"  # "flags" or the TOML file's path
 
 
 _GROUP_KEYS = {"algo", "task", "seeds", "sweep", "set"}
 _TOP_KEYS = {"preset", "runs_dir", "steps", "eval_every", "eval_episodes", "log_every", "device", "precision",
-             "logger", "clip_actions", "dataset", "env", "executor", "grid"} | _GROUP_KEYS
+             "logger", "clip_actions", "dataset", "env", "report_out", "executor", "grid"} | _GROUP_KEYS
+#: the type each top-level setting must have in a grid file
+_TYPES = {"preset": str, "runs_dir": str, "device": str, "precision": str, "logger": str, "dataset": str, "env": str,
+          "report_out": str, "steps": int, "eval_every": int, "eval_episodes": int, "log_every": int,
+          "clip_actions": bool, "sweep": str}
+_EXECUTOR_TYPES = {"name": str, "jobs": int, "address": str, "cpus_per_cell": (int, float),
+                   "gpus_per_cell": (int, float)}
 EXECUTOR_KEYS = {"name", "jobs", "address", "cpus_per_cell", "gpus_per_cell"}
 
 
 def _as_csv(v, key: str, where: str) -> str:
     if isinstance(v, list):
+        if not v:
+            raise ConfigError(f"{where}: '{key}' is an empty list")
         return ",".join(str(x) for x in v)
-    if isinstance(v, str | int):
+    if isinstance(v, str | int) and not isinstance(v, bool):
         return str(v)
     raise ConfigError(f"{where}: '{key}' must be a list or a comma-separated string, not {type(v).__name__}")
+
+
+def _typed(table: dict, types: dict, where: str) -> None:
+    for k, want in types.items():
+        if k in table and (not isinstance(table[k], want) or (want is not bool and isinstance(table[k], bool))):
+            name = want.__name__ if isinstance(want, type) else "a number"
+            raise ConfigError(f"{where}: '{k}' must be {name}, not {type(table[k]).__name__} ({table[k]!r})")
 
 
 def read_grid_file(path: str | Path) -> tuple[GridSpec, dict]:
@@ -209,12 +239,16 @@ def read_grid_file(path: str | Path) -> tuple[GridSpec, dict]:
     if unknown:
         raise ConfigError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; a grid file takes "
                           f"{', '.join(sorted(_TOP_KEYS))}")
+    _typed(data, _TYPES, str(path))
     ex = data.get("executor", {})
     if not isinstance(ex, dict) or set(ex) - EXECUTOR_KEYS:
         raise ConfigError(f"{path}: [executor] takes {', '.join(sorted(EXECUTOR_KEYS))}")
+    _typed(ex, _EXECUTOR_TYPES, f"{path} [executor]")
     tables = data.get("grid", [{}])
     if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
         raise ConfigError(f"{path}: 'grid' must be an array of tables ([[grid]])")
+    if not tables:
+        raise ConfigError(f"{path}: 'grid' is empty: the grid has no cells")
     groups = []
     for i, t in enumerate(tables):
         where = f"{path} [[grid]] #{i + 1}"
@@ -223,16 +257,21 @@ def read_grid_file(path: str | Path) -> tuple[GridSpec, dict]:
             raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(bad))}; a [[grid]] table takes "
                               f"{', '.join(sorted(_GROUP_KEYS))}")
         g = {k: t.get(k, data.get(k)) for k in _GROUP_KEYS}
+        _typed(t, {"sweep": str}, where)
         if g["algo"] is None:
             raise ConfigError(f"{where}: no 'algo' (here or at the top of the file)")
+        sets = g["set"] if g["set"] is not None else []
+        sets = [sets] if isinstance(sets, str) else sets
+        if not isinstance(sets, list) or not all(isinstance(x, str) for x in sets):
+            raise ConfigError(f"{where}: 'set' must be a list of \"key=value\" strings (or one such string)")
         groups.append({"algo": _as_csv(g["algo"], "algo", where),
                        "task": _as_csv(g["task"], "task", where) if g["task"] is not None else None,
                        "seeds": _as_csv(g["seeds"] if g["seeds"] is not None else [0], "seeds", where),
-                       "sweep": g["sweep"], "set": list(g["set"] or [])})
+                       "sweep": g["sweep"], "set": sets})
     spec = GridSpec(groups=groups, source=str(path),
                     **{k: data[k] for k in ("preset", "runs_dir", "steps", "eval_every", "eval_episodes",
                                             "log_every", "device", "precision", "logger", "clip_actions",
-                                            "dataset", "env") if k in data})
+                                            "dataset", "env", "report_out") if k in data})
     return spec, ex
 
 
@@ -251,9 +290,17 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
 
     def pick(v, key: str) -> int:
         v = preset[key] if v is None else v  # 0 is a value, not "unset"
-        if not isinstance(v, int) or v < 1:
-            raise ConfigError(f"--{key.replace('_', '-')} {v}: must be an integer >= 1")
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(f"--{key.replace('_', '-')} {v!r}: must be an integer >= 1")
         return v
+
+    if spec.precision not in ("fp32", "bf16"):
+        raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
+    try:
+        torch.device(spec.device)
+    except (RuntimeError, TypeError) as e:
+        raise ConfigError(f"--device {spec.device}: {e}") from None
+    parse_loggers(spec.logger)
 
     protocol = Protocol(steps=pick(spec.steps, "steps"), eval_every=pick(spec.eval_every, "eval_every"),
                         eval_episodes=pick(spec.eval_episodes, "eval_episodes"),
@@ -277,10 +324,14 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
         if dataset:
             if g["task"] and len(csv_list(g["task"])) > 1:
                 raise ConfigError("--dataset: give one task name (the label of the dataset's runs), not several")
-            task_names = [check_name(g["task"], "--task")] if g["task"] else [_dataset_task(spec)[0]]
+            label, env_id = _dataset_task(spec)
+            tasks = [(check_name(g["task"], "--task") if g["task"] else label, env_id, dataset)]
         else:
-            task_names = [get_task(t).id for t in (csv_list(g["task"]) if g["task"] else [default_task()])]
-        for task in task_names:
+            names = csv_list(g["task"]) if g["task"] is not None else [default_task()]
+            if not names:
+                raise ConfigError(f"{spec.source}: an empty task list")
+            tasks = [(t.id, t.gym_id, str(t.path)) for t in map(get_task, names)]
+        for task, env_id, data_path in tasks:
             for a, _label, over in variants:  # settings checked before anything runs
                 layers = [(f"preset {spec.preset}", budget.get(a, {}))] if budget.get(a) else []
                 resolve(get_algo(a).Config, a, task, over, layers=layers)
@@ -301,51 +352,73 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
                             *(x for item in sets for x in ("--set", item))]
                     expected = {"algo": algo, "task": task, "seed": seed, "eval_every": protocol.eval_every,
                                 "eval_episodes": protocol.eval_episodes, "precision": spec.precision,
+                                "env_id": env_id, "eval_seed": run_eval_seed(seed),
                                 "hparams": json.loads(json.dumps(dataclasses.asdict(cfg))), "steps": protocol.steps}
                     cells.append(Cell(seen[out], argv, out, log, task=task, algo=algo, label=label, seed=seed,
                                       total_updates=cfg.pretrain_steps + protocol.steps, expected=expected,
-                                      schedule=getattr(cfg, "actor_lr_schedule", "constant") != "constant"))
+                                      schedule=getattr(cfg, "actor_lr_schedule", "constant") != "constant",
+                                      data_path=data_path))
+    if not cells:
+        raise ConfigError(f"{spec.source}: the grid has no cells")
     return cells, protocol
 
 
+@lru_cache(maxsize=64)
+def _sha(path: str) -> str | None:
+    return file_sha256(path) if path and Path(path).is_file() else None
+
+
 def classify(cell: Cell) -> Cell:
-    """Set ``cell.state`` (module docstring) from what its folder and failure record hold."""
+    """Set ``cell.state`` (module docstring) from what its folder holds and, for a cell the folder
+    does not show finished, from an earlier sweep's failure record (one written for other
+    arguments than this cell's is stale and ignored)."""
     cfg_path = cell.out / "config.json"
+    cell.state, cell.reason, cell.done_updates = "new", "", 0
+    if cfg_path.exists():
+        try:
+            old = json.loads(cfg_path.read_text())
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, ValueError) as e:
+            cell.state = "mismatch"
+            cell.reason = (f"{cfg_path}: damaged ({e}); move the folder aside (or run that cell alone with `bench run "
+                           f"... --restart`, which does)")
+            return cell
+        diff = [k for k, v in cell.expected.items() if k not in ("steps", "hparams") and old.get(k) != v]
+        oh, nh = old.get("hparams") or {}, cell.expected["hparams"]
+        diff += [f"{k} ({oh.get(k)!r} there, {nh.get(k)!r} here)" for k in sorted(set(oh) | set(nh))
+                 if oh.get(k) != nh.get(k)]
+        sha = _sha(cell.data_path)
+        if sha and old.get("dataset_sha256") and old["dataset_sha256"] != sha:
+            diff.append(f"dataset ({cell.data_path} is not the file it was trained on)")
+        if old.get("steps") != cell.expected["steps"] and cell.schedule:
+            diff.append("steps (its learning-rate schedule runs over the run's steps)")
+        if diff:
+            cell.state, cell.reason = "mismatch", f"{cell.out} holds a run with a different {', '.join(diff)}"
+            return cell
+        if old.get("status") == "diverged":
+            cell.state, cell.reason = "diverged", str(old.get("status_reason", ""))
+            return cell
+        recs = read_records(cell.out / "metrics.jsonl")
+        evals = [r for r in recs if r.get("type") == "eval"]
+        if evals and evals[-1]["step"] >= cell.expected["steps"]:  # finished, with or without its checkpoint
+            cell.state, cell.done_updates = "done", cell.total_updates
+            cell.failure_path.unlink(missing_ok=True)  # an older failure record is stale now
+            return cell
+        if evals and not (cell.out / "checkpoint.pt").exists():
+            cell.state = "mismatch"
+            cell.reason = (f"{cell.out} has evaluations up to step {evals[-1]['step']:,} but no checkpoint.pt to "
+                           f"continue from; move the folder aside to start that cell again")
+            return cell
+        cell.state = "partial" if recs else "new"
+        cell.done_updates = max((r["update"] for r in recs), default=0)
     if cell.failure_path.exists():
         try:
             rec = json.loads(cell.failure_path.read_text())
-            cell.state, cell.reason = "failed", str(rec.get("reason", ""))
         except (OSError, ValueError):
-            cell.state, cell.reason = "failed", f"{cell.failure_path} (unreadable)"
-        return cell
-    if not cfg_path.exists():
-        cell.state = "new"
-        return cell
-    try:
-        old = json.loads(cfg_path.read_text())
-        if not isinstance(old, dict):
-            raise ValueError("not a JSON object")
-    except (OSError, ValueError) as e:
-        cell.state, cell.reason = "mismatch", f"{cfg_path}: damaged ({e}); move the folder aside or rerun with --restart"
-        return cell
-    diff = [k for k, v in cell.expected.items() if k not in ("steps", "hparams") and old.get(k) != v]
-    oh, nh = old.get("hparams") or {}, cell.expected["hparams"]
-    diff += [f"{k} ({oh.get(k)!r} there, {nh.get(k)!r} here)" for k in sorted(set(oh) | set(nh)) if oh.get(k) != nh.get(k)]
-    if old.get("steps") != cell.expected["steps"] and cell.schedule:
-        diff.append("steps (its learning-rate schedule runs over the run's steps)")
-    if diff:
-        cell.state, cell.reason = "mismatch", f"{cell.out} holds a run with a different {', '.join(diff)}"
-        return cell
-    if old.get("status") == "diverged":
-        cell.state, cell.reason = "diverged", str(old.get("status_reason", ""))
-        return cell
-    recs = read_records(cell.out / "metrics.jsonl")
-    cell.done_updates = max((r["update"] for r in recs), default=0)
-    evals = [r for r in recs if r.get("type") == "eval"]
-    finished = bool(evals) and evals[-1]["step"] >= cell.expected["steps"]  # with or without its checkpoint
-    cell.state = "done" if finished else "partial"
-    if finished:
-        cell.done_updates = cell.total_updates
+            rec = {"argv": cell.argv, "reason": f"{cell.failure_path} (unreadable)"}
+        if [a for a in rec.get("argv", []) if a != "--restart"] == cell.argv:
+            cell.state, cell.reason = "failed", str(rec.get("reason", ""))
     return cell
 
 
