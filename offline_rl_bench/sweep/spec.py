@@ -36,6 +36,7 @@ from offline_rl_bench.eval import run_eval_seed
 from offline_rl_bench.loggers import parse_loggers
 from offline_rl_bench.paths import ALGORITHMS_DIR
 from offline_rl_bench.records import folder_result, read_records, run_folder
+from offline_rl_bench.runner import Protocol
 
 
 def csv_list(text: str) -> list[str]:
@@ -164,14 +165,6 @@ class Cell:
     @property
     def failure_path(self) -> Path:
         return self.log.with_suffix(".failed.json")
-
-
-@dataclass
-class Protocol:
-    steps: int
-    eval_every: int
-    eval_episodes: int
-    log_every: int
 
 
 @dataclass
