@@ -230,6 +230,7 @@ class Run:
         agent.horizon = p.steps  # learning-rate schedules run over the main phase
         buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed,
                               next_actions=self.Algo.needs_next_actions)
+        agent.attach_data(buffer)
         total = cfg.pretrain_steps + p.steps
 
         if self.ckpt_path.exists():
@@ -273,10 +274,15 @@ class Run:
                 return agent.diagnostics(diag_batch)
 
         scores = [_shown_score(r) for r in self.eval_records()]
-        task_id = None
+        task_id = pre_id = None
         if progress is not None:
-            task_id = progress.add_task(f"{spec.algo} {spec.task} s{spec.seed}", total=total,
-                                        completed=agent.num_updates,
+            # the pretraining phase (extra models: MOPO's dynamics, PBRS's behaviour policy) has a bar
+            # of its own, so that the main bar's count and ETA are those of the policy updates
+            if agent.num_updates < cfg.pretrain_steps:
+                pre_id = progress.add_task(f"{spec.algo} {spec.task} s{spec.seed} pretraining",
+                                           total=cfg.pretrain_steps, completed=agent.num_updates, score="")
+            task_id = progress.add_task(f"{spec.algo} {spec.task} s{spec.seed}", total=p.steps,
+                                        completed=max(agent.num_updates - cfg.pretrain_steps, 0),
                                         score=f"score {scores[-1]:.1f}" if scores else "score --")
         log = RecordLog(self.metrics_path, self.config,
                         Loggers(list(spec.loggers), self.out, self.config["run_id"], self.config,
@@ -309,7 +315,7 @@ class Run:
                     bad = [k for k, v in values.items() if not math.isfinite(v)]
                     if bad:
                         return self._diverged(log, n, main_step, f"{bad[0]} = {values[bad[0]]} at update {n:,}")
-                if pre and main_step == 0:
+                if pre and (main_step == 0 or n % p.eval_every == 0):  # a long pretraining resumes too
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
                     te = time.perf_counter()
@@ -328,8 +334,10 @@ class Run:
                     scores.append(_shown_score(ev))
                     self._checkpoint(agent, buffer, main_step)
                     other_s += time.perf_counter() - te
-                if task_id is not None:
-                    progress.update(task_id, completed=n,
+                if pre_id is not None and pre:
+                    progress.update(pre_id, completed=n)
+                elif task_id is not None:
+                    progress.update(task_id, completed=main_step,
                                     score=f"score {scores[-1]:.1f}" if scores else "score --")
         finally:
             log.close()

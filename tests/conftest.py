@@ -35,6 +35,18 @@ def synthetic_arrays(n: int = 300, episode_len: int = 50, seed: int = 0, obs_dim
     }
 
 
+def tiny_buffer(n: int = 300, seed: int = 0, obs_dim: int = OBS, act_dim: int = ACT):
+    """A small dataset on the CPU as the runner hands it to ``Agent.attach_data`` (raw states and
+    rewards): for agents that use more of the data than minibatches (MOPO)."""
+    from offline_rl_bench.core.buffer import TensorBuffer
+    from offline_rl_bench.data.dataset import Dataset
+    from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
+
+    ds = Dataset(**synthetic_arrays(n=n, seed=seed, obs_dim=obs_dim, act_dim=act_dim))
+    return TensorBuffer(ds, StateNormalizer.fit(ds.observations, enabled=False),
+                        RewardTransform.fit(ds, "none", 1.0, 0.0), torch.device("cpu"), seed=seed)
+
+
 def write_h5(path, arrays: dict, extra: bool = False, rewards_2d: bool = False, env_id: str | None = None):
     with h5py.File(path, "w") as f:
         for k, v in arrays.items():

@@ -153,7 +153,7 @@ def test_minari_dataset_trains_and_evaluates(tmp_path, isolated_paths, capsys):
 
 
 def test_every_algorithm_runs_end_to_end_and_logs_the_property_metrics(tmp_path, tiny_file, capsys):
-    algos = ["cql", "iql", "td3cvae", "brs", "pbrs", "td3bc", "bc", "rebrac", "sacn", "edac"]
+    algos = ["cql", "iql", "td3cvae", "brs", "pbrs", "td3bc", "bc", "rebrac", "sacn", "edac", "mopo"]
     rc = main(["run", "--algo", ",".join(algos), "--dataset", str(tiny_file), "--preset", "smoke",
                "--steps", "100", "--eval-every", "50", "--log-every", "50", "--runs-dir", str(tmp_path / "runs"),
                "--no-progress", *TINY, "--set", "td3cvae.vae_hidden=[32]", "--set", "cql.n_actions=3"])
@@ -174,6 +174,9 @@ def test_every_algorithm_runs_end_to_end_and_logs_the_property_metrics(tmp_path,
     assert pre and "behavior/nll" in pre[-1]  # smoke preset: 50 behaviour-pretraining updates
     cfg = json.loads((tmp_path / "runs/hopper_tiny-v2/pbrs/seed0/config.json").read_text())
     assert cfg["hparams"]["pretrain_steps"] == 50 and cfg["hparam_sources"]["pretrain_steps"] == "preset smoke"
+    pre = [r for r in read_records(tmp_path / "runs/hopper_tiny-v2/mopo/seed0/metrics.jsonl")
+           if r.get("phase") == "pretrain"]
+    assert pre and "model/holdout_mse" in pre[-1]  # the dynamics ensemble's pretraining phase
 
 
 def test_sweep_makes_one_labelled_run_per_value_and_report(tmp_path, tiny_file, capsys, monkeypatch):

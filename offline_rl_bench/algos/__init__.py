@@ -7,6 +7,7 @@ from offline_rl_bench.algos.brs import BRS
 from offline_rl_bench.algos.cql import CQL
 from offline_rl_bench.algos.edac import EDAC
 from offline_rl_bench.algos.iql import IQL
+from offline_rl_bench.algos.mopo import MOPO
 from offline_rl_bench.algos.pbrs import PBRS
 from offline_rl_bench.algos.rebrac import ReBRAC
 from offline_rl_bench.algos.sac import SACAgent
@@ -16,7 +17,7 @@ from offline_rl_bench.algos.td3cvae import TD3CVAE
 from offline_rl_bench.algos.uwac import UWAC
 from offline_rl_bench.errors import ConfigError
 
-ALGORITHMS = {cls.name: cls for cls in (BC, TD3BC, CQL, IQL, TD3CVAE, ReBRAC, SACN, EDAC, UWAC, BRS, PBRS, SACAgent)}
+ALGORITHMS = {cls.name: cls for cls in (BC, TD3BC, CQL, IQL, TD3CVAE, ReBRAC, SACN, EDAC, UWAC, MOPO, BRS, PBRS, SACAgent)}
 
 
 def get_algo(name: str):

@@ -49,6 +49,11 @@ class Agent(nn.Module):
         """Losses of the pretraining phase (extra models); only agents with pretrain_steps > 0."""
         raise NotImplementedError
 
+    def attach_data(self, buffer) -> None:
+        """Called by the runner once, before any update (and before a checkpoint is loaded), with the
+        dataset on the training device (a ``TensorBuffer``): agents that use more of the data
+        than the minibatches keep a reference (MOPO: its held-out split and rollout starts)."""
+
     def after_step(self) -> None:
         """Called after each optimiser step (target-network updates)."""
 

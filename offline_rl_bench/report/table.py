@@ -18,10 +18,10 @@ import numpy as np
 from offline_rl_bench.paths import DATASETS_DIR
 from offline_rl_bench.report.runs import PAPER_STEPS, RunData
 
-ALGO_ORDER = ["bc", "td3bc", "cql", "iql", "td3cvae", "rebrac", "sacn", "edac", "brs", "pbrs", "sac"]
+ALGO_ORDER = ["bc", "td3bc", "cql", "iql", "td3cvae", "uwac", "mopo", "rebrac", "sacn", "edac", "brs", "pbrs", "sac"]
 #: suite algorithm -> name in the published tables
 PUBLISHED_NAME = {"bc": "BC", "td3bc": "TD3+BC", "cql": "CQL", "iql": "IQL", "td3cvae": "TD3-CVAE", "pbrs": "PBRS",
-                  "sacn": "SAC-N", "edac": "EDAC", "rebrac": "ReBRAC"}
+                  "sacn": "SAC-N", "edac": "EDAC", "rebrac": "ReBRAC", "uwac": "UWAC", "mopo": "MOPO"}
 SOURCES = {"pbrs_paper_table1": "PBRS paper Table 1", "corl_last": "CORL (last)", "rebrac_paper": "ReBRAC paper"}
 ENV_ORDER = ["halfcheetah", "hopper", "walker2d"]
 DATA_ORDER = ["random", "medium", "medium-replay", "medium-expert", "expert"]

@@ -21,6 +21,7 @@ from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.config import resolve
 from tests.benchmarks._results import RESULTS
 from tests.benchmarks.conftest import record
+from tests.conftest import tiny_buffer
 from tests.reference_cql import RefCQL, tanh_gaussian_sample
 
 OBS, ACT, B, H = 17, 6, 256, 256  # walker2d / halfcheetah sizes, paper nets
@@ -134,9 +135,18 @@ def count_flops(fn, steps: int = 2) -> float:
 
 
 def main_phase_agent(name):
-    """The suite's agent with any pretraining phase skipped, so the main update is timed."""
+    """The suite's agent with any pretraining phase skipped, so the main update is timed (MOPO:
+    with its model buffer filled by the first update's rollout, which the warm-up runs)."""
     agent = suite_agent(name)
+    agent.attach_data(tiny_buffer(n=5000, obs_dim=OBS, act_dim=ACT))
     agent.num_updates = agent.cfg.pretrain_steps
+    return agent.update
+
+
+def pretrain_agent(name):
+    """The pretraining phase's update (MOPO's 7 dynamics models)."""
+    agent = suite_agent(name)
+    agent.attach_data(tiny_buffer(n=5000, obs_dim=OBS, act_dim=ACT))
     return agent.update
 
 
@@ -153,8 +163,11 @@ CASES = {
     "td3bc_reference": (lambda: RefTD3BC().update, 300),
     "cql_suite": (lambda: suite_agent("cql").update, 30),
     "cql_reference": (ref_cql, 30),
-    **{f"algo_{a}": ((lambda a=a: main_phase_agent(a)), 30 if a in ("cql", "brs", "pbrs") else 200)
-       for a in ("bc", "td3bc", "iql", "td3cvae", "cql", "brs", "pbrs")},
+    **{f"algo_{a}": ((lambda a=a: main_phase_agent(a)), 30 if a in ("cql", "brs", "pbrs", "sacn", "edac") else 200)
+       for a in ("bc", "td3bc", "iql", "td3cvae", "cql", "brs", "pbrs", "rebrac", "sacn", "edac", "mopo")},
+    # UWAC at the authors' settings evaluates 2 x 100 x 10 x 256 critic rows per target: seconds per update
+    "algo_uwac": (lambda: main_phase_agent("uwac"), 3),
+    "pretrain_mopo_dynamics": (lambda: pretrain_agent("mopo"), 100),
 }
 
 
