@@ -142,7 +142,7 @@ def test_rollouts_stop_at_terminals_and_fill_the_buffer_first_in_first_out(monke
     for (rows, ended), (next_rows, _) in zip(calls[:-1], calls[1:], strict=True):
         assert next_rows == rows - ended  # ended rows are not continued
     assert a.model_count == sum(r for r, _ in calls) == int(a.rollout_stats[0])
-    cap = a.m_obs.shape[0]
+    cap = a.model_capacity
     assert cap == 20 * 3 * 2
     for _ in range(6):
         a.rollout()
@@ -151,7 +151,7 @@ def test_rollouts_stop_at_terminals_and_fill_the_buffer_first_in_first_out(monke
     obs = torch.full((5, OBS), 7.0)
     a._store(obs, torch.zeros(5, ACT), torch.zeros(5), obs, torch.zeros(5, dtype=torch.bool))
     last = (a.model_ptr - 1) % cap
-    assert torch.equal(a.m_obs[last], obs[0])
+    assert torch.equal(a.model_buf["obs"][last], obs[0])
 
 
 def test_the_sac_batch_mixes_real_and_model_rows_by_real_ratio():
@@ -161,7 +161,7 @@ def test_the_sac_batch_mixes_real_and_model_rows_by_real_ratio():
     mixed = a.mixed_batch(b)
     assert all(v.shape[0] == 16 for v in mixed.values())
     assert torch.equal(mixed["obs"][:4], b["obs"][:4])
-    model_rows = {tuple(r) for r in a.m_obs[: a.model_count].tolist()}
+    model_rows = {tuple(r) for r in a.model_buf["obs"][: a.model_count].tolist()}
     assert all(tuple(r) in model_rows for r in mixed["obs"][4:].tolist())
 
 
@@ -197,7 +197,8 @@ def test_config_checks():
         a.pretrain_losses(None)
 
 
-def test_a_run_cut_during_model_pretraining_resumes_there_and_matches(tmp_path, monkeypatch):
+@pytest.mark.parametrize("cut_at,resumes_at", [(23, 20), (41, 35)])  # in pretraining; in the main phase
+def test_a_cut_run_resumes_from_its_checkpoint_and_matches(tmp_path, monkeypatch, cut_at, resumes_at):
     from offline_rl_bench.core.agent import Agent
     from offline_rl_bench.data.d4rl import read_d4rl
     from offline_rl_bench.records import read_records
@@ -216,7 +217,7 @@ def test_a_run_cut_during_model_pretraining_resumes_there_and_matches(tmp_path, 
 
     def crashing_update(self, batch):
         calls["n"] += 1
-        if calls["n"] == 23:  # in pretraining, after its checkpoint at update 20
+        if calls["n"] == cut_at:  # after the checkpoint at update 20 (pretraining) or 35 (main step 10)
             raise KeyboardInterrupt
         return real_update(self, batch)
 
@@ -225,7 +226,10 @@ def test_a_run_cut_during_model_pretraining_resumes_there_and_matches(tmp_path, 
         Run(spec(tmp_path / "b")).execute()
     monkeypatch.setattr(Agent, "update", real_update)
     state = torch.load(tmp_path / "b/tiny/mopo/seed0/checkpoint.pt", weights_only=False)
-    assert state["agent"]["model"]["_extra_state"]["num_updates"] == 20 and state["main_step"] == 0
+    extra = state["agent"]["model"]["_extra_state"]
+    assert extra["num_updates"] == resumes_at and state["main_step"] == max(resumes_at - 25, 0)
+    if resumes_at > 25:  # the model buffer's filled rows travel with the checkpoint
+        assert extra["model_count"] > 0 and extra["model_rows"]["obs"].shape[0] == extra["model_count"]
     calls["n"] = 0
     counted = []
 
@@ -235,7 +239,7 @@ def test_a_run_cut_during_model_pretraining_resumes_there_and_matches(tmp_path, 
 
     monkeypatch.setattr(Agent, "update", counting_update)
     resumed = Run(spec(tmp_path / "b")).execute()
-    assert counted[0] == 20  # continued from the pretraining checkpoint, not from update 0
+    assert counted[0] == resumes_at  # continued from the checkpoint, not from update 0
     strip = lambda rs: [{k: v for k, v in r.items() if k not in ("steps_per_s", "update_steps_per_s")} for r in rs]  # noqa: E731
     a = read_records(tmp_path / "a/tiny/mopo/seed0/metrics.jsonl")
     b = read_records(tmp_path / "b/tiny/mopo/seed0/metrics.jsonl")

@@ -15,7 +15,8 @@ Two phases on the backbone:
    (``nets/dynamics.py``: 4x200 swish, the authors' weight decays and log-variance bounds) fitted
    by maximum likelihood to (s' - s, r) of the dataset, less a held-out split of
    ``min(20%, model_holdout)`` transitions (MBPO/MOPO's ``holdout_ratio`` 0.2 capped at 1,000, as
-   OfflineRL-Kit). Each member draws its own minibatch indices. At the start of the main phase the
+   OfflineRL-Kit). Each member trains on its own bootstrap resample of the training split (as
+   the authors' ``bnn.py``: ``np.random.randint(n, size=[num_nets, n])``). At the start of the main phase the
    ``n_elites`` members with the lowest held-out MSE become the elites.
 2. **Policy optimisation**: every ``rollout_every`` updates, ``rollout_batch_size`` states are
    drawn from the dataset and rolled ``rollout_length`` steps under the current policy (actions
@@ -31,13 +32,16 @@ rollouts of 50,000 states every 1,000 updates, 5 epochs retained, real ratio 0.0
 lr 3e-4, target entropy -3, h and lambda per task.
 
 DEVIATION (marked where they are in the code):
-- the model trains for a fixed ``pretrain_steps`` updates on minibatches drawn with replacement,
-  not "until the held-out loss has not improved by 1% for 5 epochs" over per-member permutations
-  (a run's length is fixed before it starts here; the held-out MSE is logged so that the budget
-  can be checked), and keeps its last weights rather than each member's best snapshot;
+- the model trains for a fixed ``pretrain_steps`` updates, not "until the held-out loss has not
+  improved by 1% for 5 epochs" (a run's length is fixed before it starts here; the held-out MSE
+  is logged so that the budget can be checked); each update draws every member's minibatch
+  uniformly from its bootstrap resample, where the authors go through it in shuffled epochs; the
+  last weights are kept rather than each member's best snapshot;
 - the authors' configs set ``sn: True`` (spectral normalisation of the model's hidden and mean
   layers); OfflineRL-Kit, whose MOPO reproduces the paper's D4RL-v2 numbers, does not. Default
-  off; ``--set model_spectral_norm=true`` gives the authors' (per-member normalisation);
+  off. ``--set model_spectral_norm=true`` normalises each member's weight by its own largest
+  singular value; the authors' TensorFlow code flattens the whole (E, in, out) ensemble weight
+  and normalises it by one sigma, a different operator that is not reproduced here;
 - hopper's termination rule is the env's (|s[1:]| < 100); the authors' ``static/hopper.py``
   writes ``np.abs(next_obs[:, 1:] < 100)``, which tests only the upper bound.
 """
@@ -121,19 +125,17 @@ class MOPO(SACAgent):
                                                  spectral_norm=cfg.model_spectral_norm)
         self.register_buffer("elites", torch.arange(cfg.n_elites))
         self.register_buffer("holdout_mse", torch.zeros(cfg.n_models))
-        cap = cfg.rollout_batch_size * cfg.rollout_length * cfg.model_retain_epochs
-        # the model buffer: saved with the agent, so that a resumed run continues with the same data
-        self.register_buffer("m_obs", torch.zeros(cap, obs_dim))
-        self.register_buffer("m_act", torch.zeros(cap, act_dim))
-        self.register_buffer("m_rew", torch.zeros(cap))
-        self.register_buffer("m_next_obs", torch.zeros(cap, obs_dim))
-        self.register_buffer("m_done", torch.zeros(cap))
+        # the model buffer, allocated at the first rollout; its filled rows are saved with the agent
+        # (extra state), so that a resumed run continues with the same data
+        self.model_capacity = cfg.rollout_batch_size * cfg.rollout_length * cfg.model_retain_epochs
+        self.model_buf: dict[str, torch.Tensor] | None = None
         self.model_ptr = self.model_count = 0
         # the last rollout's transitions added, rows ended by a terminal, mean penalty (logged each update)
         self.register_buffer("rollout_stats", torch.zeros(3))
         # the held-out split: a permutation from this seed (drawn from the run's seeded RNG, saved)
         self.split_seed = int(torch.randint(0, 2**31 - 1, ()).item())
         self._split_cache: tuple | None = None
+        self._boot_cache: tuple | None = None
         self.data = None
 
     def extra_owners(self):
@@ -160,6 +162,16 @@ class MOPO(SACAgent):
             self._split_cache = ((self.split_seed, data.size), perm[:n_hold], perm[n_hold:])
         return self._split_cache[1], self._split_cache[2]
 
+    def _bootstrap(self) -> torch.Tensor:
+        """(E, n_train) positions into the training split: each member's bootstrap resample."""
+        _, train = self._split()
+        key = (self.split_seed, len(train), self.cfg.n_models)
+        if self._boot_cache is None or self._boot_cache[0] != key:
+            g = torch.Generator().manual_seed(self.split_seed + 1)
+            boot = torch.randint(0, len(train), (self.cfg.n_models, len(train)), generator=g)
+            self._boot_cache = (key, boot.to(train.device))
+        return self._boot_cache[1]
+
     def _targets(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         d = self.data
         obs = d.obs[idx]
@@ -177,9 +189,10 @@ class MOPO(SACAgent):
         runner's batch is not used: held-out rows must never be trained on)."""
         self._require_data()
         _, train = self._split()
+        boot = self._bootstrap()
         e, b = self.cfg.n_models, self.cfg.model_batch_size
-        # DEVIATION: minibatches drawn with replacement, a fixed number of updates (module docstring)
-        idx = train[torch.randint(0, len(train), (e, b), device=train.device)]
+        # DEVIATION: minibatches drawn uniformly from each member's resample, a fixed number of updates
+        idx = train[boot.gather(1, torch.randint(0, boot.shape[1], (e, b), device=boot.device))]
         loss, train_mse = self.dynamics.nll_loss(*self._targets(idx))
         n = self.num_updates
         if n % HOLDOUT_EVERY == 0 or n == self.cfg.pretrain_steps - 1:
@@ -209,12 +222,20 @@ class MOPO(SACAgent):
         rew = sample[:, -1] - self.cfg.penalty_coef * penalty
         return next_obs, rew, TERMINATION[self.cfg.termination](next_obs), penalty
 
+    def _model_buffer(self) -> dict[str, torch.Tensor]:
+        if self.model_buf is None:
+            cap, dev = self.model_capacity, self.log_alpha.device
+            self.model_buf = {"obs": torch.zeros(cap, self.obs_dim, device=dev),
+                              "act": torch.zeros(cap, self.act_dim, device=dev), "rew": torch.zeros(cap, device=dev),
+                              "next_obs": torch.zeros(cap, self.obs_dim, device=dev),
+                              "done": torch.zeros(cap, device=dev)}
+        return self.model_buf
+
     def _store(self, obs, act, rew, next_obs, done) -> None:
-        cap, n = self.m_obs.shape[0], obs.shape[0]
+        buf, cap, n = self._model_buffer(), self.model_capacity, obs.shape[0]
         at = (self.model_ptr + torch.arange(n, device=obs.device)) % cap
-        for buf, x in ((self.m_obs, obs), (self.m_act, act), (self.m_rew, rew), (self.m_next_obs, next_obs),
-                       (self.m_done, done.float())):
-            buf[at] = x
+        for k, x in (("obs", obs), ("act", act), ("rew", rew), ("next_obs", next_obs), ("done", done.float())):
+            buf[k][at] = x
         self.model_ptr = (self.model_ptr + n) % cap
         self.model_count = min(self.model_count + n, cap)
 
@@ -245,10 +266,9 @@ class MOPO(SACAgent):
         n_real = int(n * self.cfg.real_ratio) if self.model_count else n
         if n_real == n:
             return batch
-        idx = torch.randint(0, self.model_count, (n - n_real,), device=self.m_obs.device)
-        model = {"obs": self.m_obs[idx], "act": self.m_act[idx], "rew": self.m_rew[idx],
-                 "next_obs": self.m_next_obs[idx], "done": self.m_done[idx]}
-        return {k: torch.cat([batch[k][:n_real], model[k]]) for k in model}
+        buf = self._model_buffer()
+        idx = torch.randint(0, self.model_count, (n - n_real,), device=buf["obs"].device)
+        return {k: torch.cat([batch[k][:n_real], v[idx]]) for k, v in buf.items()}
 
     def losses(self, batch):
         main_step = self.num_updates - self.cfg.pretrain_steps
@@ -264,10 +284,17 @@ class MOPO(SACAgent):
 
     # -- state ------------------------------------------------------------------------------------
     def get_extra_state(self):
+        # the filled rows only (rows [0, count) hold data: the buffer fills from 0 before it wraps)
+        rows = {} if self.model_buf is None else {k: v[: self.model_count].clone() for k, v in self.model_buf.items()}
         return {**super().get_extra_state(), "split_seed": self.split_seed, "model_ptr": self.model_ptr,
-                "model_count": self.model_count}
+                "model_count": self.model_count, "model_rows": rows}
 
     def set_extra_state(self, state) -> None:
         super().set_extra_state(state)
         self.split_seed = int(state["split_seed"])
         self.model_ptr, self.model_count = int(state["model_ptr"]), int(state["model_count"])
+        self.model_buf = None
+        if state["model_rows"]:
+            buf = self._model_buffer()
+            for k, v in state["model_rows"].items():
+                buf[k][: self.model_count] = v.to(buf[k].device)
