@@ -88,7 +88,7 @@ def cmd_run(args) -> int:
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
                         preset=args.preset, preset_overrides=budget.get(a, {}), label=label,
-                        precision=args.precision, loggers=tuple(loggers)), prov)
+                        precision=args.precision, loggers=tuple(loggers), compile=args.compile), prov)
             for s in seeds for a, label, over in variants]
     results = []
     with run_progress(not args.no_progress, "score") as prog:
@@ -119,7 +119,7 @@ def _run_parallel(args, task_name: str) -> int:
                     preset=args.preset, runs_dir=args.runs_dir, steps=args.steps, eval_every=args.eval_every,
                     eval_episodes=args.eval_episodes, log_every=args.log_every, device=args.device,
                     precision=args.precision, logger=args.logger, clip_actions=args.clip_actions,
-                    dataset=args.dataset, env=args.env)
+                    compile=args.compile, dataset=args.dataset, env=args.env)
     return run_grid(spec, LocalExecutor(args.jobs), report=args.report, restart=args.restart,
                     progress=not args.no_progress, record_failures=False)
 
@@ -147,6 +147,8 @@ def cmd_sweep(args) -> int:
             setattr(spec, flag, getattr(args, flag))
     if args.clip_actions:
         spec.clip_actions = True
+    if args.compile:
+        spec.compile = True
     file_name = ex.pop("name", "local")
     name = args.executor or file_name
     if name != file_name:
@@ -401,6 +403,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                    help="fp32 (default), or bf16: updates under bfloat16 autocast, output layers, losses and Adam "
                         "state in fp32 (see README, Precision)")
+    r.add_argument("--compile", action="store_true",
+                   help="torch.compile every network of the agent (falls back to eager, with a warning, where it "
+                        "cannot compile); see README, Throughput")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set alpha=2.5 or --set td3bc.actor_lr=1e-4 (repeatable)")
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
@@ -436,6 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--log-every", type=int, help="write a train record every N steps")
     sw.add_argument("--device", help="cpu or cuda (default: cpu)")
     sw.add_argument("--precision", choices=["fp32", "bf16"], help="fp32 (default) or bf16")
+    sw.add_argument("--compile", action="store_true", help="torch.compile the networks of every cell")
     sw.add_argument("--logger", help="record sinks: jsonl (always), tensorboard, wandb")
     sw.add_argument("--clip-actions", action="store_true", help="clip dataset actions into the env's action space")
     sw.add_argument("--runs-dir", help="where run folders go (default: runs); on a cluster, storage every node sees")

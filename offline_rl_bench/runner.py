@@ -78,6 +78,8 @@ class RunSpec:
     """``fp32``, or ``bf16``: updates under bfloat16 autocast, output layers, losses and Adam in fp32."""
     loggers: tuple[str, ...] = ("jsonl",)
     """Extra record sinks besides metrics.jsonl: ``tensorboard``, ``wandb`` (loggers.py)."""
+    compile: bool = False
+    """``torch.compile`` the agent's networks (``Agent.compile_networks``); eager where it cannot."""
 
     @property
     def out(self) -> Path:
@@ -129,6 +131,7 @@ class Run:
             "preset": spec.preset,
             "eval_seed": run_eval_seed(spec.seed),
             "precision": spec.precision,
+            "compile": spec.compile,
             "run_id": f"{spec.task}/{spec.label.replace(' ', '-').replace('=', '') if spec.label else spec.algo}/seed{spec.seed}",
             "loggers": list(spec.loggers),
             "hparams": dataclasses.asdict(self.cfg),
@@ -227,6 +230,7 @@ class Run:
         normalizer = StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states)
         reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
         agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
+        compiled = spec.compile and agent.compile_networks(self.device)
         agent.horizon = p.steps  # learning-rate schedules run over the main phase
         buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed,
                               next_actions=self.Algo.needs_next_actions)
@@ -294,8 +298,18 @@ class Run:
         other_s = 0.0  # time in evaluations, diagnostics and logging: left out of update_steps_per_s
         try:
             while agent.num_updates < total:
+                batch = buffer.sample(cfg.batch_size)
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
-                    metrics = agent.update(buffer.sample(cfg.batch_size))
+                    try:
+                        metrics = agent.update(batch)
+                    except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
+                        if not compiled:
+                            raise
+                        compiled = False
+                        agent.eager_networks()
+                        print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                              f"continuing eager", file=sys.stderr)
+                        metrics = agent.update(batch)
                 n = agent.num_updates
                 main_step = n - cfg.pretrain_steps
                 pre = main_step <= 0

@@ -287,3 +287,36 @@ def test_bench_list_gives_whole_summaries_and_fits_columns(capsys, monkeypatch):
     monkeypatch.setenv("COLUMNS", "90")
     assert main(["list"]) == 0
     assert max(len(x) for x in capsys.readouterr().out.splitlines()) <= 90
+
+
+def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_file, capsys, monkeypatch):
+    """--compile: the networks run through torch.compile, records as eager's to float tolerance;
+    without a C++ compiler, or when compiling fails, the run goes on eager and says so."""
+    base = ["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--steps", "40", "--eval-every", "20",
+            "--eval-episodes", "1", "--log-every", "20", "--no-progress", *TINY]
+    assert main([*base, "--runs-dir", str(tmp_path / "eager")]) == 0
+    assert main([*base, "--runs-dir", str(tmp_path / "compiled"), "--compile"]) == 0
+    folder = "hopper_tiny-v2/td3bc/seed0"
+    cfg = json.loads((tmp_path / "compiled" / folder / "config.json").read_text())
+    assert cfg["compile"] is True
+    a = [r for r in read_records(tmp_path / "eager" / folder / "metrics.jsonl") if r["type"] == "train"]
+    b = [r for r in read_records(tmp_path / "compiled" / folder / "metrics.jsonl") if r["type"] == "train"]
+    assert len(a) == len(b) == 2
+    for x, y in zip(a, b, strict=True):
+        assert y["critic/loss"] == pytest.approx(x["critic/loss"], rel=1e-3)
+    capsys.readouterr()
+
+    import torch
+
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    assert main([*base, "--runs-dir", str(tmp_path / "nocc"), "--compile"]) == 0
+    assert "no C++ compiler" in capsys.readouterr().err
+    monkeypatch.undo()
+
+    def broken(self, *a, **k):
+        raise RuntimeError("backend exploded")
+
+    monkeypatch.setattr(torch.nn.Module, "compile", lambda self, **k: setattr(self, "_compiled_call_impl",
+                                                                                broken.__get__(self)))
+    assert main([*base, "--runs-dir", str(tmp_path / "broken"), "--compile"]) == 0
+    assert "compiling failed (RuntimeError: backend exploded); continuing eager" in capsys.readouterr().err

@@ -14,6 +14,8 @@ runner decides when to read them.
 from __future__ import annotations
 
 import copy
+import shutil
+import sys
 
 import numpy as np
 import torch
@@ -123,6 +125,30 @@ class Agent(nn.Module):
             self.after_step()
         self.num_updates += 1
         return {k: v.detach() for k, v in metrics.items()}
+
+    def networks(self) -> list[nn.Module]:
+        """The agent's direct sub-networks (actor, critics, targets, extra models)."""
+        return [m for m in self.children() if any(True for _ in m.parameters())]
+
+    def compile_networks(self, device: torch.device) -> bool:
+        """``torch.compile`` every network in place (``nn.Module.compile``: state-dict keys and
+        checkpoints stay as they are; the loss code and its Python control flow stay eager, so
+        update-count branches such as TD3's actor step cause no recompilation). On a CPU without
+        a C++ compiler (inductor needs one) nothing is compiled, with a warning. Returns whether
+        the networks were compiled; a failure at the first call is caught by the runner, which
+        calls :meth:`eager_networks` and goes on."""
+        if device.type == "cpu" and not any(shutil.which(c) for c in ("c++", "g++", "clang++")):
+            print("--compile: no C++ compiler on this machine (torch.compile's CPU backend needs one); "
+                  "running eager", file=sys.stderr)
+            return False
+        for m in self.networks():
+            m.compile()
+        return True
+
+    def eager_networks(self) -> None:
+        """Undo :meth:`compile_networks`."""
+        for m in self.networks():
+            m._compiled_call_impl = None
 
     def get_extra_state(self):
         return {"num_updates": self.num_updates}

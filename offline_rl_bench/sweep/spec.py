@@ -183,6 +183,7 @@ class GridSpec:
     precision: str = "fp32"
     logger: str = "jsonl"
     clip_actions: bool = False
+    compile: bool = False  # torch.compile the networks (bench run --compile)
     dataset: str | None = None  # one dataset file instead of registry tasks (its label is the task)
     env: str | None = None
     report_out: str | None = None  # where bench report of the grid goes (default: reports/<runs-dir name>)
@@ -191,11 +192,11 @@ class GridSpec:
 
 _GROUP_KEYS = {"algo", "task", "seeds", "sweep", "set"}
 _TOP_KEYS = {"preset", "runs_dir", "steps", "eval_every", "eval_episodes", "log_every", "device", "precision",
-             "logger", "clip_actions", "dataset", "env", "report_out", "executor", "grid"} | _GROUP_KEYS
+             "logger", "clip_actions", "compile", "dataset", "env", "report_out", "executor", "grid"} | _GROUP_KEYS
 #: the type each top-level setting must have in a grid file
 _TYPES = {"preset": str, "runs_dir": str, "device": str, "precision": str, "logger": str, "dataset": str, "env": str,
           "report_out": str, "steps": int, "eval_every": int, "eval_episodes": int, "log_every": int,
-          "clip_actions": bool, "sweep": str}
+          "clip_actions": bool, "compile": bool, "sweep": str}
 _EXECUTOR_TYPES = {"name": str, "jobs": int, "address": str, "cpus_per_cell": (int, float),
                    "gpus_per_cell": (int, float)}
 EXECUTOR_KEYS = {"name", "jobs", "address", "cpus_per_cell", "gpus_per_cell"}
@@ -303,6 +304,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
     budget = preset.get("overrides", {})
     common = ["--preset", spec.preset, "--runs-dir", str(runs_dir), "--device", spec.device, "--threads", "1",
               "--precision", spec.precision, *(["--clip-actions"] if spec.clip_actions else []),
+              *(["--compile"] if spec.compile else []),
               "--logger", spec.logger, "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
               "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
     if spec.env:

@@ -150,6 +150,23 @@ def pretrain_agent(name):
     return agent.update
 
 
+def compiled(name):
+    """The suite's update with ``--compile`` (every network through torch.compile)."""
+    agent = suite_agent(name)
+    agent.compile_networks(torch.device("cpu"))
+    return agent.update
+
+
+def bf16(make):
+    """An update under bfloat16 autocast (``--precision bf16``)."""
+    update = make()
+
+    def run(b):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return update(b)
+    return run
+
+
 def ref_cql():
     torch.manual_seed(0)
     return RefCQL(OBS, ACT, [256, 256, 256]).update
@@ -163,6 +180,11 @@ CASES = {
     "td3bc_reference": (lambda: RefTD3BC().update, 300),
     "cql_suite": (lambda: suite_agent("cql").update, 30),
     "cql_reference": (ref_cql, 30),
+    "td3bc_suite_compiled": (lambda: compiled("td3bc"), 300),
+    "cql_suite_compiled": (lambda: compiled("cql"), 30),
+    "sac_suite_bf16": (lambda: bf16(lambda: suite_agent("sac").update), 300),
+    "td3bc_suite_bf16": (lambda: bf16(lambda: suite_agent("td3bc").update), 300),
+    "cql_suite_bf16": (lambda: bf16(lambda: suite_agent("cql").update), 30),
     **{f"algo_{a}": ((lambda a=a: main_phase_agent(a)), 30 if a in ("cql", "brs", "pbrs", "sacn", "edac") else 200)
        for a in ("bc", "td3bc", "iql", "td3cvae", "cql", "brs", "pbrs", "rebrac", "sacn", "edac", "mopo")},
     # UWAC at the authors' settings evaluates 2 x 100 x 10 x 256 critic rows per target: seconds per update
@@ -184,7 +206,12 @@ def test_update_throughput(benchmark, name):
 
 
 PAIRS = {"sac": ("sac_suite", "sac_reference", 400), "td3bc": ("td3bc_suite", "td3bc_reference", 400),
-         "cql": ("cql_suite", "cql_reference", 25)}
+         "cql": ("cql_suite", "cql_reference", 25),
+         # the suite with --precision bf16 against the fp32 reference (bf16's numerics: README, Precision)
+         "sac_bf16": ("sac_suite_bf16", "sac_reference", 400), "td3bc_bf16": ("td3bc_suite_bf16", "td3bc_reference", 400),
+         "cql_bf16": ("cql_suite_bf16", "cql_reference", 25),
+         "td3bc_compiled": ("td3bc_suite_compiled", "td3bc_reference", 400),
+         "cql_compiled": ("cql_suite_compiled", "cql_reference", 25)}
 
 
 @pytest.mark.parametrize("pair", list(PAIRS))
@@ -221,3 +248,10 @@ def test_peak_matmul(benchmark):
         a @ c
     dt = (time.perf_counter() - t0) / n
     RESULTS["peak_matmul"] = {"gflops": 2 * 2048**3 / min(dt, benchmark.stats.stats.min) / 1e9}
+    ab, cb = a.bfloat16(), c.bfloat16()  # the bf16 peak (AMX on CPUs that have it): what --precision bf16 can reach
+    for _ in range(3):
+        ab @ cb
+    t0 = time.perf_counter()
+    for _ in range(n):
+        ab @ cb
+    RESULTS["peak_matmul"]["bf16_gflops"] = 2 * 2048**3 / ((time.perf_counter() - t0) / n) / 1e9

@@ -37,6 +37,9 @@ def pytest_terminal_summary(terminalreporter):
         w(line)
     if peak:
         w(f"  {'peak fp32 matmul (2048^2)':<28} {peak:8.1f} GFLOP/s")
+        bf = RESULTS["peak_matmul"].get("bf16_gflops")
+        if bf:
+            w(f"  {'peak bf16 matmul (2048^2)':<28} {bf:8.1f} GFLOP/s")
     for name, r in RESULTS.items():
         if name.startswith("paired_"):
             w(f"  {name[7:]:<8} suite {r['suite_steps_per_s']:6.1f} vs reference {r['ref_steps_per_s']:6.1f} steps/s "
