@@ -13,6 +13,15 @@ import torch
 torch.set_num_threads(1)
 
 OBS, ACT = 11, 3  # Hopper-v4
+#: tiny sizes of the extra models, for the algorithms whose config has the field (MOPO's dynamics)
+TINY_EXTRA = {"model_hidden": [16, 16], "n_models": 3, "n_elites": 2, "model_batch_size": 8,
+              "rollout_batch_size": 8, "rollout_length": 2, "rollout_every": 2}
+
+
+def tiny_extra(cls) -> dict:
+    """The entries of TINY_EXTRA that ``cls.Config`` has."""
+    fields = set(cls.Config.__dataclass_fields__)
+    return {k: v for k, v in TINY_EXTRA.items() if k in fields}
 
 
 def synthetic_arrays(n: int = 300, episode_len: int = 50, seed: int = 0, obs_dim: int = OBS, act_dim: int = ACT,

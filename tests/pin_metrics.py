@@ -11,13 +11,12 @@ import torch
 
 from offline_rl_bench.algos import ALGORITHMS
 from offline_rl_bench.core.config import resolve
-from tests.conftest import tiny_buffer
+from tests.conftest import tiny_buffer, tiny_extra
 
 PINS = Path(__file__).with_name("pinned_metrics.json")
 OBS, ACT = 11, 3
 TINY = {"hidden": [32, 32], "batch_size": 16}
-TINY_EXTRA = {"model_hidden": [16, 16], "n_models": 3, "n_elites": 2, "model_batch_size": 8,
-              "rollout_batch_size": 8, "rollout_length": 2, "rollout_every": 2}
+
 
 
 def _batch(i: int, n: int = 16) -> dict:
@@ -30,9 +29,7 @@ def _batch(i: int, n: int = 16) -> dict:
 
 def run(name: str, updates: int = 8) -> list[dict]:
     cls = ALGORITHMS[name]
-    fields = set(cls.Config.__dataclass_fields__)
-    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2",
-                     {**TINY, **{k: v for k, v in TINY_EXTRA.items() if k in fields}})
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", {**TINY, **tiny_extra(cls)})
     if cfg.pretrain_steps:
         cfg.pretrain_steps = 3
     if getattr(cfg, "bc_warmup_steps", 0):

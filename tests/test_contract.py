@@ -10,18 +10,15 @@ import torch
 
 from offline_rl_bench.algos import ALGORITHMS
 from offline_rl_bench.core.config import resolve
-from tests.conftest import ACT, OBS, tiny_buffer
+from tests.conftest import ACT, OBS, tiny_buffer, tiny_extra
 
 TINY = {"hidden": [32, 32], "batch_size": 16}
-#: tiny sizes of extra models, for the algorithms that have the field
-TINY_EXTRA = {"model_hidden": [16, 16], "n_models": 3, "n_elites": 2, "model_batch_size": 8,
-              "rollout_batch_size": 8, "rollout_length": 2, "rollout_every": 2}
+
 
 
 def build(name: str, seed: int = 0):
     cls = ALGORITHMS[name]
-    fields = set(cls.Config.__dataclass_fields__)
-    cfg, _ = resolve(cls.Config, name, "hopper-medium-v2", {**TINY, **{k: v for k, v in TINY_EXTRA.items() if k in fields}})
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-v2", {**TINY, **tiny_extra(cls)})
     if cfg.pretrain_steps:
         cfg.pretrain_steps = 2  # exercise both phases in a few updates
     torch.manual_seed(seed)
