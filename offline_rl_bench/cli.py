@@ -405,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "state in fp32 (see README, Precision)")
     r.add_argument("--compile", action="store_true",
                    help="torch.compile every network of the agent (falls back to eager, with a warning, where it "
-                        "cannot compile); see README, Throughput")
+                        "cannot compile); see README, Tests, lint, benchmarks")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set alpha=2.5 or --set td3bc.actor_lr=1e-4 (repeatable)")
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")

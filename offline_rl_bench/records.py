@@ -90,3 +90,18 @@ def folder_result(out: Path, config: dict | None = None) -> dict:
         "kind": config.get("dataset_kind", ""),
         "out": str(out),
     }
+
+
+def config_differences(old: dict, new: dict, keys) -> list[str]:
+    """What differs between a run folder's config.json (``old``) and the run asked for (``new``),
+    for the error messages of ``bench run`` and ``bench sweep``: each key with both values, and
+    ``hparams`` field by field (``alpha (2.5 there, 3.0 here)``)."""
+    out = []
+    for k in keys:
+        if k == "hparams":
+            oh, nh = old.get("hparams") or {}, new.get("hparams") or {}
+            out += [f"{h} ({oh.get(h)!r} there, {nh.get(h)!r} here)" for h in sorted(set(oh) | set(nh))
+                    if oh.get(h) != nh.get(h)]
+        elif old.get(k) != new.get(k):
+            out.append(f"{k} ({old.get(k)!r} there, {new.get(k)!r} here)")
+    return out

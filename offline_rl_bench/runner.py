@@ -39,7 +39,7 @@ from offline_rl_bench.errors import ConfigError, DatasetError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
 from offline_rl_bench.loggers import Loggers
-from offline_rl_bench.records import DamagedRecords, dumps, folder_result, read_records, run_folder
+from offline_rl_bench.records import DamagedRecords, config_differences, dumps, folder_result, read_records, run_folder
 
 #: States used for the property metrics, and how many per-state action distances each
 #: evaluation record keeps for the Figure 1 histograms.
@@ -170,12 +170,10 @@ class Run:
                 raise ValueError("not a JSON object")
         except (ValueError, OSError) as e:
             raise RunError(f"{path}: damaged ({e}); the run is not resumed. {fix}") from None
-        diff = [k for k in _MUST_MATCH if old.get(k) != self.config.get(k)]
+        diff = config_differences(old, self.config, _MUST_MATCH)
         if diff:
-            raise RunError(
-                f"{self.out}: this run folder holds a run with a different {', '.join(diff)}; "
-                f"it is not overwritten. Use another --runs-dir, or delete the folder to start again."
-            )
+            raise RunError(f"{self.out}: this folder holds a run with a different {', '.join(diff)}; it is not "
+                           f"overwritten. Use another --runs-dir, or --restart to move the folder aside and start again.")
         if old.get("steps") != self.config["steps"] and getattr(self.cfg, "actor_lr_schedule", "constant") != "constant":
             raise RunError(f"{self.out}: this run's learning-rate schedule runs over its {old.get('steps'):,} steps; "
                            f"a run of {self.config['steps']:,} steps would follow another schedule, so it is not "
@@ -260,12 +258,16 @@ class Run:
                                f"checkpoint.pt was written after one: records are missing, so the run is not resumed. "
                                f"Use --restart to move the folder aside and start again.")
             atomic_write_text(self.metrics_path, "".join(dumps(r) + "\n" for r in keep))
+            if agent.num_updates < total:
+                print(f"{spec.algo} {spec.task} s{spec.seed}: resuming from update {agent.num_updates:,} of "
+                      f"{total:,} ({self.ckpt_path})", file=sys.stderr)
         elif self.metrics_path.exists():
             self.metrics_path.unlink()  # records without a checkpoint cannot be continued
-        atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
-        atomic_write_json(self.out / "transforms.json",
-                          {"state_normalizer": normalizer.to_dict(), "reward_transform": reward.to_dict()},
-                          indent=2, sort_keys=True)
+        if agent.num_updates < total:  # a finished run's records describe how it was made: left as they are
+            atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
+            atomic_write_json(self.out / "transforms.json",
+                              {"state_normalizer": normalizer.to_dict(), "reward_transform": reward.to_dict()},
+                              indent=2, sort_keys=True)
 
         # A fixed set of dataset states for the property metrics (Figure 1), drawn and used
         # without touching the training RNG streams.
@@ -279,15 +281,20 @@ class Run:
 
         scores = [_shown_score(r) for r in self.eval_records()]
         task_id = pre_id = None
+
+        def main_task():
+            return progress.add_task(f"{spec.algo} {spec.task} s{spec.seed}", total=p.steps,
+                                     completed=max(agent.num_updates - cfg.pretrain_steps, 0),
+                                     score=f"score {scores[-1]:.1f}" if scores else "score --")
+
         if progress is not None:
-            # the pretraining phase (extra models: MOPO's dynamics, PBRS's behaviour policy) has a bar
-            # of its own, so that the main bar's count and ETA are those of the policy updates
+            # the pretraining phase (extra models: MOPO's dynamics, PBRS's behaviour policy) has a bar of
+            # its own; the main bar starts with the main phase, so its rate and ETA are the policy updates'
             if agent.num_updates < cfg.pretrain_steps:
                 pre_id = progress.add_task(f"{spec.algo} {spec.task} s{spec.seed} pretraining",
                                            total=cfg.pretrain_steps, completed=agent.num_updates, score="")
-            task_id = progress.add_task(f"{spec.algo} {spec.task} s{spec.seed}", total=p.steps,
-                                        completed=max(agent.num_updates - cfg.pretrain_steps, 0),
-                                        score=f"score {scores[-1]:.1f}" if scores else "score --")
+            else:
+                task_id = main_task()
         log = RecordLog(self.metrics_path, self.config,
                         Loggers(list(spec.loggers), self.out, self.config["run_id"], self.config,
                                 agent.num_updates if agent.num_updates else None))
@@ -350,7 +357,9 @@ class Run:
                     other_s += time.perf_counter() - te
                 if pre_id is not None and pre:
                     progress.update(pre_id, completed=n)
-                elif task_id is not None:
+                elif progress is not None:
+                    if task_id is None:
+                        task_id = main_task()
                     progress.update(task_id, completed=main_step,
                                     score=f"score {scores[-1]:.1f}" if scores else "score --")
         finally:

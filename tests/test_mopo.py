@@ -245,3 +245,13 @@ def test_a_cut_run_resumes_from_its_checkpoint_and_matches(tmp_path, monkeypatch
     b = read_records(tmp_path / "b/tiny/mopo/seed0/metrics.jsonl")
     assert strip(a) == strip(b) and resumed["final_score"] == full["final_score"]
     assert any(r.get("phase") == "pretrain" and "model/holdout_mse" in r for r in a)
+
+
+def test_bad_model_settings_and_a_dataset_too_small_for_a_holdout_are_refused():
+    for over, msg in [({"model_holdout": -5}, "model_holdout"), ({"model_hidden": [0]}, "model_hidden"),
+                      ({"model_hidden": [-4]}, "model_hidden"), ({"rollout_length": 0}, "rollout_length")]:
+        with pytest.raises(ConfigError, match=msg):
+            resolve(MOPO.Config, "mopo", "hopper-medium-v2", over)
+    cfg, _ = resolve(MOPO.Config, "mopo", "hopper-medium-v2", SMALL)
+    with pytest.raises(ConfigError, match="held-out split"):
+        MOPO(cfg, OBS, ACT).attach_data(tiny_buffer(n=4))

@@ -145,3 +145,22 @@ def test_per_seed_scores_and_long_export(tmp_path, capsys):
     assert df[df.seed == 1].score.tolist() == [20.0, 22.0, 24.0]
     assert main(["export", str(root), "--out", str(tmp_path / "x.csv")]) == 0
     assert len(list(csv.DictReader(open(tmp_path / "x.csv")))) == 6
+
+
+def test_a_cell_that_averages_runs_with_different_settings_says_so():
+    from offline_rl_bench.report.runs import RunData
+    from offline_rl_bench.report.table import build_table, mixed_settings
+
+    def run(seed, **cfg):
+        base = {"steps": 100, "preset": "smoke", "precision": "fp32", "hparams": {"alpha": 2.5, "hidden": [32]}}
+        base.update(cfg)
+        ev = [{"step": 100, "score_mean": 10.0 + seed, "return_mean": 1.0}]
+        return RunData(path=None, algo="td3bc", task="tiny", seed=seed, config=base, evals=ev)
+
+    same = [run(0), run(1)]
+    assert mixed_settings(same) == []
+    mixed = [run(0), run(1, precision="bf16", hparams={"alpha": 1.0, "hidden": [32]}), run(2)]
+    notes = mixed_settings(mixed)
+    assert "precision: 'fp32' (seeds 0, 2), 'bf16' (seed 1)" in notes
+    assert "alpha: 2.5 (seeds 0, 2), 1.0 (seed 1)" in notes and not any(n.startswith("hidden") for n in notes)
+    assert any("tiny / td3bc averages runs made with different settings" in n for n in build_table(mixed).notes)

@@ -93,7 +93,7 @@ def test_resume_refuses_a_different_config(tmp_path, tiny_file):
     before = (tmp_path / "tiny/td3bc/seed0/metrics.jsonl").read_text()
     from offline_rl_bench.errors import RunError
 
-    with pytest.raises(RunError, match="different hparams"):
+    with pytest.raises(RunError, match=r"different alpha \(2\.5 there, 1\.0 here\).*--restart"):
         Run(spec).execute()
     assert (tmp_path / "tiny/td3bc/seed0/metrics.jsonl").read_text() == before  # nothing lost
 
@@ -320,3 +320,18 @@ def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_fil
                                                                                 broken.__get__(self)))
     assert main([*base, "--runs-dir", str(tmp_path / "broken"), "--compile"]) == 0
     assert "compiling failed (RuntimeError: backend exploded); continuing eager" in capsys.readouterr().err
+
+
+def test_rerunning_a_finished_run_leaves_its_records_and_resuming_says_so(tmp_path, tiny_file, capsys):
+    base = ["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--eval-every", "50", "--eval-episodes", "1",
+            "--log-every", "50", "--no-progress", "--runs-dir", str(tmp_path), *TINY]
+    assert main([*base, "--steps", "100", "--logger", "jsonl,tensorboard"]) == 0
+    cfg_path = tmp_path / "hopper_tiny-v2/td3bc/seed0/config.json"
+    before = cfg_path.read_text()
+    capsys.readouterr()
+    assert main([*base, "--steps", "100"]) == 0  # only to print the table: the folder's record of how it was made stays
+    assert cfg_path.read_text() == before
+    assert "resuming" not in capsys.readouterr().err
+    assert main([*base, "--steps", "150"]) == 0  # extended: resumed from its checkpoint, and it says so
+    assert "resuming from update 100 of 150" in capsys.readouterr().err
+    assert json.loads(cfg_path.read_text())["steps"] == 150

@@ -110,9 +110,6 @@ class MOPOConfig(SACConfig):
             raise ConfigError(f"mopo: n_elites = {self.n_elites} must be between 1 and n_models = {self.n_models}")
         if not 0.0 <= self.real_ratio <= 1.0:
             raise ConfigError(f"mopo: real_ratio = {self.real_ratio} must lie in [0, 1]")
-        for k in ("rollout_length", "rollout_batch_size", "rollout_every", "model_retain_epochs", "model_batch_size"):
-            if getattr(self, k) < 1:
-                raise ConfigError(f"mopo: {k} = {getattr(self, k)} must be at least 1")
 
 
 class MOPO(SACAgent):
@@ -143,6 +140,10 @@ class MOPO(SACAgent):
 
     # -- the dataset ---------------------------------------------------------------------------
     def attach_data(self, buffer) -> None:
+        if min(int(0.2 * buffer.size), self.cfg.model_holdout) < 1 or buffer.size < 2:
+            raise ConfigError(f"mopo: the dataset has {buffer.size:,} transition(s): its held-out split "
+                              f"(min(20%, model_holdout = {self.cfg.model_holdout})) would be empty, and the elites are "
+                              f"chosen on it; MOPO needs at least 5 transitions")
         self.data = buffer
         _, train = self._split()
         self.dynamics.fit_scaler(buffer.obs[train], buffer.act[train])

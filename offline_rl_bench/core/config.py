@@ -132,7 +132,8 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
 
 #: Allowed ranges of shared field names (checked for every algorithm, whatever set the value).
 _POSITIVE_INT = {"batch_size", "n_critics", "n_actions", "n_ood_actions", "kl_samples", "policy_freq", "mc_samples",
-                 "target_actions", "mmd_samples"}
+                 "target_actions", "mmd_samples", "n_models", "n_elites", "model_batch_size", "model_holdout",
+                 "rollout_length", "rollout_batch_size", "rollout_every", "model_retain_epochs"}
 _NONNEG_INT = {"pretrain_steps", "bc_warmup_steps", "latent_dim", "mmd_warmup_steps"}
 _UNIT_OPEN = {"expectile"}  # (0, 1)
 
@@ -151,7 +152,7 @@ def _violated(name: str, v) -> str | None:
         return None if v in CHOICES[name] else f"one of {', '.join(CHOICES[name])}"
     if isinstance(v, float) and not math.isfinite(v):
         return "a finite number"
-    if name == "hidden":
+    if name == "hidden" or name.endswith("_hidden"):  # hidden, vae_hidden, model_hidden
         ok = bool(v) and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in v)
         return None if ok else "a non-empty list of positive layer sizes"
     rules = [(name in _POSITIVE_INT, v >= 1 if name in _POSITIVE_INT else True, ">= 1"),

@@ -107,6 +107,32 @@ def make_cell(runs: list[RunData]) -> Cell:
                 seeds=len(runs), steps=min(r.steps_done for r in runs))
 
 
+#: config.json fields that must agree for the seeds of one cell to be one experiment
+_CELL_KEYS = ("steps", "preset", "precision", "compile", "env_id", "dataset_sha256", "eval_episodes", "eval_every")
+
+
+def mixed_settings(runs: list[RunData]) -> list[str]:
+    """What differs between the runs averaged into one cell (hyperparameters field by field, and
+    the protocol fields above), as ``field: value (seeds), value (seeds)``; [] when they agree."""
+    out = []
+
+    def values(get) -> dict:
+        by: dict = defaultdict(list)
+        for r in runs:
+            by[repr(get(r))].append(r.seed)
+        return by
+
+    keys = [(k, lambda r, k=k: r.config.get(k)) for k in _CELL_KEYS]
+    names = sorted({h for r in runs for h in (r.config.get("hparams") or {})})
+    keys += [(h, lambda r, h=h: (r.config.get("hparams") or {}).get(h)) for h in names]
+    for name, get in keys:
+        by = values(get)
+        if len(by) > 1:
+            out.append(f"{name}: " + ", ".join(f"{v} (seed{'s' if len(ss) > 1 else ''} "
+                                                 f"{', '.join(map(str, sorted(ss)))})" for v, ss in by.items()))
+    return out
+
+
 def build_table(runs: list[RunData], published: bool = True) -> Table:
     groups: dict = defaultdict(list)
     kinds = {}
@@ -133,6 +159,10 @@ def build_table(runs: list[RunData], published: bool = True) -> Table:
                                  steps=min(c.steps for c in col))
         else:
             tab.totals[a] = Cell("incomplete", detail="incomplete")
+    for (t, a), members in sorted(groups.items()):
+        mixed = mixed_settings(members)
+        if mixed:
+            tab.notes.append(f"{t} / {a} averages runs made with different settings: {'; '.join(mixed)}")
     steps = {c.steps for c in cells.values() if c.status == "ok"}
     if len(steps) > 1:
         tab.notes.append(f"cells ran different numbers of steps ({', '.join(f'{s:,}' for s in sorted(steps))})")

@@ -35,7 +35,7 @@ from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval import run_eval_seed
 from offline_rl_bench.loggers import parse_loggers
 from offline_rl_bench.paths import ALGORITHMS_DIR
-from offline_rl_bench.records import folder_result, read_records, run_folder
+from offline_rl_bench.records import config_differences, folder_result, read_records, run_folder
 from offline_rl_bench.runner import Protocol
 
 
@@ -379,10 +379,7 @@ def classify(cell: Cell) -> Cell:
             cell.reason = (f"{cfg_path}: damaged ({e}); move the folder aside (or run that cell alone with `bench run "
                            f"... --restart`, which does)")
             return cell
-        diff = [k for k, v in cell.expected.items() if k not in ("steps", "hparams") and old.get(k) != v]
-        oh, nh = old.get("hparams") or {}, cell.expected["hparams"]
-        diff += [f"{k} ({oh.get(k)!r} there, {nh.get(k)!r} here)" for k in sorted(set(oh) | set(nh))
-                 if oh.get(k) != nh.get(k)]
+        diff = config_differences(old, cell.expected, [k for k in cell.expected if k != "steps"])
         sha = _sha(cell.data_path)
         if sha and old.get("dataset_sha256") and old["dataset_sha256"] != sha:
             diff.append(f"dataset ({cell.data_path} is not the file it was trained on)")
