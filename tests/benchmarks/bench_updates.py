@@ -31,7 +31,7 @@ def batch():
     g = torch.Generator().manual_seed(0)
     return {"obs": torch.randn(B, OBS, generator=g), "act": torch.rand(B, ACT, generator=g) * 2 - 1,
             "rew": torch.randn(B, generator=g), "next_obs": torch.randn(B, OBS, generator=g),
-            "done": torch.zeros(B)}
+            "done": torch.zeros(B), "next_act": torch.rand(B, ACT, generator=g) * 2 - 1}  # next_act: ReBRAC
 
 
 def suite_agent(name):
