@@ -15,7 +15,7 @@ import torch
 from offline_rl_bench.algos import ALGORITHMS
 from offline_rl_bench.core.config import resolve
 from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor
-from tests.conftest import ACT, OBS
+from tests.conftest import ACT, OBS, tiny_buffer
 
 
 def _batch(n=256, seed=0):
@@ -40,9 +40,13 @@ def _one_update(agent, b, bf16: bool):
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_bf16_update_is_close_to_fp32(name):
     cls = ALGORITHMS[name]
-    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", {"hidden": [256, 256]})
+    over = {"hidden": [256, 256]}
+    if "rollout_batch_size" in cls.Config.__dataclass_fields__:
+        over["rollout_batch_size"] = 256  # MOPO: the model rollout of the main phase's first update, smaller
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", over)
     torch.manual_seed(0)
     agent = cls(cfg, OBS, ACT)
+    agent.attach_data(tiny_buffer(n=400))  # as the runner does (MOPO's model data; a no-op for the others)
     phases = ([0] if cfg.pretrain_steps else []) + [cfg.pretrain_steps + getattr(cfg, "bc_warmup_steps", 0)]
     for n in phases:
         agent.num_updates = n

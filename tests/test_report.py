@@ -164,3 +164,14 @@ def test_a_cell_that_averages_runs_with_different_settings_says_so():
     assert "precision: 'fp32' (seeds 0, 2), 'bf16' (seed 1)" in notes
     assert "alpha: 2.5 (seeds 0, 2), 1.0 (seed 1)" in notes and not any(n.startswith("hidden") for n in notes)
     assert any("tiny / td3bc averages runs made with different settings" in n for n in build_table(mixed).notes)
+
+
+def test_aggregates_keep_all_tasks_and_name_an_algorithm_with_fewer():
+    from offline_rl_bench.report.build import aggregate_selection
+
+    scores = {"cql": {"a": [1.0], "b": [2.0]}, "pbrs": {"a": [1.5], "b": [2.5]}, "mopo": {"a": [0.5]}}
+    kept, tasks, left = aggregate_selection(scores)
+    assert set(kept) == {"cql", "pbrs"} and tasks == {"a", "b"} and left == ["mopo (runs on 1 of 2 tasks)"]
+    # nobody but one covers everything: the tasks all have
+    kept, tasks, left = aggregate_selection({"cql": {"a": [1.0], "b": [2.0]}, "pbrs": {"a": [1.5]}})
+    assert tasks == {"a"} and set(kept) == {"cql", "pbrs"} and left == [] and set(kept["cql"]) == {"a"}

@@ -56,10 +56,7 @@ def build_report(roots: list[str], out: str | Path) -> dict:
         figures.append(("figure2.png", "Figure 2 (PBRS paper): PBRS's final score for each c of the sweep, per task."))
     agg = {}
     pi = {}
-    scores = per_algo_scores(main_runs)
-    # Aggregates need every algorithm on the same tasks: keep the tasks all of them have.
-    common = set.intersection(*(set(v) for v in scores.values())) if scores else set()
-    scores = {a: {t: v[t] for t in common} for a, v in scores.items()} if common else {}
+    scores, common, left_out = aggregate_selection(per_algo_scores(main_runs))
     if scores:
         agg = plots.aggregates(scores, out / "aggregates.png", out / "performance_profile.png",
                                label=protocol_label(main_runs))
@@ -72,7 +69,8 @@ def build_report(roots: list[str], out: str | Path) -> dict:
                     pi[a] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores["pbrs"], scores[a])
     rel = [os.path.relpath(Path(r).resolve(), out.resolve()) for r in roots]  # no machine-specific paths
     evals = min((len(r.evals) for r in main_runs if r.evals), default=10)
-    seeds = min((c.seeds for c in tab.cells.values() if c.status == "ok"), default=0)
+    seeds = min((c.seeds for (_, a), c in tab.cells.items() if c.status == "ok" and (a in scores or not scores)),
+                default=0)  # of the algorithms the aggregates keep
     drawn = {f for f, _ in figures}
     omitted = []
     if "figure1.png" not in drawn:
@@ -83,10 +81,29 @@ def build_report(roots: list[str], out: str | Path) -> dict:
         omitted.append("Aggregates: they need complete runs of every algorithm on common tasks")
     if not pi:
         omitted.append("P(improvement): it needs complete PBRS runs beside another algorithm's")
+    if left_out:
+        omitted.append("Aggregates and P(improvement) leave out " + ", ".join(left_out) +
+                       ": aggregates need every algorithm on the same tasks")
     (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), rel, protocol_label(runs),
                                           evals, seeds, omitted))
     return {"table": tab, "aggregates": agg, "prob_improvement": pi, "figures": [f for f, _ in figures], "out": out,
             "markdown": (out / "table.md").read_text()}
+
+
+def aggregate_selection(scores: dict) -> tuple[dict, set, list[str]]:
+    """Aggregates need every algorithm on the same tasks. When some algorithms have complete runs
+    on every task and others on fewer (a grid still filling), keep all tasks and leave those
+    others out, named; when no two algorithms cover every task, keep the tasks all have.
+    Returns (scores restricted, the tasks, what was left out and why)."""
+    if not scores:
+        return {}, set(), []
+    tasks = set().union(*(set(v) for v in scores.values()))
+    full = {a: v for a, v in scores.items() if set(v) == tasks}
+    if len(full) >= 2 and len(full) < len(scores):
+        return full, tasks, [f"{a} (runs on {len(v)} of {len(tasks)} tasks)" for a, v in sorted(scores.items())
+                             if a not in full]
+    common = set.intersection(*(set(v) for v in scores.values()))
+    return ({a: {t: v[t] for t in common} for a, v in scores.items()} if common else {}), common, []
 
 
 def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_per_run: int = 10,
@@ -140,7 +157,7 @@ figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
 <div style="overflow-x:auto"><table><tr>{head}</tr>{''.join(rows)}</table></div>
 <ul>{notes}</ul>
 <h2>Aggregates</h2>
-<p>Over the tasks every algorithm has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.{e(ci_note)}</p>
+<p>Over the tasks every algorithm kept has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.{e(ci_note)}</p>
 <table><tr><th>algorithm</th><th>IQM [95% CI]</th><th>mean [95% CI]</th><th>optimality gap [95% CI]</th></tr>{agg_rows}</table>
 {"<table><tr><th>probability of improvement</th><th>estimate [95% CI]</th></tr>" + pi_rows + "</table>" if pi_rows else ""}
 <h2>Figures</h2>{figs}{"<p>Not drawn:</p><ul>" + omitted_html + "</ul>" if omitted_html else ""}
