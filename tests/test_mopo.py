@@ -79,7 +79,7 @@ def test_the_model_learns_a_known_system_and_bad_members_are_not_elites():
     buf.next_obs = obs + 0.1 * obs @ A + 0.2 * act @ B
     buf.rew = obs[:, 0] + act[:, 0]
     a = agent(buf, model_hidden=[64, 64], pretrain_steps=600, model_lr=3e-3)
-    hold, train = a._split()
+    hold, train, _ = a._split()
     assert len(hold) == 400 and len(set(hold.tolist()) & set(train.tolist())) == 0
     assert len(hold) + len(train) == n
     first = None
@@ -98,7 +98,7 @@ def test_the_model_learns_a_known_system_and_bad_members_are_not_elites():
 
 def test_pretraining_trains_on_the_training_split_only(monkeypatch):
     a = agent()
-    hold, _ = a._split()
+    hold, _, _ = a._split()
     seen = []
     real = a._targets
 

@@ -132,7 +132,6 @@ class MOPO(SACAgent):
         # the held-out split: a permutation from this seed (drawn from the run's seeded RNG, saved)
         self.split_seed = int(torch.randint(0, 2**31 - 1, ()).item())
         self._split_cache: tuple | None = None
-        self._boot_cache: tuple | None = None
         self.data = None
 
     def extra_owners(self):
@@ -140,12 +139,12 @@ class MOPO(SACAgent):
 
     # -- the dataset ---------------------------------------------------------------------------
     def attach_data(self, buffer) -> None:
-        if min(int(0.2 * buffer.size), self.cfg.model_holdout) < 1 or buffer.size < 2:
+        if min(int(0.2 * buffer.size), self.cfg.model_holdout) < 1:
             raise ConfigError(f"mopo: the dataset has {buffer.size:,} transition(s): its held-out split "
                               f"(min(20%, model_holdout = {self.cfg.model_holdout})) would be empty, and the elites are "
                               f"chosen on it; MOPO needs at least 5 transitions")
         self.data = buffer
-        _, train = self._split()
+        _, train, _ = self._split()
         self.dynamics.fit_scaler(buffer.obs[train], buffer.act[train])
 
     def _require_data(self):
@@ -153,25 +152,20 @@ class MOPO(SACAgent):
             raise RuntimeError("mopo: no dataset attached: call attach_data(buffer) before training (the runner does)")
         return self.data
 
-    def _split(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(held-out indices, training indices) of the attached dataset."""
+    def _split(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(held-out indices, training indices, each member's bootstrap resample as (E, n_train)
+        positions into the training indices) of the attached dataset, derived from ``split_seed``
+        (recomputed when a loaded checkpoint brings another)."""
         data = self._require_data()
         if self._split_cache is None or self._split_cache[0] != (self.split_seed, data.size):
             n_hold = min(int(0.2 * data.size), self.cfg.model_holdout)
             perm = torch.randperm(data.size, generator=torch.Generator().manual_seed(self.split_seed))
-            perm = perm.to(data.obs.device)
-            self._split_cache = ((self.split_seed, data.size), perm[:n_hold], perm[n_hold:])
-        return self._split_cache[1], self._split_cache[2]
-
-    def _bootstrap(self) -> torch.Tensor:
-        """(E, n_train) positions into the training split: each member's bootstrap resample."""
-        _, train = self._split()
-        key = (self.split_seed, len(train), self.cfg.n_models)
-        if self._boot_cache is None or self._boot_cache[0] != key:
-            g = torch.Generator().manual_seed(self.split_seed + 1)
-            boot = torch.randint(0, len(train), (self.cfg.n_models, len(train)), generator=g)
-            self._boot_cache = (key, boot.to(train.device))
-        return self._boot_cache[1]
+            n_train = data.size - n_hold
+            boot = torch.randint(0, n_train, (self.cfg.n_models, n_train),
+                                 generator=torch.Generator().manual_seed(self.split_seed + 1))
+            perm, boot = perm.to(data.obs.device), boot.to(data.obs.device)
+            self._split_cache = ((self.split_seed, data.size), perm[:n_hold], perm[n_hold:], boot)
+        return self._split_cache[1:]
 
     def _targets(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         d = self.data
@@ -180,17 +174,14 @@ class MOPO(SACAgent):
 
     @torch.no_grad()
     def _refresh_holdout(self) -> None:
-        hold, _ = self._split()
-        if len(hold):
-            self.holdout_mse.copy_(self.dynamics.mse(*self._targets(hold)))
+        hold, _, _ = self._split()
+        self.holdout_mse.copy_(self.dynamics.mse(*self._targets(hold)))
 
     # -- phase 1: the dynamics ensemble ----------------------------------------------------------
     def pretrain_losses(self, batch):
         """One update of every model, each on its own minibatch of the training split (the
         runner's batch is not used: held-out rows must never be trained on)."""
-        self._require_data()
-        _, train = self._split()
-        boot = self._bootstrap()
+        _, train, boot = self._split()
         e, b = self.cfg.n_models, self.cfg.model_batch_size
         # DEVIATION: minibatches drawn uniformly from each member's resample, a fixed number of updates
         idx = train[boot.gather(1, torch.randint(0, boot.shape[1], (e, b), device=boot.device))]
