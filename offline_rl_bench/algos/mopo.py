@@ -271,7 +271,7 @@ class MOPO(SACAgent):
         losses, metrics = super().losses(self.mixed_batch(batch))
         added, ended, penalty = self.rollout_stats
         metrics.update({"model/rollout_transitions": added, "model/rollout_terminals": ended,
-                        "model/penalty": penalty, "model/holdout_mse": self.holdout_mse[self.elites].mean()})
+                        "model/penalty": penalty, "model/elite_holdout_mse": self.holdout_mse[self.elites].mean()})
         return losses, metrics
 
     # -- state ------------------------------------------------------------------------------------
