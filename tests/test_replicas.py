@@ -177,3 +177,8 @@ def test_behaviour_training_resumes_from_its_checkpoint(tmp_path):
                             eval_episodes=1, progress=False, overrides={"hidden": [32, 32], "batch_size": 32})
     assert [e["step"] for e in longer] == [200, 400, 600]  # continued, the first two kept
     assert (tmp_path / "policy_00000600.pt").exists()
+    final = (tmp_path / "policy_00000600.pt").read_bytes()
+    again = train_behavior("Hopper-v4", tmp_path, steps=600, checkpoint_every=200, start_steps=100,
+                           eval_episodes=1, progress=False, overrides={"hidden": [32, 32], "batch_size": 32})
+    assert again == longer  # a finished training is not trained further when asked again
+    assert (tmp_path / "policy_00000600.pt").read_bytes() == final

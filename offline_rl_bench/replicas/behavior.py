@@ -88,6 +88,10 @@ def train_behavior(env_id: str, out_dir: Path, steps: int, seed: int = 0, start_
     rng = np.random.default_rng(seed)
     log_path, state_path = out_dir / "checkpoints.json", out_dir / "train_state.pt"
     log: list[dict] = json.loads(log_path.read_text()) if log_path.exists() else []
+    if log and log[-1]["step"] >= steps:
+        # Trained this far already. The saved state ends at the last finished episode, before
+        # the final checkpoint: resuming it would retrain that episode and replace the policy.
+        return [e for e in log if e["step"] <= steps]
     step, episode = 0, 0
     if state_path.exists():
         st = safe_load(state_path)

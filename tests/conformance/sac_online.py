@@ -20,9 +20,10 @@ done = termination only):
 Both are evaluated by the suite's one evaluation loop at the same points: 10 deterministic
 episodes (reset seeds 20,000 + i, as the behaviour trainer does) every 10k steps. One process per
 (implementation, seed), one torch thread each. Each run saves its full state (networks,
-optimisers, replay, RNGs) at every evaluation under ``--state-dir`` and resumes from it; the
-curves go to ``reports/sac-online/curves.json`` as they come, and ``results.md`` and
-``curves.png`` are rebuilt at the end. Not in CI: about 25 minutes per 120k-step run on one core.
+optimisers, replay, RNGs) at every evaluation under ``--state-dir`` and resumes from it (a finished
+run is left as it is); each run's evaluations are written there as they come, and
+``reports/sac-online/`` (``results.md``, ``curves.json``, ``curves.png``) is rebuilt from them at the
+end, or at once with ``--report-only``. Not in CI: about 25 minutes per 120k-step run on one core.
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ def train_reference(out_dir: Path, steps: int, seed: int, progress) -> None:
 
     def act_det(o):
         with torch.no_grad():
-            return actor.get_action(torch.as_tensor(o))[2].numpy()
+            return torch.tanh(actor(torch.as_tensor(o))[0]).numpy()  # draws no random numbers
 
     while step < steps:
         if step < START_STEPS:
@@ -174,85 +175,92 @@ def train_reference(out_dir: Path, steps: int, seed: int, progress) -> None:
                         pt.mul_(1 - TAU).add_(TAU * p)
         if step % EVAL_EVERY == 0 or step == steps:
             ev = evaluate(act_det, ENV_ID, EVAL_EPISODES, seed=EVAL_SEED)
+            progress(step, ev)  # the curve first: a resumed run re-evaluates the points after its state
             keep = size - ep_len  # the replay up to the last finished episode, as the suite's trainer
             atomic_torch_save({**{k: m.state_dict() for k, m in nets.items()}, "log_alpha": log_alpha.detach(),
                                "size": keep, "step": step - ep_len, "episode": episode,
                                "buf": {k: torch.from_numpy(v[:keep].copy()) for k, v in buf.items()},
                                "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()}, state_path)
-            progress(step, ev)
 
 
 # -- one run, in its own process -------------------------------------------------------------------
+def read_curve(out_dir: Path, impl: str) -> list[dict]:
+    """A run's evaluations so far: the reference's curve.json, the suite trainer's checkpoints.json."""
+    path = out_dir / ("suite/checkpoints.json" if impl == "suite" else "curve.json")
+    if not path.exists():
+        return []
+    return [{k: e[k] for k in ("step", "return_mean", "return_std", "wall_s")} for e in json.loads(path.read_text())]
+
+
 def run_one(impl: str, seed: int, steps: int, state_dir: Path) -> None:
     import torch
+
+    from offline_rl_bench.fsutil import atomic_write_json
 
     torch.set_num_threads(1)
     out_dir = state_dir / f"{impl}-seed{seed}"
     out_dir.mkdir(parents=True, exist_ok=True)
-    curve_path = out_dir / "curve.json"
-    curve = json.loads(curve_path.read_text()) if curve_path.exists() else []
+    curve = read_curve(out_dir, impl)
+    if curve and curve[-1]["step"] >= steps:  # finished: a rerun does not train it further
+        print(f"{impl} seed {seed}: done ({curve[-1]['step']:,} steps)", flush=True)
+        return
+    if impl == "suite":
+        from offline_rl_bench.replicas.behavior import train_behavior
+
+        train_behavior(ENV_ID, out_dir / "suite", steps, seed=seed, start_steps=START_STEPS,
+                       checkpoint_every=EVAL_EVERY, eval_episodes=EVAL_EPISODES, progress=False)
+        return
     t0 = time.perf_counter() - (curve[-1]["wall_s"] if curve else 0.0)
 
     def progress(step, ev):
         curve[:] = [c for c in curve if c["step"] < step]
         curve.append({"step": step, "return_mean": ev["return_mean"], "return_std": ev["return_std"],
                       "wall_s": round(time.perf_counter() - t0, 1)})
-        curve_path.write_text(json.dumps(curve, indent=1))
+        atomic_write_json(out_dir / "curve.json", curve, indent=1)
         print(f"{impl} seed {seed}: step {step:,} return {ev['return_mean']:.0f}", flush=True)
 
-    if impl == "reference":
-        train_reference(out_dir, steps, seed, progress)
-    else:
-        from offline_rl_bench.replicas.behavior import train_behavior
-
-        log = train_behavior(ENV_ID, out_dir / "suite", steps, seed=seed, start_steps=START_STEPS,
-                             checkpoint_every=EVAL_EVERY, eval_episodes=EVAL_EPISODES, progress=False)
-        curve[:] = [{"step": e["step"], "return_mean": e["return_mean"], "return_std": e["return_std"],
-                     "wall_s": e["wall_s"]} for e in log]
-        curve_path.write_text(json.dumps(curve, indent=1))
+    train_reference(out_dir, steps, seed, progress)
 
 
 # -- the report ------------------------------------------------------------------------------------
 def collect(state_dir: Path, seeds, impls) -> dict:
-    runs = {}
-    for impl in impls:
-        for s in seeds:
-            p = state_dir / f"{impl}-seed{s}" / "curve.json"
-            if p.exists():
-                runs[f"{impl}-seed{s}"] = json.loads(p.read_text())
-    return runs
+    """{"<impl>-seed<s>": curve} of the runs asked for that have at least one evaluation."""
+    runs = {f"{i}-seed{s}": read_curve(state_dir / f"{i}-seed{s}", i) for i in impls for s in seeds}
+    return {k: v for k, v in runs.items() if v}
 
 
-def write_report(runs: dict, out: Path = OUT) -> None:
+def write_report(runs: dict, out: Path, steps: int, jobs: int) -> None:
+    """results.md, curves.json and curves.png of exactly these runs (a report of other runs is replaced)."""
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "curves.json"
-    old = json.loads(path.read_text()) if path.exists() else {}
-    runs = {**old, **runs}
-    path.write_text(json.dumps(runs, indent=1))
-    impls = sorted({k.rsplit("-seed", 1)[0] for k in runs})
+    if not runs:
+        raise SystemExit(f"no runs with an evaluation yet: nothing to report in {out}")
+    key = lambda k: (k.rsplit("-seed", 1)[0], int(k.rsplit("-seed", 1)[1]))  # noqa: E731
+    names = sorted(runs, key=key)
+    impls = sorted({key(k)[0] for k in names})
+    (out / "curves.json").write_text(json.dumps({"steps": steps, "runs": {k: runs[k] for k in names}}, indent=1))
     marks = sorted({c["step"] for curve in runs.values() for c in curve})
     lines = ["# Online SAC on Hopper-v4: the suite's behaviour trainer against a straightforward SAC",
-             "", "Made by `python tests/conformance/sac_online.py` (its docstring gives both implementations and "
-             f"the settings). Deterministic return over {EVAL_EPISODES} episodes (reset seeds {EVAL_SEED:,} + i) at "
-             "each step mark; one torch thread per run, 2 runs at a time on the 2-core CPU machine of DESIGN.md.", "",
-             "| step | " + " | ".join(f"{k}" for k in sorted(runs)) + " | " +
-             " | ".join(f"{i} mean" for i in impls) + " |",
-             "|---" * (1 + len(runs) + len(impls)) + "|"]
+             "", f"Made by `python tests/conformance/sac_online.py --steps {steps} --jobs {jobs}` (its docstring gives "
+             f"both implementations and the settings). Deterministic return over {EVAL_EPISODES} episodes (reset seeds {EVAL_SEED:,} + i) "
+             f"at each step mark; one torch thread per run, {jobs} runs at a time on the 2-core CPU machine of "
+             "DESIGN.md. Mean and population std over the seeds that reached the mark (n).", "",
+             "| step | " + " | ".join(names) + " | " + " | ".join(f"{i}: mean ± std (n)" for i in impls) + " |",
+             "|---" * (1 + len(names) + len(impls)) + "|"]
     for m in marks:
         row = [f"{m:,}"]
         by_impl = {i: [] for i in impls}
-        for k in sorted(runs):
+        for k in names:
             v = next((c["return_mean"] for c in runs[k] if c["step"] == m), None)
             row.append("" if v is None else f"{v:,.0f}")
             if v is not None:
-                by_impl[k.rsplit("-seed", 1)[0]].append(v)
+                by_impl[key(k)[0]].append(v)
         for i in impls:
             vals = by_impl[i]
-            row.append(f"{np.mean(vals):,.0f} ({len(vals)})" if vals else "")
+            row.append(f"{np.mean(vals):,.0f} ± {np.std(vals):,.0f} ({len(vals)})" if vals else "")
         lines.append("| " + " | ".join(row) + " |")
-    rates = {k: c[-1]["step"] / c[-1]["wall_s"] for k, c in runs.items() if c and c[-1]["wall_s"]}
-    lines += ["", "Wall-clock rate (env steps per second, evaluations included, 2 runs sharing the 2 cores): " +
-              ", ".join(f"{k} {v:.0f}" for k, v in sorted(rates.items())) + "."]
+    rates = {k: runs[k][-1]["step"] / runs[k][-1]["wall_s"] for k in names if runs[k][-1]["wall_s"]}
+    lines += ["", f"Wall-clock rate (env steps per second, evaluations included, {jobs} runs at a time on the 2 "
+              "cores): " + ", ".join(f"{k} {rates[k]:.0f}" for k in names if k in rates) + "."]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     try:
         import matplotlib
@@ -263,10 +271,9 @@ def write_report(runs: dict, out: Path = OUT) -> None:
         return
     fig, ax = plt.subplots(figsize=(7, 4))
     colours = {"suite": "tab:blue", "reference": "tab:orange"}
-    for k, curve in sorted(runs.items()):
-        impl = k.rsplit("-seed", 1)[0]
-        ax.plot([c["step"] for c in curve], [c["return_mean"] for c in curve], color=colours.get(impl, "grey"),
-                alpha=0.8, marker=".", label=k)
+    for k in names:
+        ax.plot([c["step"] for c in runs[k]], [c["return_mean"] for c in runs[k]],
+                color=colours.get(key(k)[0], "grey"), alpha=0.8, marker=".", label=k)
     ax.set_xlabel("env steps (one update each after 5k)")
     ax.set_ylabel(f"return, {EVAL_EPISODES} deterministic episodes")
     ax.set_title("Online SAC, Hopper-v4: suite vs straightforward reference, same seeds")
@@ -314,7 +321,7 @@ def main(argv=None) -> None:
                     failed.append(proc.tag)
         if failed:
             print(f"failed (rerun to resume): {failed}", file=sys.stderr)
-    write_report(collect(a.state_dir, seeds, impls), a.out)
+    write_report(collect(a.state_dir, seeds, impls), a.out, a.steps, a.jobs)
     print(f"wrote {a.out}/results.md")
 
 
