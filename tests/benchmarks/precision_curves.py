@@ -6,6 +6,15 @@ on hopper-medium-replica (cpu preset, 3k steps, evaluation every 250), curves si
 ``--run`` trains the six runs first (about 20 minutes on one core of this CPU); without it the
 committed records in ``reports/precision/`` are plotted. Writes ``reports/precision/curves.png``
 (and .pdf) and prints final scores and update rates.
+
+    python tests/benchmarks/precision_curves.py --seeds [--algo cql]
+
+compares whole cpu-preset runs over seeds instead: the bf16 runs of ``reports/precision/cpu-bf16/runs``
+(made by ``bench sweep --preset cpu --algo cql --task hopper-medium-replica --seeds 0,1,2
+--precision bf16 --runs-dir reports/precision/cpu-bf16/runs --jobs 2``) against the fp32 runs of
+the same algorithm, task and seeds in ``reports/cpu-hopper/runs``: final scores per seed, mean ±
+std, the difference of the means with a 95% bootstrap interval over seeds, P(bf16 > fp32), update
+rates; writes ``reports/precision/seeds-<algo>.md`` and ``.png``.
 """
 
 from __future__ import annotations
@@ -31,10 +40,85 @@ def run() -> None:
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
+def seeds_report(algo: str, task: str = "hopper-medium-replica") -> int:
+    """bf16 against fp32 over whole cpu-preset runs of several seeds (see the module docstring)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from offline_rl_bench.report import stats
+    from offline_rl_bench.report.runs import load_runs
+
+    def runs(root: Path, prec: str) -> dict:
+        got = {r.seed: r for r in load_runs([root]) if r.algo == algo and r.task == task and r.status == "complete"
+               and r.config.get("precision", "fp32") == prec}
+        if not got:
+            raise SystemExit(f"no complete {prec} {algo} runs on {task} under {root}")
+        return got
+
+    bf16, fp32 = runs(OUT / "cpu-bf16" / "runs", "bf16"), runs(Path("reports/cpu-hopper/runs"), "fp32")
+    seeds = sorted(set(bf16) & set(fp32))
+    if not seeds:
+        raise SystemExit(f"no seed has both a bf16 and an fp32 run ({sorted(bf16)} / {sorted(fp32)})")
+    ref = fp32[seeds[0]]
+    for r in (*bf16.values(), *fp32.values()):  # the same protocol apart from the precision
+        diff = [k for k in ("steps", "preset", "hparams", "dataset_sha256", "eval_every", "eval_episodes")
+                if r.config.get(k) != ref.config.get(k)]
+        if diff:
+            raise SystemExit(f"{r.path}: made with other settings than {ref.path}: {diff}")
+    final = {p: {s: d[s].final() for s in seeds} for p, d in (("fp32", fp32), ("bf16", bf16))}
+
+    def rate(r):
+        main = [t for t in r.train if t.get("phase") == "main" and t.get("update_steps_per_s")]
+        return main[-1]["update_steps_per_s"] if main else float("nan")
+
+    rates = {p: [rate(d[s]) for s in seeds] for p, d in (("fp32", fp32), ("bf16", bf16))}
+    x, y = {task: np.array(list(final["bf16"].values()))}, {task: np.array(list(final["fp32"].values()))}
+    d, lo, hi = stats.stratified_bootstrap_ci(lambda a, b: stats.mean(a) - stats.mean(b), x, y)
+    p_imp = stats.probability_of_improvement(x, y)
+    lines = [f"# bf16 against fp32: {algo}, {task}, cpu preset, {len(seeds)} seeds", "",
+             "Made by `python tests/benchmarks/precision_curves.py --seeds --algo " + algo + "` from the runs in "
+             "`reports/precision/cpu-bf16/runs` (bf16) and `reports/cpu-hopper/runs` (fp32): the same preset, "
+             "steps, settings and seeds; only `--precision` differs. Final score: the mean of the last 10 "
+             "evaluations. Update rates: the last main-phase train record's `update_steps_per_s` (one torch "
+             "thread, 2-4 runs sharing the 2 cores, so they compare loosely).", "",
+             "| precision | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std | update steps/s (mean) |",
+             "|---" * (len(seeds) + 3) + "|"]
+    for p in ("fp32", "bf16"):
+        v = np.array(list(final[p].values()))
+        lines.append(f"| {p} | " + " | ".join(f"{final[p][s]:.1f}" for s in seeds)
+                     + f" | {v.mean():.1f} ± {v.std():.1f} | {np.mean(rates[p]):.1f} |")
+    lines += ["", f"bf16 - fp32, difference of the means: {d:+.1f}, 95% bootstrap interval over seeds "
+              f"[{lo:+.1f}, {hi:+.1f}]; P(bf16 > fp32) = {p_imp:.2f}."]
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"seeds-{algo}.md").write_text("\n".join(lines) + "\n")
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for p, color, runs_ in (("fp32", "C0", fp32), ("bf16", "C3", bf16)):
+        for i, s in enumerate(seeds):
+            r = runs_[s]
+            ax.plot([e["step"] for e in r.evals], r.scores(), color=color, alpha=0.6, lw=1,
+                    label=f"{p} (seeds {', '.join(map(str, seeds))})" if i == 0 else None)
+    ax.set_title(f"{algo}, {task}: bf16 vs fp32, cpu preset", fontsize=10)
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("D4RL-normalised score")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(OUT / f"seeds-{algo}.png", dpi=150)
+    print("\n".join(lines))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--run", action="store_true")
-    if p.parse_args().run:
+    p.add_argument("--seeds", action="store_true", help="compare whole cpu-preset runs over seeds (docstring)")
+    p.add_argument("--algo", default="cql")
+    a = p.parse_args()
+    if a.seeds:
+        return seeds_report(a.algo)
+    if a.run:
         run()
     import matplotlib
 
