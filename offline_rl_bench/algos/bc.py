@@ -21,6 +21,7 @@ class BCConfig(CommonConfig):
 class BC(Agent):
     name = "bc"
     Config = BCConfig
+    vectorizable = True  # no random draws
 
     def __init__(self, cfg: BCConfig, obs_dim: int, act_dim: int):
         super().__init__(cfg, obs_dim, act_dim)

@@ -58,6 +58,7 @@ def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
 class IQL(Agent):
     name = "iql"
     Config = IQLConfig
+    vectorizable = True  # no random draws in its losses
 
     def __init__(self, cfg: IQLConfig, obs_dim: int, act_dim: int):
         if cfg.actor_lr_schedule not in ("constant", "cosine"):

@@ -26,6 +26,7 @@ class TD3BCConfig(TD3Config):
 class TD3BC(TD3Agent):
     name = "td3bc"
     Config = TD3BCConfig
+    vectorizable = True  # its one draw, the target smoothing noise, up front (TD3.noise_shapes)
 
     def actor_objective(self, batch, ctx, pi_act):
         q = self.critic(batch["obs"], pi_act, detach_params=True, members=slice(0, 1))[0]  # (B,) Q_1(s, pi(s))

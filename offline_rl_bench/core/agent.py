@@ -28,6 +28,11 @@ class Agent(nn.Module):
     Config: type = None  # type: ignore[assignment]
     #: Whether batches carry ``next_act``, the dataset's action at s' (ReBRAC).
     needs_next_actions: bool = False
+    #: Whether seeds of this algorithm can train as one batched program (``--vectorize-seeds``,
+    #: core/seedstack.py). Read from each class's own body (:func:`is_vectorizable`), never
+    #: inherited: a subclass may draw random numbers the stack would not reproduce, so it
+    #: declares it again once its draws all come from :meth:`noise_shapes`.
+    vectorizable: bool = False
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):
         super().__init__()
@@ -50,6 +55,14 @@ class Agent(nn.Module):
     def pretrain_losses(self, batch):
         """Losses of the pretraining phase (extra models); only agents with pretrain_steps > 0."""
         raise NotImplementedError
+
+    def noise_shapes(self, batch_size: int) -> list[tuple[int, ...]]:
+        """The standard-normal draws of the next update, in order, for agents that draw all of
+        theirs up front (:attr:`vectorizable`). :meth:`update` draws them from torch's global
+        generator and passes them as ``batch["noise"]``; a seed stack draws each seed's from
+        that seed's generator, so both give the same numbers. []: the agent draws inside its
+        losses, if at all."""
+        return []
 
     def attach_data(self, buffer) -> None:
         """Called by the runner once, before any update (and before a checkpoint is loaded), with the
@@ -108,13 +121,33 @@ class Agent(nn.Module):
     def in_pretraining(self) -> bool:
         return self.num_updates < self.cfg.pretrain_steps
 
+    def forward(self, batch: dict[str, torch.Tensor]):
+        """(losses by owner, metrics) of the next update: the pretraining or the main-phase losses
+        (the module call that ``torch.func.functional_call`` runs for a seed stack)."""
+        return self.pretrain_losses(batch) if self.in_pretraining else self.losses(batch)
+
+    def draw_noise(self, batch_size: int, device, generator: torch.Generator | None = None) -> tuple:
+        """The next update's :meth:`noise_shapes` draws (from ``generator``, or the global one)."""
+        shapes = [] if self.in_pretraining else self.noise_shapes(batch_size)
+        return tuple(torch.randn(s, device=device, generator=generator) for s in shapes)
+
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """One gradient step on every loss; returns detached metrics."""
-        pre = self.in_pretraining
-        losses, metrics = self.pretrain_losses(batch) if pre else self.losses(batch)
+        noise = self.draw_noise(len(batch["obs"]), batch["obs"].device)
+        if noise:
+            batch = {**batch, "noise": noise}
+        losses, metrics = self(batch)
         opt = self.optimizer
         opt.zero_grad(set_to_none=True)
         sum(losses.values()).backward()
+        self.apply_step()
+        return {k: v.detach() for k, v in metrics.items()}
+
+    def apply_step(self) -> None:
+        """The optimiser step on the gradients in ``.grad`` (learning-rate factors first), the
+        after-step hook (targets) and the update count."""
+        pre = self.in_pretraining
+        opt = self.optimizer
         factors = {} if pre else self.lr_factors()
         if factors:
             for g in opt.param_groups:
@@ -124,7 +157,6 @@ class Agent(nn.Module):
         if not pre:
             self.after_step()
         self.num_updates += 1
-        return {k: v.detach() for k, v in metrics.items()}
 
     def networks(self) -> list[nn.Module]:
         """The agent's direct sub-networks (actor, critics, targets, extra models)."""
@@ -168,6 +200,11 @@ class Agent(nn.Module):
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+
+
+def is_vectorizable(cls: type) -> bool:
+    """Whether ``cls`` itself declares ``vectorizable = True`` (see :attr:`Agent.vectorizable`)."""
+    return bool(cls.__dict__.get("vectorizable", False))
 
 
 def make_target(net: nn.Module) -> nn.Module:

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import torch
 
-from offline_rl_bench.core.agent import Agent, make_target, soft_update
+from offline_rl_bench.core.agent import Agent, is_vectorizable, make_target, soft_update
 from offline_rl_bench.core.config import CommonConfig, doc
 from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor
 
@@ -63,9 +63,16 @@ class SACConfig(CommonConfig):
 SAC_FIELD_DEFAULTS = {"actor_style": "default", "bc_warmup_steps": 0}
 
 
+def _noise(batch: dict, i: int) -> torch.Tensor | None:
+    """The i-th up-front standard-normal draw of this update (:meth:`Agent.noise_shapes`), if any."""
+    noise = batch.get("noise")
+    return noise[i] if noise else None
+
+
 class SACAgent(Agent):
     name = "sac"
     Config = SACConfig
+    vectorizable = True  # its draws: a' ~ pi(s') and a ~ pi(s), both up front (noise_shapes)
 
     def __init__(self, cfg: SACConfig, obs_dim: int, act_dim: int):
         super().__init__(cfg, obs_dim, act_dim)
@@ -87,6 +94,10 @@ class SACAgent(Agent):
     def extra_owners(self) -> dict:
         return {}
 
+    def noise_shapes(self, batch_size: int) -> list[tuple[int, ...]]:
+        # Plain SAC only: subclasses draw more inside their hooks, in an order these would change.
+        return [(batch_size, self.act_dim)] * 2 if is_vectorizable(type(self)) else []
+
     @property
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp()
@@ -99,7 +110,7 @@ class SACAgent(Agent):
     @torch.no_grad()
     def critic_target(self, batch, ctx) -> tuple[torch.Tensor, dict]:
         """y = r + gamma (1 - d) [min_i Q'_i(s', a') - alpha log pi(a'|s')], a' ~ pi(s'): (B,)."""
-        next_act, next_logp = self.actor(batch["next_obs"])
+        next_act, next_logp = self.actor(batch["next_obs"], eps=_noise(batch, 0))
         q_next = self.critic_targ(batch["next_obs"], next_act).min(0).values
         if self.cfg.backup_entropy:
             q_next = q_next - self.alpha * next_logp
@@ -133,7 +144,7 @@ class SACAgent(Agent):
         q = self.critic(batch["obs"], batch["act"])  # (E, B)
         w = self.td_weight(batch, ctx)
         td = (((q - y) if w is None else (q - y) * w) ** 2).mean(-1).sum()  # each critic's, summed
-        pi_act, pi_logp = self.actor(batch["obs"])  # (B, A), (B,)
+        pi_act, pi_logp = self.actor(batch["obs"], eps=_noise(batch, 1))  # (B, A), (B,)
         extra, reg_m = self.critic_regulariser(batch, ctx, q)
         actor_loss, actor_m = self.actor_objective(batch, ctx, pi_act, pi_logp)
         losses = {"critic": td, "actor": actor_loss}

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-from offline_rl_bench.core.agent import Agent, make_target, soft_update
+from offline_rl_bench.core.agent import Agent, is_vectorizable, make_target, soft_update
 from offline_rl_bench.core.config import CommonConfig, doc
 from offline_rl_bench.nets import DeterministicActor, EnsembleCritic
 
@@ -65,6 +65,11 @@ class TD3Agent(Agent):
         updates, counted from 1."""
         return (self.num_updates + 1) % self.cfg.policy_freq == 0
 
+    def noise_shapes(self, batch_size: int) -> list[tuple[int, ...]]:
+        # The target-policy smoothing noise, for the classes that declare vectorizable (TD3+BC);
+        # others (TD3-CVAE, ReBRAC) draw it inside, after their own draws.
+        return [(batch_size, self.act_dim)] if is_vectorizable(type(self)) else []
+
     def prepare(self, batch) -> dict:
         return {}
 
@@ -72,7 +77,8 @@ class TD3Agent(Agent):
     def critic_target(self, batch, ctx) -> tuple[torch.Tensor, dict]:
         """y = r + gamma (1 - d) V'(s', a'), a' = clip(pi'(s') + clip(eps, -c, c), -1, 1): (B,)."""
         next_act = self.actor_targ(batch["next_obs"])[0]
-        noise = (torch.randn_like(next_act) * self.cfg.policy_noise).clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
+        eps = batch["noise"][0] if batch.get("noise") else torch.randn_like(next_act)
+        noise = (eps * self.cfg.policy_noise).clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
         next_act = (next_act + noise).clamp(-1.0, 1.0)
         v, m = self.next_value(batch, next_act)
         return batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * v, m

@@ -68,16 +68,18 @@ class _GaussianHead(nn.Module):
 class TanhGaussianActor(_GaussianHead):
     """pi(a|s) = tanh(N(mu(s), sigma(s))), actions in [-1, 1] (Haarnoja et al. 2018)."""
 
-    def forward(self, obs: torch.Tensor, deterministic: bool = False, n: int | None = None):
+    def forward(self, obs: torch.Tensor, deterministic: bool = False, n: int | None = None,
+                eps: torch.Tensor | None = None):
         """Sample actions with the reparameterisation trick: ``(action, log_prob)``.
 
-        With ``n``, draws n actions per state: shapes ``(n, B, act)`` and ``(n, B)``."""
+        With ``n``, draws n actions per state: shapes ``(n, B, act)`` and ``(n, B)``. ``eps``: the
+        standard-normal draws to use (drawn here when None)."""
         mean, log_std = self.dist_params(obs)
         if deterministic:
             return torch.tanh(mean), None
         if n is not None:
             mean, log_std = mean.expand(n, *mean.shape), log_std.expand(n, *log_std.shape)
-        u = mean + log_std.exp() * torch.randn_like(mean)
+        u = mean + log_std.exp() * (torch.randn_like(mean) if eps is None else eps)
         return torch.tanh(u), gaussian_log_prob(u, mean, log_std) - tanh_log_det(u)
 
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:

@@ -1,0 +1,105 @@
+"""Seeds trained as one batched program (core/seedstack.py, ``--vectorize-seeds``) equal seeds
+trained one by one, from the same seeds: metrics of every update, final weights and Adam state."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from offline_rl_bench.algos import ALGORITHMS
+from offline_rl_bench.algos.sac import SACAgent
+from offline_rl_bench.core.agent import is_vectorizable
+from offline_rl_bench.core.config import resolve
+from offline_rl_bench.core.seedstack import SeedStack, check_vectorizable
+from offline_rl_bench.errors import ConfigError
+
+OBS, ACT, B = 11, 3, 16
+TINY = {"hidden": [32, 32], "batch_size": B}
+SEEDS = (0, 1, 2)
+UPDATES = 12  # TD3's delayed actor steps and IQL's schedule both move within it
+VECTORIZABLE = sorted(n for n, c in ALGORITHMS.items() if is_vectorizable(c))
+
+
+def _batch(seed: int, i: int) -> dict:
+    g = torch.Generator().manual_seed(100_000 * seed + i)
+    return {"obs": torch.randn(B, OBS, generator=g), "act": torch.rand(B, ACT, generator=g) * 2 - 1,
+            "rew": torch.randn(B, generator=g), "next_obs": torch.randn(B, OBS, generator=g),
+            "done": (torch.rand(B, generator=g) < 0.1).float()}
+
+
+def _agent(name: str, seed: int):
+    cls = ALGORITHMS[name]
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", dict(TINY))
+    torch.manual_seed(seed)
+    agent = cls(cfg, OBS, ACT)
+    agent.horizon = UPDATES
+    return agent
+
+
+def test_the_vectorizable_algorithms_are_the_sac_sized_ones():
+    assert VECTORIZABLE == ["bc", "iql", "sac", "td3bc"]
+
+
+@pytest.mark.parametrize("name", VECTORIZABLE)
+def test_a_stack_of_seeds_equals_the_seeds_trained_one_by_one(name):
+    alone = {}
+    for s in SEEDS:
+        a = _agent(name, s)
+        alone[s] = (a, [{k: float(v) for k, v in a.update(_batch(s, i)).items()} for i in range(UPDATES)])
+    agents, gens = [], []
+    for s in SEEDS:
+        agents.append(_agent(name, s))
+        g = torch.Generator()
+        g.set_state(torch.get_rng_state())  # where seed s's global generator stands after building its agent
+        gens.append(g)
+    stack = SeedStack(agents, gens)
+    stacked = {s: [] for s in SEEDS}
+    for i in range(UPDATES):
+        for s, m in zip(SEEDS, stack.update([_batch(s, i) for s in SEEDS]), strict=True):
+            stacked[s].append({k: float(v) for k, v in m.items()})
+    for k, s in enumerate(SEEDS):
+        ref, ref_metrics = alone[s]
+        assert agents[k].num_updates == ref.num_updates == UPDATES
+        for i, (x, y) in enumerate(zip(stacked[s], ref_metrics, strict=True)):
+            assert x.keys() == y.keys()
+            for key in x:
+                assert x[key] == pytest.approx(y[key], rel=1e-4, abs=1e-5), f"seed {s}, update {i}, {key}"
+        for (n, p), (_, q) in zip(agents[k].state_dict().items(), ref.state_dict().items(), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5, msg=f"seed {s}: {n}")
+        for st_a, st_b in zip(agents[k].optimizer.state.values(), ref.optimizer.state.values(), strict=True):
+            torch.testing.assert_close(st_a["exp_avg_sq"], st_b["exp_avg_sq"], rtol=1e-3, atol=1e-9)
+            assert float(st_a["step"]) == float(st_b["step"])
+    # the seeds did differ from each other: the stack did not train one seed three times
+    assert stacked[0][-1] != stacked[1][-1]
+
+
+def test_algorithms_that_draw_inside_their_hooks_are_refused_with_the_reason():
+    with pytest.raises(ConfigError, match="cql cannot train its seeds as one batched program"):
+        check_vectorizable(ALGORITHMS["cql"], "cql")
+    with pytest.raises(ConfigError, match="vectorizable: bc, td3bc, iql, sac"):
+        SeedStack([_agent("pbrs", 0)], [torch.Generator()])
+
+
+def test_an_undeclared_random_draw_fails_loudly_instead_of_diverging_from_separate_runs():
+    class Undeclared(SACAgent):  # claims vectorizable but declares none of its draws
+        vectorizable = True
+
+        def noise_shapes(self, batch_size):
+            return []
+
+    cfg, _ = resolve(SACAgent.Config, "sac", "hopper-medium-replay-v2", dict(TINY))
+    agents = [Undeclared(cfg, OBS, ACT) for _ in SEEDS]
+    stack = SeedStack(agents, [torch.Generator() for _ in SEEDS])
+    with pytest.raises(RuntimeError, match="randomness"):
+        stack.update([_batch(s, 0) for s in SEEDS])
+
+
+def test_a_stack_needs_agents_at_the_same_update_with_the_same_settings():
+    a, b = _agent("td3bc", 0), _agent("td3bc", 1)
+    b.update(_batch(1, 0))
+    with pytest.raises(ValueError, match="same update"):
+        SeedStack([a, b], [torch.Generator(), torch.Generator()])
+    cls = ALGORITHMS["td3bc"]
+    cfg, _ = resolve(cls.Config, "td3bc", "hopper-medium-replay-v2", {**TINY, "alpha": 1.0})
+    with pytest.raises(ValueError, match="class and settings"):
+        SeedStack([_agent("td3bc", 0), cls(cfg, OBS, ACT)], [torch.Generator(), torch.Generator()])
