@@ -80,6 +80,17 @@ def cmd_run(args) -> int:
     for a, _label, over in variants:  # every variant's settings checked before anything runs
         layers = [(f"preset {args.preset}", budget.get(a, {}))] if budget.get(a) else []
         resolve(get_algo(a).Config, a, task_name, over, layers=layers)
+    if args.vectorize_seeds:
+        from offline_rl_bench.core.seedstack import check_vectorizable
+
+        if args.jobs > 1:
+            raise ConfigError("--vectorize-seeds trains an algorithm's seeds in one process and --jobs runs them in "
+                              "separate processes: choose one")
+        if args.compile:
+            raise ConfigError("--vectorize-seeds with --compile: not supported (the stack runs one vmapped eager "
+                              "program); choose one")
+        for a in algos:
+            check_vectorizable(get_algo(a), a)
     if args.jobs > 1:
         return _run_parallel(args, task_name)
     prov = dataset_provenance(ds)
@@ -92,8 +103,15 @@ def cmd_run(args) -> int:
             for s in seeds for a, label, over in variants]
     results = []
     with run_progress(not args.no_progress, "score") as prog:
-        for run in runs:
-            results.append(run.execute(progress=prog, restart=args.restart))
+        if args.vectorize_seeds:  # one stack per (algorithm, setting): all its seeds at once
+            from offline_rl_bench.runner import execute_seed_stack
+
+            for a, label, _ in variants:
+                group = [r for r in runs if (r.spec.algo, r.spec.label) == (a, label)]
+                results += execute_seed_stack(group, progress=prog, restart=args.restart)
+        else:
+            for run in runs:
+                results.append(run.execute(progress=prog, restart=args.restart))
     diverged = [r for r in results if r.get("status") == "diverged"]
     for r in diverged:
         console.print(f"[bold red]diverged[/]: {r['algo']} {r['task']} s{r['seed']}: {r['reason']}; the run stopped "
@@ -421,6 +439,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch CPU threads (default: the cores idle at start, i.e. cores minus the load average)")
     r.add_argument("--jobs", type=int, default=1,
                    help="run the (algorithm, seed) grid in N processes with one torch thread each (default 1)")
+    r.add_argument("--vectorize-seeds", action="store_true",
+                   help="train the seeds of each algorithm as one batched program in this process (bc, td3bc, iql, "
+                        "sac; each seed still gets its own run folder and equals a run made alone); see README, "
+                        "Vectorised seeds")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 

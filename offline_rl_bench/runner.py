@@ -23,6 +23,7 @@ import os
 import platform
 import sys
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from offline_rl_bench import __version__
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.config import resolve
+from offline_rl_bench.core.seedstack import SeedStack, check_vectorizable
 from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, DatasetError, RunError
@@ -214,6 +216,33 @@ class Run:
             return self._execute(progress)
 
     def _execute(self, progress=None) -> dict:
+        """Drive :meth:`steps` with the agent's own update (the single-run loop)."""
+        steps = self.steps(progress)
+        try:
+            batch = next(steps)
+            while True:
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.spec.precision == "bf16"):
+                    try:
+                        metrics = self.agent.update(batch)
+                    except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
+                        if not self.compiled:
+                            raise
+                        self.compiled = False
+                        self.agent.eager_networks()
+                        print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                              f"continuing eager", file=sys.stderr)
+                        metrics = self.agent.update(batch)
+                batch = steps.send(metrics)
+        except StopIteration as done:
+            return done.value
+
+    def steps(self, progress=None):
+        """The run as a generator: sets up (or resumes) the run, then yields each minibatch and
+        takes back that update's metrics (``send``), writing records, evaluations and checkpoints
+        as they fall due; its return value is the run's result. :meth:`_execute` drives it with
+        ``agent.update``; a seed stack (core/seedstack.py) drives several in lockstep. The agent
+        is ``self.agent`` from the first yield on; :attr:`rng_state` gives the torch generator
+        state that checkpoints save (the global one unless a driver sets another)."""
         spec, cfg, p = self.spec, self.cfg, self.spec.protocol
         old = self._check_existing()
         if old and old.get("status") == "diverged":  # finished, as diverged: reported, never resumed
@@ -227,8 +256,8 @@ class Run:
         ds = spec.dataset
         normalizer = StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states)
         reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
-        agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
-        compiled = spec.compile and agent.compile_networks(self.device)
+        agent = self.agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
+        self.compiled = spec.compile and agent.compile_networks(self.device)
         agent.horizon = p.steps  # learning-rate schedules run over the main phase
         buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed,
                               next_actions=self.Algo.needs_next_actions)
@@ -301,22 +330,10 @@ class Run:
         t0, n0 = time.perf_counter(), agent.num_updates
         if spec.precision not in ("fp32", "bf16"):
             raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
-        bf16 = spec.precision == "bf16"
         other_s = 0.0  # time in evaluations, diagnostics and logging: left out of update_steps_per_s
         try:
             while agent.num_updates < total:
-                batch = buffer.sample(cfg.batch_size)
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
-                    try:
-                        metrics = agent.update(batch)
-                    except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
-                        if not compiled:
-                            raise
-                        compiled = False
-                        agent.eager_networks()
-                        print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
-                              f"continuing eager", file=sys.stderr)
-                        metrics = agent.update(batch)
+                metrics = yield buffer.sample(cfg.batch_size)
                 n = agent.num_updates
                 main_step = n - cfg.pretrain_steps
                 pre = main_step <= 0
@@ -375,18 +392,101 @@ class Run:
         atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
         return {**self.result(), "status": "diverged", "reason": reason}
 
+    def noise_generator(self) -> torch.Generator:
+        """A generator that continues where this run's global torch generator stands now (the
+        device's: CUDA's on a GPU), for a seed stack to draw this seed's update noise from; from
+        then on the run's checkpoints save its state instead of the global one."""
+        cuda = self.device.type == "cuda"
+        self._cpu_rng = torch.get_rng_state()
+        g = torch.Generator(device=self.device)
+        g.set_state(torch.cuda.get_rng_state(self.device) if cuda else self._cpu_rng)
+        self._noise_gen = g
+        return g
+
     def _checkpoint(self, agent, buffer, main_step: int) -> None:
+        g, cuda = getattr(self, "_noise_gen", None), self.device.type == "cuda"
+        if g is None:  # one run: the global generators
+            torch_rng, cuda_rng = torch.get_rng_state(), (torch.cuda.get_rng_state() if cuda else None)
+        else:  # a seed of a stack: its own generator (the CPU one does not move during training on a GPU)
+            torch_rng, cuda_rng = (self._cpu_rng, g.get_state()) if cuda else (g.get_state(), None)
         state = {
             "agent": agent.full_state(),
             "buffer_rng": buffer.generator.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "cuda_rng": torch.cuda.get_rng_state() if self.device.type == "cuda" else None,
+            "torch_rng": torch_rng,
+            "cuda_rng": cuda_rng,
             "main_step": main_step,
         }
         atomic_torch_save(state, self.ckpt_path)
 
     def result(self) -> dict:
         return folder_result(self.out, self.config)
+
+
+def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) -> list[dict]:
+    """Train the seeds ``runs`` of one algorithm, task and setting as one batched program
+    (``--vectorize-seeds``; core/seedstack.py), each in its own run folder with its own records,
+    evaluations and checkpoints, as if run one by one. Runs that are finished, or at another
+    update than the rest when resumed, are driven alone. Returns the results in ``runs``' order."""
+    if len({(r.spec.algo, r.spec.task, r.spec.label, r.spec.device, r.spec.precision) for r in runs}) > 1:
+        raise ConfigError("--vectorize-seeds: a stack holds seeds of one algorithm, task and setting")
+    check_vectorizable(runs[0].Algo, runs[0].spec.algo)
+    if any(r.spec.compile for r in runs):
+        raise ConfigError("--vectorize-seeds with --compile: not supported (the stack runs one vmapped eager "
+                          "program); choose one")
+    results: dict[int, dict] = {}
+    with ExitStack() as locks:
+        for r in runs:
+            if restart and r.out.exists():
+                aside = r.out.with_name(f"{r.out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+                with FolderLock(r.out):
+                    r.out.rename(aside)
+                print(f"--restart: moved {r.out} aside to {aside}", file=sys.stderr)
+            r.out.mkdir(parents=True, exist_ok=True)
+            locks.enter_context(FolderLock(r.out))
+        live = []  # (index, run, its generator, its next batch)
+        for i, r in enumerate(runs):
+            steps = r.steps(progress)
+            try:
+                batch = next(steps)
+            except StopIteration as done:
+                results[i] = done.value
+                continue
+            live.append([i, r, steps, batch, r.noise_generator()])
+        at = {r.agent.num_updates for _, r, *_ in live}
+        if len(at) > 1:  # resumed from checkpoints of different updates: no common step to stack at
+            print(f"--vectorize-seeds: the runs resume from different updates ({sorted(at)}); training them one "
+                  f"by one", file=sys.stderr)
+            for i, r, steps, batch, g in live:
+                results[i] = _drive_alone(r, steps, batch, g)
+            live = []
+        bf16 = runs[0].spec.precision == "bf16"
+        while live:
+            stack = SeedStack([r.agent for _, r, *_ in live], [x[4] for x in live])
+            while live:
+                with torch.autocast(runs[0].device.type, dtype=torch.bfloat16, enabled=bf16):
+                    metrics = stack.update([x[3] for x in live])
+                ended = False
+                for x, m in zip(list(live), metrics, strict=True):
+                    try:
+                        x[3] = x[2].send(m)
+                    except StopIteration as done:
+                        results[x[0]] = done.value
+                        live.remove(x)
+                        ended = True
+                if ended:  # finished or diverged: the others go on in a smaller stack
+                    break
+    return [results[i] for i in range(len(runs))]
+
+
+def _drive_alone(run: Run, steps, batch, generator: torch.Generator) -> dict:
+    """Go on with one seed of a stack by itself: its update noise still from its own generator."""
+    try:
+        while True:
+            with torch.autocast(run.device.type, dtype=torch.bfloat16, enabled=run.spec.precision == "bf16"):
+                metrics = run.agent.update(batch, generator)
+            batch = steps.send(metrics)
+    except StopIteration as done:
+        return done.value
 
 
 class RecordLog:

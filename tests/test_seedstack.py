@@ -103,3 +103,84 @@ def test_a_stack_needs_agents_at_the_same_update_with_the_same_settings():
     cfg, _ = resolve(cls.Config, "td3bc", "hopper-medium-replay-v2", {**TINY, "alpha": 1.0})
     with pytest.raises(ValueError, match="class and settings"):
         SeedStack([_agent("td3bc", 0), cls(cfg, OBS, ACT)], [torch.Generator(), torch.Generator()])
+
+
+# -- end to end: bench run --vectorize-seeds ---------------------------------------------------------
+RUN = ["--steps", "300", "--eval-every", "100", "--eval-episodes", "2", "--log-every", "50", "--seeds", "0,1,2",
+       "--no-progress", "--set", "hidden=[32,32]", "--set", "batch_size=32"]
+
+
+@pytest.fixture
+def tiny_file(tmp_path):
+    from tests.conftest import synthetic_arrays, write_h5
+
+    return write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+
+
+def _records(runs, algo: str, seed: int) -> list[dict]:
+    from offline_rl_bench.records import read_records
+
+    return read_records(runs / "hopper_tiny-v2" / algo / f"seed{seed}" / "metrics.jsonl")
+
+
+def _assert_same_records(a: list[dict], b: list[dict], rel: float) -> None:
+    assert [(r["type"], r["step"]) for r in a] == [(r["type"], r["step"]) for r in b]
+    for x, y in zip(a, b, strict=True):
+        for k, v in x.items():
+            if isinstance(v, float) and "steps_per_s" not in k:
+                assert v == pytest.approx(y[k], rel=rel, abs=1e-4), f"{x['type']} step {x['step']}: {k}"
+
+
+@pytest.mark.parametrize("algo", ["td3bc", "sac"])
+def test_bench_run_vectorize_seeds_writes_the_runs_a_run_alone_writes(tmp_path, tiny_file, algo):
+    from offline_rl_bench.cli import main
+
+    assert main(["run", "--algo", algo, "--dataset", str(tiny_file), "--runs-dir", str(tmp_path / "one"), *RUN]) == 0
+    assert main(["run", "--algo", algo, "--dataset", str(tiny_file), "--runs-dir", str(tmp_path / "vec"),
+                 "--vectorize-seeds", *RUN]) == 0
+    for s in SEEDS:
+        one, vec = _records(tmp_path / "one", algo, s), _records(tmp_path / "vec", algo, s)
+        # the first train record (50 updates) to float tolerance; later ones drift apart as
+        # batched and separate matmuls round differently and training amplifies it
+        _assert_same_records(vec[:1], one[:1], rel=1e-4)
+        _assert_same_records(vec, one, rel=2e-2)
+        assert (tmp_path / "vec" / "hopper_tiny-v2" / algo / f"seed{s}" / "checkpoint.pt").exists()
+
+
+def test_a_cut_stacked_run_resumes_stacked_or_alone(tmp_path, tiny_file, monkeypatch):
+    from offline_rl_bench.cli import main
+
+    args = ["run", "--algo", "td3bc", "--dataset", str(tiny_file), *RUN]
+    assert main([*args, "--runs-dir", str(tmp_path / "full"), "--vectorize-seeds"]) == 0
+    real, calls = SeedStack.update, {"n": 0}
+
+    def cut(self, batches):
+        calls["n"] += 1
+        if calls["n"] == 251:  # after the checkpoints at 200
+            raise KeyboardInterrupt
+        return real(self, batches)
+
+    monkeypatch.setattr(SeedStack, "update", cut)
+    for d in ("b", "c"):
+        calls["n"] = 0
+        assert main([*args, "--runs-dir", str(tmp_path / d), "--vectorize-seeds"]) == 130  # "interrupted"
+        assert [r["step"] for r in _records(tmp_path / d, "td3bc", 2) if r["type"] == "eval"] == [100, 200]
+    monkeypatch.setattr(SeedStack, "update", real)
+    assert main([*args, "--runs-dir", str(tmp_path / "b"), "--vectorize-seeds"]) == 0  # resumed as a stack
+    assert main([*args, "--runs-dir", str(tmp_path / "c")]) == 0  # resumed one by one
+    for s in SEEDS:
+        full = _records(tmp_path / "full", "td3bc", s)
+        _assert_same_records(_records(tmp_path / "b", "td3bc", s), full, rel=1e-6)
+        _assert_same_records(_records(tmp_path / "c", "td3bc", s), full, rel=2e-2)
+
+
+def test_vectorize_seeds_refuses_what_it_cannot_do(tmp_path, tiny_file, capsys):
+    from offline_rl_bench.cli import main
+
+    base = ["run", "--dataset", str(tiny_file), "--runs-dir", str(tmp_path), "--vectorize-seeds", *RUN]
+    assert main([*base, "--algo", "td3bc,cql"]) == 2
+    assert "cql cannot train its seeds as one batched program" in capsys.readouterr().err
+    for extra in (["--jobs", "2"], ["--compile"]):
+        assert main([*base, "--algo", "td3bc", *extra]) == 2
+        assert "choose one" in capsys.readouterr().err
+    assert not any(tmp_path.rglob("config.json"))  # refused before anything ran

@@ -131,9 +131,10 @@ class Agent(nn.Module):
         shapes = [] if self.in_pretraining else self.noise_shapes(batch_size)
         return tuple(torch.randn(s, device=device, generator=generator) for s in shapes)
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """One gradient step on every loss; returns detached metrics."""
-        noise = self.draw_noise(len(batch["obs"]), batch["obs"].device)
+    def update(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """One gradient step on every loss; returns detached metrics. ``generator``: where the
+        :meth:`noise_shapes` draws come from (default: torch's global generator)."""
+        noise = self.draw_noise(len(batch["obs"]), batch["obs"].device, generator)
         if noise:
             batch = {**batch, "noise": noise}
         losses, metrics = self(batch)

@@ -1,5 +1,7 @@
 """CUDA throughput of the CQL, PBRS and TD3+BC updates at paper sizes, with achieved FLOP/s and a
-check that ``update()`` makes no host-device synchronisation (``torch.cuda.set_sync_debug_mode``).
+check that ``update()`` makes no host-device synchronisation (``torch.cuda.set_sync_debug_mode``);
+and seed stacks (``--vectorize-seeds``) of 1, 4 and 16 seeds of TD3+BC, SAC and IQL against the
+same seeds updated one by one.
 
 Run on a machine with a GPU: ``pytest tests/benchmarks/bench_cuda.py -s`` (or ``tox -e bench``).
 Without CUDA every case reports that it did not run: this is a benchmark, not a test.
@@ -66,3 +68,25 @@ def test_cuda_update_rate_and_no_sync(name, precision):
     rate = n / (time.perf_counter() - t)
     print(f"\n{torch.cuda.get_device_name()}: {name} {precision}: {rate:,.0f} steps/s, "
           f"{flops * rate / 1e12:.2f} TFLOP/s ({flops / 1e9:.2f} GFLOP per step)")
+
+
+@NEEDS_CUDA
+@pytest.mark.parametrize("k", [1, 4, 16])
+@pytest.mark.parametrize("name", ["td3bc", "sac", "iql"])
+def test_cuda_seed_stack_rate(name, k):
+    from tests.benchmarks.bench_updates import seeds
+
+    b = _batch()
+    rates = {}
+    for how in ("stacked", "alone"):
+        update = seeds(name, k, how == "stacked", device="cuda")
+        for _ in range(10):
+            update(b)
+        torch.cuda.synchronize()
+        n, t = 100, time.perf_counter()
+        for _ in range(n):
+            update(b)
+        torch.cuda.synchronize()
+        rates[how] = n * k / (time.perf_counter() - t)
+    print(f"\n{torch.cuda.get_device_name()}: {name} x {k} seeds: stacked {rates['stacked']:,.0f} seed-steps/s, "
+          f"one by one {rates['alone']:,.0f} ({rates['stacked'] / rates['alone']:.2f}x)")

@@ -172,6 +172,24 @@ def ref_cql():
     return RefCQL(OBS, ACT, [256, 256, 256]).update
 
 
+def seeds(name: str, k: int, stacked: bool, device: str = "cpu"):
+    """One update of each of ``k`` seeds: one seed stack (``--vectorize-seeds``), or the ``k``
+    agents one after another (what separate runs do). Both calls do k seed-updates."""
+    from offline_rl_bench.core.seedstack import SeedStack
+
+    agents, gens = [], []
+    for s in range(k):
+        cls = get_algo(name)
+        cfg, _ = resolve(cls.Config, name, "walker2d-medium-v2")
+        torch.manual_seed(s)
+        agents.append(cls(cfg, OBS, ACT).to(device))
+        gens.append(torch.Generator(device=device).manual_seed(s))
+    if stacked:
+        stack = SeedStack(agents, gens)
+        return lambda b: stack.update([b] * k)
+    return lambda b: [a.update(b) for a in agents]
+
+
 # name -> (make the update function, rounds). CQL-sized updates are ~40x slower: fewer rounds.
 CASES = {
     "sac_suite": (lambda: suite_agent("sac").update, 300),
@@ -190,6 +208,9 @@ CASES = {
     # UWAC at the authors' settings evaluates 2 x 100 x 10 x 256 critic rows per target: seconds per update
     "algo_uwac": (lambda: main_phase_agent("uwac"), 3),
     "pretrain_mopo_dynamics": (lambda: pretrain_agent("mopo"), 100),
+    # K seeds: one stacked update against K separate ones (rates per call: K seed-updates each)
+    **{f"{a}_seeds{k}_{how}": ((lambda a=a, k=k, st=(how == "stacked"): seeds(a, k, st)), 100)
+       for a in ("td3bc", "sac", "iql") for k in (4,) for how in ("stacked", "alone")},
 }
 
 
@@ -211,7 +232,9 @@ PAIRS = {"sac": ("sac_suite", "sac_reference", 400), "td3bc": ("td3bc_suite", "t
          "sac_bf16": ("sac_suite_bf16", "sac_reference", 400), "td3bc_bf16": ("td3bc_suite_bf16", "td3bc_reference", 400),
          "cql_bf16": ("cql_suite_bf16", "cql_reference", 25),
          "td3bc_compiled": ("td3bc_suite_compiled", "td3bc_reference", 400),
-         "cql_compiled": ("cql_suite_compiled", "cql_reference", 25)}
+         "cql_compiled": ("cql_suite_compiled", "cql_reference", 25),
+         # --vectorize-seeds: 4 seeds as one stack against the same 4 seeds updated one by one
+         **{f"{a}_seeds4": (f"{a}_seeds4_stacked", f"{a}_seeds4_alone", 150) for a in ("td3bc", "sac", "iql")}}
 
 
 @pytest.mark.parametrize("pair", list(PAIRS))
