@@ -235,6 +235,8 @@ class Run:
                 batch = steps.send(metrics)
         except StopIteration as done:
             return done.value
+        finally:
+            steps.close()  # an exception in an update: the run's records are closed at once
 
     def steps(self, progress=None):
         """The run as a generator: sets up (or resumes) the run, then yields each minibatch and
@@ -443,38 +445,43 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
                 print(f"--restart: moved {r.out} aside to {aside}", file=sys.stderr)
             r.out.mkdir(parents=True, exist_ok=True)
             locks.enter_context(FolderLock(r.out))
-        live = []  # (index, run, its generator, its next batch)
-        for i, r in enumerate(runs):
-            steps = r.steps(progress)
-            try:
-                batch = next(steps)
-            except StopIteration as done:
-                results[i] = done.value
-                continue
-            live.append([i, r, steps, batch, r.noise_generator()])
-        at = {r.agent.num_updates for _, r, *_ in live}
-        if len(at) > 1:  # resumed from checkpoints of different updates: no common step to stack at
-            print(f"--vectorize-seeds: the runs resume from different updates ({sorted(at)}); training them one "
-                  f"by one", file=sys.stderr)
-            for i, r, steps, batch, g in live:
-                results[i] = _drive_alone(r, steps, batch, g)
-            live = []
+        live = []  # [index, run, its steps generator, its next batch, its noise generator]
         bf16 = runs[0].spec.precision == "bf16"
-        while live:
-            stack = SeedStack([r.agent for _, r, *_ in live], [x[4] for x in live])
+        try:
+            for i, r in enumerate(runs):
+                steps = r.steps(progress)
+                try:
+                    batch = next(steps)
+                except StopIteration as done:
+                    results[i] = done.value
+                    continue
+                live.append([i, r, steps, batch, r.noise_generator()])
+            at = {r.agent.num_updates for _, r, *_ in live}
+            if len(at) > 1:  # resumed from checkpoints of different updates: no common step to stack at
+                print(f"--vectorize-seeds: the runs resume from different updates ({sorted(at)}); training them one "
+                      f"by one", file=sys.stderr)
+                while live:
+                    i, r, steps, batch, g = live[0]
+                    results[i] = _drive_alone(r, steps, batch, g)
+                    live.pop(0)
             while live:
-                with torch.autocast(runs[0].device.type, dtype=torch.bfloat16, enabled=bf16):
-                    metrics = stack.update([x[3] for x in live])
-                ended = False
-                for x, m in zip(list(live), metrics, strict=True):
-                    try:
-                        x[3] = x[2].send(m)
-                    except StopIteration as done:
-                        results[x[0]] = done.value
-                        live.remove(x)
-                        ended = True
-                if ended:  # finished or diverged: the others go on in a smaller stack
-                    break
+                stack = SeedStack([r.agent for _, r, *_ in live], [x[4] for x in live])
+                while live:
+                    with torch.autocast(runs[0].device.type, dtype=torch.bfloat16, enabled=bf16):
+                        metrics = stack.update([x[3] for x in live])
+                    ended = False
+                    for x, m in zip(list(live), metrics, strict=True):
+                        try:
+                            x[3] = x[2].send(m)
+                        except StopIteration as done:
+                            results[x[0]] = done.value
+                            live.remove(x)
+                            ended = True
+                    if ended:  # finished or diverged: the others go on in a smaller stack
+                        break
+        finally:
+            for x in live:  # an exception (an interrupt): every seed's records closed at once
+                x[2].close()
     return [results[i] for i in range(len(runs))]
 
 

@@ -184,3 +184,20 @@ def test_vectorize_seeds_refuses_what_it_cannot_do(tmp_path, tiny_file, capsys):
         assert main([*base, "--algo", "td3bc", *extra]) == 2
         assert "choose one" in capsys.readouterr().err
     assert not any(tmp_path.rglob("config.json"))  # refused before anything ran
+
+
+def test_seeds_that_resume_from_different_updates_are_trained_one_by_one(tmp_path, tiny_file, capsys):
+    from offline_rl_bench.cli import main
+
+    def run(d, steps, seeds, *extra):
+        return main(["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--runs-dir", str(tmp_path / d),
+                     "--steps", str(steps), "--seeds", seeds, "--eval-every", "100", "--eval-episodes", "2",
+                     "--log-every", "50", "--no-progress", "--set", "hidden=[32,32]", "--set", "batch_size=32", *extra])
+
+    for d, extra in (("one", ()), ("vec", ("--vectorize-seeds",))):
+        assert run(d, 100, "0") == 0  # seed 0 trained to 100 first, then both seeds to 300
+        capsys.readouterr()
+        assert run(d, 300, "0,1", *extra) == 0
+    assert "resume from different updates ([0, 100]); training them one by one" in capsys.readouterr().err
+    for s in (0, 1):
+        _assert_same_records(_records(tmp_path / "vec", "td3bc", s), _records(tmp_path / "one", "td3bc", s), rel=1e-6)
