@@ -295,6 +295,7 @@ class Run:
         elif self.metrics_path.exists():
             self.metrics_path.unlink()  # records without a checkpoint cannot be continued
         if agent.num_updates < total:  # a finished run's records describe how it was made: left as they are
+            self.config["seed_stack"] = self.stack_seeds  # how this start trains it (train records: each update)
             atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
             atomic_write_json(self.out / "transforms.json",
                               {"state_normalizer": normalizer.to_dict(), "reward_transform": reward.to_dict()},
@@ -329,10 +330,9 @@ class Run:
         log = RecordLog(self.metrics_path, self.config,
                         Loggers(list(spec.loggers), self.out, self.config["run_id"], self.config,
                                 agent.num_updates if agent.num_updates else None))
-        t0, n0 = time.perf_counter(), agent.num_updates
+        clock, n0 = self.clock or Clock(), agent.num_updates
         if spec.precision not in ("fp32", "bf16"):
             raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
-        other_s = 0.0  # time in evaluations, diagnostics and logging: left out of update_steps_per_s
         try:
             while agent.num_updates < total:
                 metrics = yield buffer.sample(cfg.batch_size)
@@ -342,16 +342,18 @@ class Run:
                 if n % p.log_every == 0 or (pre and main_step == 0) or n == total:  # always a record at the end
                     values = {k: float(v) for k, v in metrics.items()}  # the one host sync, at log points
                     now = time.perf_counter()
-                    rate = (n - n0) / max(now - t0, 1e-9)
-                    update_rate = (n - n0) / max(now - t0 - other_s, 1e-9)
+                    rate = (n - n0) / max(now - clock.t0, 1e-9)
+                    update_rate = (n - n0) / max(now - clock.t0 - clock.other_s, 1e-9)
                     diag = {} if pre else diagnostics(n)
                     diag.pop("policy/action_dist_values", None)
                     values.update({k: float(v) for k, v in diag.items()})
                     rec = {"type": "train", "step": max(main_step, 0), "update": n,
                            "phase": "pretrain" if pre else "main", "steps_per_s": round(rate, 2),
                            "update_steps_per_s": round(update_rate, 2), **values}
+                    if self.stack_seeds:
+                        rec["seed_stack"] = self.stack_seeds
                     log.write(rec)
-                    other_s += time.perf_counter() - now
+                    clock.other_s += time.perf_counter() - now
                     bad = [k for k, v in values.items() if not math.isfinite(v)]
                     if bad:
                         return self._diverged(log, n, main_step, f"{bad[0]} = {values[bad[0]]} at update {n:,}")
@@ -373,7 +375,7 @@ class Run:
                         return self._diverged(log, n, main_step, f"{bad[0]} = {float(metrics[bad[0]])} at update {n:,}")
                     scores.append(_shown_score(ev))
                     self._checkpoint(agent, buffer, main_step)
-                    other_s += time.perf_counter() - te
+                    clock.other_s += time.perf_counter() - te
                 if pre_id is not None and pre:
                     progress.update(pre_id, completed=n)
                 elif progress is not None:
@@ -393,6 +395,24 @@ class Run:
         self.config.update(status="diverged", status_reason=reason)
         atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
         return {**self.result(), "status": "diverged", "reason": reason}
+
+    #: The wall-clock behind the records' rates; a seed stack gives its seeds one shared clock.
+    clock: Clock | None = None
+    #: The seeds trained together with this one (a seed stack), recorded in config.json and in
+    #: each train record; None: trained alone.
+    stack_seeds: list[int] | None = None
+
+    def preflight(self) -> None:
+        """The checks that refuse a folder (other settings, damaged config, records or checkpoint
+        pairing), made without writing anything: a seed stack makes them for every seed before it
+        sets up any, so that one refused seed leaves the others' folders as they were."""
+        old = self._check_existing()
+        if old and self.ckpt_path.exists():
+            try:
+                read_records(self.metrics_path, strict=True)
+            except DamagedRecords as e:
+                raise RunError(f"{e}. The records cannot be trusted, so the run is not resumed. Use --restart to "
+                               f"move the folder aside and start again.") from None
 
     def noise_generator(self) -> torch.Generator:
         """A generator that continues where this run's global torch generator stands now (the
@@ -437,14 +457,23 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
                           "program); choose one")
     results: dict[int, dict] = {}
     with ExitStack() as locks:
-        for r in runs:
-            if restart and r.out.exists():
-                aside = r.out.with_name(f"{r.out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
-                with FolderLock(r.out):
+        if restart:  # every existing folder locked before any is moved aside: a busy one moves none
+            with ExitStack() as held:
+                busy = [r for r in runs if r.out.exists()]
+                for r in busy:
+                    held.enter_context(FolderLock(r.out))
+                for r in busy:
+                    aside = r.out.with_name(f"{r.out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
                     r.out.rename(aside)
-                print(f"--restart: moved {r.out} aside to {aside}", file=sys.stderr)
+                    print(f"--restart: moved {r.out} aside to {aside}", file=sys.stderr)
+        for r in runs:
             r.out.mkdir(parents=True, exist_ok=True)
             locks.enter_context(FolderLock(r.out))
+        for r in runs:  # every seed's folder checked before any is set up (and written)
+            r.preflight()
+        clock, seeds = Clock(), [r.spec.seed for r in runs]
+        for r in runs:
+            r.clock, r.stack_seeds = clock, seeds
         live = []  # [index, run, its steps generator, its next batch, its noise generator]
         bf16 = runs[0].spec.precision == "bf16"
         try:
@@ -456,6 +485,7 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
                     results[i] = done.value
                     continue
                 live.append([i, r, steps, batch, r.noise_generator()])
+            clock.t0 = time.perf_counter()  # the stack's training starts now, every seed set up
             at = {r.agent.num_updates for _, r, *_ in live}
             if len(at) > 1:  # resumed from checkpoints of different updates: no common step to stack at
                 print(f"--vectorize-seeds: the runs resume from different updates ({sorted(at)}); training them one "
@@ -494,6 +524,16 @@ def _drive_alone(run: Run, steps, batch, generator: torch.Generator) -> dict:
             batch = steps.send(metrics)
     except StopIteration as done:
         return done.value
+
+
+class Clock:
+    """Wall-clock of a run's updates: the start, and the time spent in evaluations, diagnostics
+    and logging (left out of ``update_steps_per_s``). The seeds of a stack share one, started
+    when the stack starts, so each seed's rates are the stack's, whichever seed was evaluating."""
+
+    def __init__(self):
+        self.t0 = time.perf_counter()
+        self.other_s = 0.0
 
 
 class RecordLog:

@@ -201,3 +201,51 @@ def test_seeds_that_resume_from_different_updates_are_trained_one_by_one(tmp_pat
     assert "resume from different updates ([0, 100]); training them one by one" in capsys.readouterr().err
     for s in (0, 1):
         _assert_same_records(_records(tmp_path / "vec", "td3bc", s), _records(tmp_path / "one", "td3bc", s), rel=1e-6)
+
+
+def test_a_refused_seed_leaves_the_other_seeds_folders_as_they_were(tmp_path, tiny_file, capsys):
+    from offline_rl_bench.cli import main
+
+    def run(*extra):
+        return main(["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--runs-dir", str(tmp_path),
+                     "--vectorize-seeds", *RUN, *extra])
+
+    assert main(["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--runs-dir", str(tmp_path),
+                 "--steps", "100", "--eval-every", "100", "--eval-episodes", "2", "--seeds", "1", "--no-progress",
+                 "--set", "hidden=[32,32]", "--set", "batch_size=32", "--set", "alpha=5.0"]) == 0
+    seed0 = tmp_path / "hopper_tiny-v2" / "td3bc" / "seed0"
+    assert run() == 2  # seed 1's folder holds a run with alpha 5.0
+    assert "different alpha (5.0 there, 2.5 here)" in capsys.readouterr().err
+    assert not (seed0 / "config.json").exists() and not (seed0 / "metrics.jsonl").exists()
+
+
+def test_restart_moves_no_folder_aside_while_another_seeds_folder_is_busy(tmp_path, tiny_file, capsys):
+    from offline_rl_bench.cli import main
+    from offline_rl_bench.runner import FolderLock
+
+    args = ["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--runs-dir", str(tmp_path), "--vectorize-seeds",
+            *RUN]
+    assert main(args) == 0
+    folders = [tmp_path / "hopper_tiny-v2" / "td3bc" / f"seed{s}" for s in SEEDS]
+    with FolderLock(folders[2]):  # another writer holds seed 2
+        assert main([*args, "--restart"]) == 2
+    assert "another process" in capsys.readouterr().err
+    assert all((f / "checkpoint.pt").exists() for f in folders)
+    assert not list(folders[0].parent.glob("*.old-*"))
+
+
+def test_stacked_runs_say_so_and_share_the_stacks_rates(tmp_path, tiny_file):
+    import json
+
+    from offline_rl_bench.cli import main
+
+    assert main(["run", "--algo", "bc", "--dataset", str(tiny_file), "--runs-dir", str(tmp_path), "--vectorize-seeds",
+                 *RUN]) == 0
+    recs = {s: [r for r in _records(tmp_path, "bc", s) if r["type"] == "train"] for s in SEEDS}
+    for s in SEEDS:
+        cfg = json.loads((tmp_path / "hopper_tiny-v2" / "bc" / f"seed{s}" / "config.json").read_text())
+        assert cfg["seed_stack"] == [0, 1, 2]
+        assert all(r["seed_stack"] == [0, 1, 2] for r in recs[s])
+    # one clock for the stack: every seed advances at the stack's rate, whichever seed was evaluating
+    last = [recs[s][-1]["update_steps_per_s"] for s in SEEDS]
+    assert max(last) < 1.2 * min(last)

@@ -37,9 +37,10 @@ from offline_rl_bench.errors import ConfigError
 def check_vectorizable(cls: type, algo: str) -> None:
     if not is_vectorizable(cls):
         raise ConfigError(f"--vectorize-seeds: {algo} cannot train its seeds as one batched program (its updates draw "
-                          f"random numbers inside their hooks, which a stack would not reproduce seed by seed); "
-                          f"vectorizable: bc, td3bc, iql, sac. Run it without --vectorize-seeds (--jobs N runs seeds "
-                          f"side by side instead).")
+                          f"random numbers inside their hooks rather than declaring them up front in noise_shapes, so "
+                          f"a stack could not reproduce each seed; README, Adding an algorithm); vectorizable: bc, "
+                          f"td3bc, iql, sac. Run it without --vectorize-seeds (--jobs N runs seeds side by side "
+                          f"instead).")
 
 
 class SeedStack:
