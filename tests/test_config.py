@@ -58,3 +58,12 @@ def test_unknown_algo_and_preset():
     with pytest.raises(ConfigError, match="unknown preset 'fast'"):
         load_preset("fast")
     assert load_preset("paper") == {"steps": 1_000_000, "eval_every": 5_000, "eval_episodes": 10, "log_every": 1_000}
+
+
+def test_a_reward_scale_or_shift_that_would_be_ignored_is_refused():
+    with pytest.raises(ConfigError, match=r"reward_scale = 1e\+25 has no effect with reward_transform = 'none'"):
+        resolve(TD3BCConfig, "td3bc", "hopper-medium-v2", {"reward_scale": 1e25})
+    with pytest.raises(ConfigError, match="reward_shift = -1.0 has no effect with reward_transform = 'return_range'"):
+        resolve(get_algo("cql").Config, "cql", "hopper-medium-v2", {"reward_shift": -1.0})
+    cfg, _ = resolve(TD3BCConfig, "td3bc", "hopper-medium-v2", {"reward_scale": 2.0, "reward_transform": "affine"})
+    assert (cfg.reward_transform, cfg.reward_scale) == ("affine", 2.0)

@@ -125,6 +125,13 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
         raise ConfigError(f"{path}: [defaults] lacks field(s) {', '.join(missing)}")
     cfg = cls(**values)
     check_ranges(cfg, sources)
+    unused = [(f, d) for f, d in (("reward_scale", 1.0), ("reward_shift", 0.0))
+              if getattr(cfg, f, d) != d and getattr(cfg, "reward_transform", "affine") != "affine"]
+    if unused:
+        f = unused[0][0]
+        raise ConfigError(f"{sources.get(f, '')}: {f} = {getattr(cfg, f)!r} has no effect with reward_transform = "
+                          f"'{cfg.reward_transform}' ({sources.get('reward_transform', '')}); it applies only with "
+                          f"reward_transform = affine (--set reward_transform=affine)")
     if hasattr(cfg, "check"):  # an algorithm's own constraints between fields
         cfg.check()
     return cfg, sources
