@@ -175,3 +175,14 @@ def test_aggregates_keep_all_tasks_and_name_an_algorithm_with_fewer():
     # nobody but one covers everything: the tasks all have
     kept, tasks, left = aggregate_selection({"cql": {"a": [1.0], "b": [2.0]}, "pbrs": {"a": [1.5]}})
     assert tasks == {"a"} and set(kept) == {"cql", "pbrs"} and left == [] and set(kept["cql"]) == {"a"}
+
+
+def test_a_seed_in_two_folders_is_an_error_not_two_seeds(runs, tmp_path, capsys):
+    other = tmp_path / "other"
+    write_run(other, "hopper-medium-v2", "cql", 0, [10.0] * 10)  # cql seed 0 is in `runs` too
+    assert main(["report", str(runs), str(other), "--out", str(tmp_path / "rep")]) == 2
+    err = capsys.readouterr().err
+    assert "hopper-medium-v2 cql seed 0 is in two run folders" in err and "counts each seed once" in err
+    assert not (tmp_path / "rep" / "table.md").exists()
+    # the same folders reached twice (an overlapping root) are read once, not an error
+    assert main(["report", str(runs), str(runs / "hopper-medium-v2"), "--out", str(tmp_path / "rep2")]) == 0

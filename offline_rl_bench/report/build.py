@@ -11,7 +11,7 @@ import numpy as np
 from offline_rl_bench.errors import BenchError
 from offline_rl_bench.report import plots, stats
 from offline_rl_bench.report.export import final_scores_rows, write_csv
-from offline_rl_bench.report.runs import load_runs, protocol_label
+from offline_rl_bench.report.runs import check_unique, load_runs, protocol_label
 from offline_rl_bench.report.table import (
     build_table,
     fmt_cell,
@@ -37,6 +37,7 @@ def build_report(roots: list[str], out: str | Path) -> dict:
     runs = load_runs(roots)
     if not runs:
         raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")
+    check_unique(runs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     main_runs = [r for r in runs if " " not in r.algo]  # sweeps ("pbrs c=0.3") go to Figure 2 only

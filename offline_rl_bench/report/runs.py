@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from offline_rl_bench.errors import BenchError
 from offline_rl_bench.eval.scores import FINAL_EVALS
 from offline_rl_bench.records import read_records
 
@@ -87,15 +88,30 @@ def load_runs(roots: list[str | Path]) -> list[RunData]:
     """Every run folder under ``roots`` (a folder with config.json or metrics.jsonl). A folder
     that cannot be read is kept, labelled ``damaged`` with the file and the reason, so that a
     report never crashes on it and never silently drops it."""
-    out = []
+    out, seen = [], set()
     for root in roots:
         folders = sorted({p.parent for p in Path(root).rglob("config.json")}
                          | {p.parent for p in Path(root).rglob("metrics.jsonl")})
         for folder in folders:
-            if ".old-" in folder.name:
-                continue  # moved aside by --restart
+            if ".old-" in folder.name or folder.resolve() in seen:
+                continue  # moved aside by --restart; or reached again through an overlapping root
+            seen.add(folder.resolve())
             out.append(_load_one(folder))
     return out
+
+
+def check_unique(runs: list[RunData]) -> None:
+    """A report counts each (task, column, seed) once: the same one in two folders (two roots
+    holding copies of one run, or two runs of one seed) is an error naming both."""
+    first: dict[tuple, Path] = {}
+    for r in runs:
+        if r.damage:
+            continue
+        key = (r.task, r.algo, r.seed)
+        if key in first:
+            raise BenchError(f"{r.task} {r.algo} seed {r.seed} is in two run folders, {first[key]} and {r.path}: a "
+                             f"report counts each seed once. Report one of them (give fewer or other folders).")
+        first[key] = r.path
 
 
 def _load_one(folder: Path) -> RunData:
