@@ -186,3 +186,18 @@ def test_a_seed_in_two_folders_is_an_error_not_two_seeds(runs, tmp_path, capsys)
     assert not (tmp_path / "rep" / "table.md").exists()
     # the same folders reached twice (an overlapping root) are read once, not an error
     assert main(["report", str(runs), str(runs / "hopper-medium-v2"), "--out", str(tmp_path / "rep2")]) == 0
+
+
+def test_bench_runs_table_shows_the_range_of_steps_when_seeds_differ():
+    from rich.console import Console
+
+    from offline_rl_bench.report.summary import print_summary
+
+    def res(seed, steps):
+        return {"task": "t", "algo": "td3bc", "seed": seed, "steps": steps, "final_score": 10.0 + seed,
+                "final_return": 100.0, "normalized": True, "kind": ""}
+
+    console = Console(width=200, record=True)
+    rows = print_summary([res(0, 200), res(1, 300), res(2, 300)], None, console=console)
+    assert (rows[0]["steps"], rows[0]["steps_max"]) == (200, 300)
+    assert "200-300 *" in console.export_text()

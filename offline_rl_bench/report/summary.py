@@ -30,6 +30,7 @@ def aggregate(results: list[dict]) -> list[dict]:
         own = np.array(own, dtype=float) if all(o is not None for o in own) else None
         rows.append({
             "task": task, "algo": algo, "seeds": len(rs), "steps": min(r["steps"] for r in rs),
+            "steps_max": max(r["steps"] for r in rs),
             "score_mean": float(s.mean()), "score_std": float(s.std()),
             "return_mean": float(ret.mean()), "return_std": float(ret.std()),
             "normalized": all(r["normalized"] for r in rs),
@@ -55,7 +56,8 @@ def print_summary(results: list[dict], protocol, console: Console | None = None)
         score = f"{r['score_mean']:.1f} ± {r['score_std']:.1f}" if r["normalized"] else "n/a (no reference scores)"
         if r["diverged"]:
             score += f" ({r['diverged']} seed(s) diverged, left out)"
-        steps = f"{r['steps']:,}" + (" *" if r["steps"] < 1_000_000 else "")
+        steps = f"{r['steps']:,}" + (f"-{r['steps_max']:,}" if r["steps_max"] != r["steps"] else "")  # seeds differ
+        steps += " *" if r["steps"] < 1_000_000 else ""
         own = ([f"{r['own_mean']:.1f} ± {r['own_std']:.1f}" if r["own_mean"] is not None else "n/a"] if has_own else [])
         t.add_row(r["task"], r["algo"], str(r["seeds"]), steps, score, *own, f"{r['return_mean']:.1f} ± {r['return_std']:.1f}")
     console = console or Console(width=table_width())
