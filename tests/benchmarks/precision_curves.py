@@ -40,6 +40,14 @@ def run() -> None:
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
+def _score_axes(ax, title: str) -> None:
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("D4RL-normalised score")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
 def seeds_report(algo: str, task: str = "hopper-medium-replica") -> int:
     """bf16 against fp32 over whole cpu-preset runs of several seeds (see the module docstring)."""
     import matplotlib
@@ -99,11 +107,7 @@ def seeds_report(algo: str, task: str = "hopper-medium-replica") -> int:
             r = runs_[s]
             ax.plot([e["step"] for e in r.evals], r.scores(), color=color, alpha=0.6, lw=1,
                     label=f"{p} (seeds {', '.join(map(str, seeds))})" if i == 0 else None)
-    ax.set_title(f"{algo}, {task}: bf16 vs fp32, cpu preset", fontsize=10)
-    ax.set_xlabel("gradient steps")
-    ax.set_ylabel("D4RL-normalised score")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    _score_axes(ax, f"{algo}, {task}: bf16 vs fp32, cpu preset")
     fig.tight_layout()
     fig.savefig(OUT / f"seeds-{algo}.png", dpi=150)
     print("\n".join(lines))
@@ -136,11 +140,7 @@ def main() -> int:
             rate = [t for t in r.train if t.get("phase") == "main"][-1]["update_steps_per_s"]
             ax.plot(steps, scores, color=color, marker="o", ms=3, label=f"{prec} ({rate:.0f} steps/s)")
             lines.append(f"| {algo} | {prec} | {np.mean(scores[-4:]):.1f} | {rate:.1f} |")
-        ax.set_title(f"{algo}, hopper-medium-replica, seed 0 (cpu preset)", fontsize=10)
-        ax.set_xlabel("gradient steps")
-        ax.set_ylabel("D4RL-normalised score")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        _score_axes(ax, f"{algo}, hopper-medium-replica, seed 0 (cpu preset)")
     fig.tight_layout()
     fig.savefig(OUT / "curves.png", dpi=300)
     fig.savefig(OUT / "curves.pdf")
