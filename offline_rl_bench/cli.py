@@ -81,14 +81,13 @@ def cmd_run(args) -> int:
         layers = [(f"preset {args.preset}", budget.get(a, {}))] if budget.get(a) else []
         resolve(get_algo(a).Config, a, task_name, over, layers=layers)
     if args.vectorize_seeds:
-        from offline_rl_bench.core.seedstack import check_vectorizable
+        from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, check_vectorizable
 
         if args.jobs > 1:
             raise ConfigError("--vectorize-seeds trains an algorithm's seeds in one process and --jobs runs them in "
                               "separate processes: choose one")
         if args.compile:
-            raise ConfigError("--vectorize-seeds with --compile: not supported (the stack runs one vmapped eager "
-                              "program); choose one")
+            raise ConfigError(COMPILE_REFUSAL)
         for a in algos:
             check_vectorizable(get_algo(a), a)
     if args.jobs > 1:

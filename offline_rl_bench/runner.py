@@ -34,7 +34,7 @@ from offline_rl_bench import __version__
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.config import resolve
-from offline_rl_bench.core.seedstack import SeedStack, check_vectorizable
+from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, SeedStack, check_vectorizable
 from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, DatasetError, RunError
@@ -106,6 +106,8 @@ def dataset_provenance(ds: Dataset) -> dict:
 class Run:
     def __init__(self, spec: RunSpec, provenance: dict | None = None):
         self.spec = spec
+        self._noise_gen: torch.Generator | None = None  # a stack seed's own (noise_generator)
+        self.compiled = False
         attrs = spec.dataset.meta.get("attrs", {})
         lo, hi = attrs.get("ref_random_return"), attrs.get("ref_expert_return")
         #: A replica's own measured reference returns (random, expert), when its file has them.
@@ -207,10 +209,8 @@ class Run:
     def execute(self, progress=None, restart: bool = False) -> dict:
         """Train and evaluate (or resume), holding the folder's lock: one writer per run folder."""
         if restart and self.out.exists():
-            aside = self.out.with_name(f"{self.out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
             with FolderLock(self.out):
-                self.out.rename(aside)
-            print(f"--restart: moved {self.out} aside to {aside}", file=sys.stderr)
+                _move_aside(self.out)
         self.out.mkdir(parents=True, exist_ok=True)
         with FolderLock(self.out):
             return self._execute(progress)
@@ -219,32 +219,23 @@ class Run:
         """Drive :meth:`steps` with the agent's own update (the single-run loop)."""
         steps = self.steps(progress)
         try:
-            batch = next(steps)
-            while True:
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.spec.precision == "bf16"):
-                    try:
-                        metrics = self.agent.update(batch)
-                    except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
-                        if not self.compiled:
-                            raise
-                        self.compiled = False
-                        self.agent.eager_networks()
-                        print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
-                              f"continuing eager", file=sys.stderr)
-                        metrics = self.agent.update(batch)
-                batch = steps.send(metrics)
-        except StopIteration as done:
+            return _drive(self, steps, next(steps))
+        except StopIteration as done:  # finished (or refused as diverged) before any update
             return done.value
         finally:
             steps.close()  # an exception in an update: the run's records are closed at once
+
+    def autocast(self):
+        """The precision every update of this run runs under (``--precision``)."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.spec.precision == "bf16")
 
     def steps(self, progress=None):
         """The run as a generator: sets up (or resumes) the run, then yields each minibatch and
         takes back that update's metrics (``send``), writing records, evaluations and checkpoints
         as they fall due; its return value is the run's result. :meth:`_execute` drives it with
         ``agent.update``; a seed stack (core/seedstack.py) drives several in lockstep. The agent
-        is ``self.agent`` from the first yield on; :attr:`rng_state` gives the torch generator
-        state that checkpoints save (the global one unless a driver sets another)."""
+        is ``self.agent`` from the first yield on; checkpoints save the global torch generator's
+        state, or a stack seed's own (:meth:`noise_generator`)."""
         spec, cfg, p = self.spec, self.cfg, self.spec.protocol
         old = self._check_existing()
         if old and old.get("status") == "diverged":  # finished, as diverged: reported, never resumed
@@ -277,11 +268,7 @@ class Run:
                                f"Use --restart to move the folder aside and start again.") from None
             if self.device.type == "cuda" and ckpt.get("cuda_rng") is not None:
                 torch.cuda.set_rng_state(ckpt["cuda_rng"])
-            try:
-                recs = read_records(self.metrics_path, strict=True)
-            except DamagedRecords as e:
-                raise RunError(f"{e}. The records cannot be trusted, so the run is not resumed. Use --restart to "
-                               f"move the folder aside and start again.") from None
+            recs = self._records_to_resume()
             keep = [r for r in recs if r["update"] <= agent.num_updates]
             main_step = ckpt.get("main_step", 0)
             if main_step > 0 and not any(r["type"] == "eval" and r["step"] == main_step for r in keep):
@@ -406,13 +393,16 @@ class Run:
         """The checks that refuse a folder (other settings, damaged config, records or checkpoint
         pairing), made without writing anything: a seed stack makes them for every seed before it
         sets up any, so that one refused seed leaves the others' folders as they were."""
-        old = self._check_existing()
-        if old and self.ckpt_path.exists():
-            try:
-                read_records(self.metrics_path, strict=True)
-            except DamagedRecords as e:
-                raise RunError(f"{e}. The records cannot be trusted, so the run is not resumed. Use --restart to "
-                               f"move the folder aside and start again.") from None
+        if self._check_existing() and self.ckpt_path.exists():
+            self._records_to_resume()
+
+    def _records_to_resume(self) -> list[dict]:
+        """The records of a run about to resume from its checkpoint; damaged ones refuse the resume."""
+        try:
+            return read_records(self.metrics_path, strict=True)
+        except DamagedRecords as e:
+            raise RunError(f"{e}. The records cannot be trusted, so the run is not resumed. Use --restart to "
+                           f"move the folder aside and start again.") from None
 
     def noise_generator(self) -> torch.Generator:
         """A generator that continues where this run's global torch generator stands now (the
@@ -426,7 +416,7 @@ class Run:
         return g
 
     def _checkpoint(self, agent, buffer, main_step: int) -> None:
-        g, cuda = getattr(self, "_noise_gen", None), self.device.type == "cuda"
+        g, cuda = self._noise_gen, self.device.type == "cuda"
         if g is None:  # one run: the global generators
             torch_rng, cuda_rng = torch.get_rng_state(), (torch.cuda.get_rng_state() if cuda else None)
         else:  # a seed of a stack: its own generator (the CPU one does not move during training on a GPU)
@@ -453,8 +443,7 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
         raise ConfigError("--vectorize-seeds: a stack holds seeds of one algorithm, task and setting")
     check_vectorizable(runs[0].Algo, runs[0].spec.algo)
     if any(r.spec.compile for r in runs):
-        raise ConfigError("--vectorize-seeds with --compile: not supported (the stack runs one vmapped eager "
-                          "program); choose one")
+        raise ConfigError(COMPILE_REFUSAL)
     results: dict[int, dict] = {}
     with ExitStack() as locks:
         if restart:  # every existing folder locked before any is moved aside: a busy one moves none
@@ -463,9 +452,7 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
                 for r in busy:
                     held.enter_context(FolderLock(r.out))
                 for r in busy:
-                    aside = r.out.with_name(f"{r.out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
-                    r.out.rename(aside)
-                    print(f"--restart: moved {r.out} aside to {aside}", file=sys.stderr)
+                    _move_aside(r.out)
         for r in runs:
             r.out.mkdir(parents=True, exist_ok=True)
             locks.enter_context(FolderLock(r.out))
@@ -475,7 +462,6 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
         for r in runs:
             r.clock, r.stack_seeds = clock, seeds
         live = []  # [index, run, its steps generator, its next batch, its noise generator]
-        bf16 = runs[0].spec.precision == "bf16"
         try:
             for i, r in enumerate(runs):
                 steps = r.steps(progress)
@@ -492,12 +478,12 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
                       f"by one", file=sys.stderr)
                 while live:
                     i, r, steps, batch, g = live[0]
-                    results[i] = _drive_alone(r, steps, batch, g)
+                    results[i] = _drive(r, steps, batch, g)
                     live.pop(0)
             while live:
                 stack = SeedStack([r.agent for _, r, *_ in live], [x[4] for x in live])
                 while live:
-                    with torch.autocast(runs[0].device.type, dtype=torch.bfloat16, enabled=bf16):
+                    with runs[0].autocast():
                         metrics = stack.update([x[3] for x in live])
                     ended = False
                     for x, m in zip(list(live), metrics, strict=True):
@@ -515,15 +501,34 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
     return [results[i] for i in range(len(runs))]
 
 
-def _drive_alone(run: Run, steps, batch, generator: torch.Generator) -> dict:
-    """Go on with one seed of a stack by itself: its update noise still from its own generator."""
+def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> dict:
+    """Drive :meth:`Run.steps` from its first ``batch`` with the agent's own update, to the run's
+    result: a run alone (update noise from the global generator), or one seed of a stack going on
+    by itself (from its own ``generator``). A compiled agent that fails to compile goes on eager."""
+    own = {} if generator is None else {"generator": generator}
     try:
         while True:
-            with torch.autocast(run.device.type, dtype=torch.bfloat16, enabled=run.spec.precision == "bf16"):
-                metrics = run.agent.update(batch, generator)
+            with run.autocast():
+                try:
+                    metrics = run.agent.update(batch, **own)
+                except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
+                    if not run.compiled:
+                        raise
+                    run.compiled = False
+                    run.agent.eager_networks()
+                    print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                          f"continuing eager", file=sys.stderr)
+                    metrics = run.agent.update(batch, **own)
             batch = steps.send(metrics)
     except StopIteration as done:
         return done.value
+
+
+def _move_aside(out: Path) -> None:
+    """--restart: the run folder renamed ``<name>.old-<time>`` (never deleted); its lock is the caller's."""
+    aside = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.rename(aside)
+    print(f"--restart: moved {out} aside to {aside}", file=sys.stderr)
 
 
 class Clock:

@@ -33,6 +33,9 @@ from torch.func import functional_call, grad, vmap
 from offline_rl_bench.core.agent import Agent, is_vectorizable
 from offline_rl_bench.errors import ConfigError
 
+COMPILE_REFUSAL = ("--vectorize-seeds with --compile: not supported (the stack runs one vmapped eager program); "
+                   "choose one")
+
 
 def check_vectorizable(cls: type, algo: str) -> None:
     if not is_vectorizable(cls):

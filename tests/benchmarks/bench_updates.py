@@ -34,10 +34,10 @@ def batch():
             "done": torch.zeros(B), "next_act": torch.rand(B, ACT, generator=g) * 2 - 1}  # next_act: ReBRAC
 
 
-def suite_agent(name):
+def suite_agent(name, seed: int = 0):
     cls = get_algo(name)
     cfg, _ = resolve(cls.Config, name, "walker2d-medium-v2")
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     return cls(cfg, OBS, ACT)
 
 
@@ -177,13 +177,8 @@ def seeds(name: str, k: int, stacked: bool, device: str = "cpu"):
     agents one after another (what separate runs do). Both calls do k seed-updates."""
     from offline_rl_bench.core.seedstack import SeedStack
 
-    agents, gens = [], []
-    for s in range(k):
-        cls = get_algo(name)
-        cfg, _ = resolve(cls.Config, name, "walker2d-medium-v2")
-        torch.manual_seed(s)
-        agents.append(cls(cfg, OBS, ACT).to(device))
-        gens.append(torch.Generator(device=device).manual_seed(s))
+    agents = [suite_agent(name, s).to(device) for s in range(k)]
+    gens = [torch.Generator(device=device).manual_seed(s) for s in range(k)]
     if stacked:
         stack = SeedStack(agents, gens)
         return lambda b: stack.update([b] * k)

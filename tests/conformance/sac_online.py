@@ -15,7 +15,8 @@ done = termination only):
 - ``reference``: written here as CleanRL's ``sac_continuous_action.py`` is written (separate Q
   networks, log-std squashed into [-5, 2] by tanh; the critic step first, then the actor against
   the updated critic, then the temperature, then Polyak), with the settings above instead of
-  CleanRL's defaults (q_lr 1e-3, policy_frequency 2).
+  CleanRL's defaults (q_lr 1e-3, policy_frequency 2). It shares no code with the trainer it
+  checks, on purpose: its env-step loop repeats ``behavior.py``'s (``duplicates`` lists the pair).
 
 Both are evaluated by the suite's one evaluation loop at the same points: 10 deterministic
 episodes (reset seeds 20,000 + i, as the behaviour trainer does) every 10k steps. One process per
