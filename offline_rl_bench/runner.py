@@ -52,6 +52,14 @@ HIST_SAMPLES = 256
 _MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
                "eval_seed", "precision")
 
+#: What each ``--precision`` computes in which type; recorded in config.json as
+#: ``precision_detail`` (bf16 runs made before the TD term moved to fp32 have no such field).
+PRECISIONS = {
+    "fp32": "float32 throughout",
+    "bf16": "bfloat16 autocast for the hidden layers; float32 for output layers, losses, log-densities, "
+            "log-sum-exp, Adam and the TD term (Bellman targets and Q-values of dataset actions)",
+}
+
 
 @dataclass
 class Protocol:
@@ -77,7 +85,7 @@ class RunSpec:
     label: str = ""
     """Column name in reports for a sweep member, e.g. ``pbrs c=0.3`` (folder ``pbrs-c0.3``)."""
     precision: str = "fp32"
-    """``fp32``, or ``bf16``: updates under bfloat16 autocast, output layers, losses and Adam in fp32."""
+    """``fp32``, or ``bf16``: updates under bfloat16 autocast (what stays fp32: ``PRECISIONS``)."""
     loggers: tuple[str, ...] = ("jsonl",)
     """Extra record sinks besides metrics.jsonl: ``tensorboard``, ``wandb`` (loggers.py)."""
     compile: bool = False
@@ -135,6 +143,7 @@ class Run:
             "preset": spec.preset,
             "eval_seed": run_eval_seed(spec.seed),
             "precision": spec.precision,
+            "precision_detail": PRECISIONS.get(spec.precision, ""),
             "compile": spec.compile,
             "run_id": f"{spec.task}/{spec.label.replace(' ', '-').replace('=', '') if spec.label else spec.algo}/seed{spec.seed}",
             "loggers": list(spec.loggers),
@@ -318,7 +327,7 @@ class Run:
                         Loggers(list(spec.loggers), self.out, self.config["run_id"], self.config,
                                 agent.num_updates if agent.num_updates else None))
         clock, n0 = self.clock or Clock(), agent.num_updates
-        if spec.precision not in ("fp32", "bf16"):
+        if spec.precision not in PRECISIONS:
             raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
         try:
             while agent.num_updates < total:

@@ -70,3 +70,32 @@ def test_output_layers_stay_fp32_under_autocast():
         h = critic.net.layers[0](torch.cat([obs, act], -1))
     assert q.dtype == mean.dtype == log_std.dtype == torch.float32
     assert h.dtype == torch.bfloat16  # the hidden layers do run in bf16
+
+
+# MOPO's batch mixes in rows of model rollouts, which run under bf16 too; PBRS's b+ (part of its
+# target) comes from its KL estimate, which runs in bf16 with the OOD passes.
+TD_EXACT = [n for n in ALGORITHMS if n not in ("bc", "mopo")]
+
+
+@pytest.mark.parametrize("name", TD_EXACT)
+def test_the_td_term_runs_in_fp32_under_bf16(name):
+    """Under --precision bf16 the Bellman targets and the Q-values of dataset actions are
+    float32 computations (``nets.td_in_fp32``): the same numbers as without autocast."""
+    cls = ALGORITHMS[name]
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", {"hidden": [256, 256]})
+    torch.manual_seed(0)
+    agent = cls(cfg, OBS, ACT)
+    agent.attach_data(tiny_buffer(n=400))
+    agent.num_updates = cfg.pretrain_steps + getattr(cfg, "bc_warmup_steps", 0)
+    b = _batch()
+    got = {}
+    for bf16 in (False, True):
+        torch.manual_seed(1)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            _, got[bf16] = copy.deepcopy(agent).losses(b)
+    keys = ["q/data_mean"] + (["q/target_mean"] if name != "pbrs" else [])
+    for k in keys:
+        assert got[True][k].dtype == torch.float32
+        torch.testing.assert_close(got[True][k], got[False][k], rtol=1e-6, atol=1e-6, msg=f"{name} {k}")
+    if name in ("cql", "brs", "pbrs"):  # the OOD passes do run in bf16: their values differ a little
+        assert got[True]["q/ood_mean"] != got[False]["q/ood_mean"]

@@ -31,7 +31,7 @@ import torch
 from offline_rl_bench.core.agent import Agent, make_target, soft_update
 from offline_rl_bench.core.config import CommonConfig, doc
 from offline_rl_bench.errors import ConfigError
-from offline_rl_bench.nets import DeterministicActor, EnsembleCritic, GaussianPolicy, ValueNet
+from offline_rl_bench.nets import DeterministicActor, EnsembleCritic, GaussianPolicy, ValueNet, td_in_fp32
 
 
 @dataclass
@@ -79,12 +79,13 @@ class IQL(Agent):
 
     def losses(self, batch):
         obs, act = batch["obs"], batch["act"]
-        with torch.no_grad():
-            q_targ = self.critic_targ(obs, act).min(0).values  # (B,)
-            y = batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * self.value(batch["next_obs"])
-        v = self.value(obs)
-        v_loss = expectile_loss(q_targ - v, self.cfg.expectile)  # Eq. 5
-        q = self.critic(obs, act)  # (E, B)
+        with td_in_fp32(obs):  # the value and Q regressions, under --precision bf16 too
+            with torch.no_grad():
+                q_targ = self.critic_targ(obs, act).min(0).values  # (B,)
+                y = batch["rew"] + self.cfg.gamma * (1.0 - batch["done"]) * self.value(batch["next_obs"])
+            v = self.value(obs)
+            v_loss = expectile_loss(q_targ - v, self.cfg.expectile)  # Eq. 5
+            q = self.critic(obs, act)  # (E, B)
         q_loss = ((q - y) ** 2).mean(-1).sum()  # Eq. 6, each critic
         adv = q_targ - v.detach()
         w = torch.exp(self.cfg.temperature * adv).clamp(max=self.cfg.max_weight)

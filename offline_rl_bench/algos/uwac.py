@@ -44,7 +44,7 @@ import torch
 from offline_rl_bench.core.config import doc
 from offline_rl_bench.core.sac import SACAgent, SACConfig
 from offline_rl_bench.errors import ConfigError
-from offline_rl_bench.nets import CVAE, EnsembleCritic
+from offline_rl_bench.nets import CVAE, EnsembleCritic, td_in_fp32
 
 
 @dataclass
@@ -117,7 +117,7 @@ class UWAC(SACAgent):
     # -- hooks ---------------------------------------------------------------------------------
     def prepare(self, batch) -> dict:
         c = self.cfg
-        with torch.no_grad():
+        with torch.no_grad(), td_in_fp32(batch["obs"]):  # the Bellman target, under --precision bf16 too
             next_act, _ = self.actor(batch["next_obs"], n=c.target_actions)  # (K, B, A)
             mean, var = self.critic_targ.mc_moments(batch["next_obs"], next_act, c.mc_samples)  # (2, K, B)
             soft = c.soft_min * mean.min(0).values + (1.0 - c.soft_min) * mean.max(0).values  # (K, B)

@@ -5,7 +5,9 @@ An agent declares its trainable parts as *owners* (``"actor"``, ``"critic"``, ``
 owner in :meth:`losses`. A loss may only move its owner's parameters: values from other networks
 enter it detached (or, for the actor's Q term, through the critic evaluated with detached
 weights). That contract, checked by ``tests/test_contract.py``, is what lets :meth:`update` sum the
-losses and run a single backward pass and a single (foreach) Adam step.
+losses and run a single backward pass and a single fused Adam step (``torch.optim.Adam(fused=True)``:
+one kernel per parameter group on CPU and CUDA instead of foreach's op-by-op loop; the same
+arithmetic to float rounding).
 
 ``update`` returns detached 0-dim tensors keyed ``"<part>/<name>"`` and never logs or syncs: the
 runner decides when to read them.
@@ -114,8 +116,19 @@ class Agent(nn.Module):
     def optimizer(self) -> torch.optim.Optimizer:
         if self._opt is None:
             groups = [{"params": ps, "lr": lr, "base_lr": lr, "name": name} for name, (ps, lr) in self.owners().items()]
-            self._opt = torch.optim.Adam(groups, foreach=True)
+            self._opt = torch.optim.Adam(groups, fused=True)
         return self._opt
+
+    def _use_fused_adam(self) -> None:
+        """Loading an optimizer state restores the saved groups' settings, including how Adam ran
+        (``foreach`` in checkpoints written before fused Adam): keep the fused step, whose step
+        counts live on the parameters' device."""
+        opt = self.optimizer
+        for g in opt.param_groups:
+            g["foreach"], g["fused"] = None, True
+        for p, st in opt.state.items():
+            if torch.is_tensor(st.get("step")):
+                st["step"] = st["step"].to(device=p.device, dtype=torch.float32)
 
     @property
     def in_pretraining(self) -> bool:
@@ -201,6 +214,7 @@ class Agent(nn.Module):
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        self._use_fused_adam()
 
 
 def is_vectorizable(cls: type) -> bool:

@@ -39,7 +39,7 @@ import torch
 
 from offline_rl_bench.core.agent import Agent, is_vectorizable, make_target, soft_update
 from offline_rl_bench.core.config import CommonConfig, doc
-from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor
+from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor, td_in_fp32
 
 
 @dataclass
@@ -140,8 +140,9 @@ class SACAgent(Agent):
     # -- the update --------------------------------------------------------------------------
     def losses(self, batch):
         ctx = self.prepare(batch)
-        y, target_m = self.critic_target(batch, ctx)  # (B,)
-        q = self.critic(batch["obs"], batch["act"])  # (E, B)
+        with td_in_fp32(batch["obs"]):  # under --precision bf16 too
+            y, target_m = self.critic_target(batch, ctx)  # (B,)
+            q = self.critic(batch["obs"], batch["act"])  # (E, B)
         w = self.td_weight(batch, ctx)
         td = (((q - y) if w is None else (q - y) * w) ** 2).mean(-1).sum()  # each critic's, summed
         pi_act, pi_logp = self.actor(batch["obs"], eps=_noise(batch, 1))  # (B, A), (B,)

@@ -23,7 +23,7 @@ import torch
 
 from offline_rl_bench.core.agent import Agent, is_vectorizable, make_target, soft_update
 from offline_rl_bench.core.config import CommonConfig, doc
-from offline_rl_bench.nets import DeterministicActor, EnsembleCritic
+from offline_rl_bench.nets import DeterministicActor, EnsembleCritic, td_in_fp32
 
 
 @dataclass
@@ -94,8 +94,9 @@ class TD3Agent(Agent):
 
     def losses(self, batch):
         ctx = self.prepare(batch)
-        y, target_m = self.critic_target(batch, ctx)
-        q = self.critic(batch["obs"], batch["act"])  # (E, B)
+        with td_in_fp32(batch["obs"]):  # under --precision bf16 too
+            y, target_m = self.critic_target(batch, ctx)
+            q = self.critic(batch["obs"], batch["act"])  # (E, B)
         td = ((q - y) ** 2).mean(-1).sum()
         losses = {"critic": td}
         metrics = {"critic/loss": td, "q/data_mean": q.mean(), "q/target_mean": y.mean(), **target_m}

@@ -3,7 +3,7 @@
 from offline_rl_bench.nets.actors import DeterministicActor, GaussianPolicy, TanhGaussianActor
 from offline_rl_bench.nets.critics import EnsembleCritic, ValueNet
 from offline_rl_bench.nets.cvae import CVAE
-from offline_rl_bench.nets.layers import MLP, EnsembleLinear, EnsembleMLP
+from offline_rl_bench.nets.layers import MLP, EnsembleLinear, EnsembleMLP, td_in_fp32
 
 __all__ = [
     "MLP",
@@ -15,4 +15,5 @@ __all__ = [
     "TanhGaussianActor",
     "GaussianPolicy",
     "DeterministicActor",
+    "td_in_fp32",
 ]

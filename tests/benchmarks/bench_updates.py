@@ -22,6 +22,7 @@ from offline_rl_bench.core.config import resolve
 from tests.benchmarks._results import RESULTS
 from tests.benchmarks.conftest import record
 from tests.conftest import tiny_buffer
+from tests.reference_brs import RefBRS, RefPBRS
 from tests.reference_cql import RefCQL, tanh_gaussian_sample
 
 OBS, ACT, B, H = 17, 6, 256, 256  # walker2d / halfcheetah sizes, paper nets
@@ -135,11 +136,12 @@ def count_flops(fn, steps: int = 2) -> float:
 
 
 def main_phase_agent(name):
-    """The suite's agent with any pretraining phase skipped, so the main update is timed (MOPO:
-    with its model buffer filled by the first update's rollout, which the warm-up runs)."""
+    """The suite's agent with any pretraining phase and BC warm-up skipped, so the steady main
+    update is timed (MOPO: with its model buffer filled by the first update's rollout, which the
+    warm-up runs)."""
     agent = suite_agent(name)
     agent.attach_data(tiny_buffer(n=5000, obs_dim=OBS, act_dim=ACT))
-    agent.num_updates = agent.cfg.pretrain_steps
+    agent.num_updates = agent.cfg.pretrain_steps + getattr(agent.cfg, "bc_warmup_steps", 0)
     return agent.update
 
 
@@ -151,8 +153,10 @@ def pretrain_agent(name):
 
 
 def compiled(name):
-    """The suite's update with ``--compile`` (every network through torch.compile)."""
+    """The suite's update with ``--compile`` (every network through torch.compile), main phase."""
     agent = suite_agent(name)
+    agent.attach_data(tiny_buffer(n=5000, obs_dim=OBS, act_dim=ACT))
+    agent.num_updates = agent.cfg.pretrain_steps + getattr(agent.cfg, "bc_warmup_steps", 0)
     agent.compile_networks(torch.device("cpu"))
     return agent.update
 
@@ -170,6 +174,11 @@ def bf16(make):
 def ref_cql():
     torch.manual_seed(0)
     return RefCQL(OBS, ACT, [256, 256, 256]).update
+
+
+def ref_brs(cls):
+    torch.manual_seed(0)
+    return cls(OBS, ACT, [256, 256, 256]).update
 
 
 def seeds(name: str, k: int, stacked: bool, device: str = "cpu"):
@@ -193,11 +202,17 @@ CASES = {
     "td3bc_reference": (lambda: RefTD3BC().update, 300),
     "cql_suite": (lambda: suite_agent("cql").update, 30),
     "cql_reference": (ref_cql, 30),
+    "brs_reference": (lambda: ref_brs(RefBRS), 30),
+    "pbrs_reference": (lambda: ref_brs(RefPBRS), 30),
     "td3bc_suite_compiled": (lambda: compiled("td3bc"), 300),
     "cql_suite_compiled": (lambda: compiled("cql"), 30),
     "sac_suite_bf16": (lambda: bf16(lambda: suite_agent("sac").update), 300),
     "td3bc_suite_bf16": (lambda: bf16(lambda: suite_agent("td3bc").update), 300),
     "cql_suite_bf16": (lambda: bf16(lambda: suite_agent("cql").update), 30),
+    "brs_suite_bf16": (lambda: bf16(lambda: main_phase_agent("brs")), 30),
+    "cql_suite_bf16_compiled": (lambda: bf16(lambda: compiled("cql")), 30),
+    "pbrs_suite_bf16_compiled": (lambda: bf16(lambda: compiled("pbrs")), 30),
+    "pbrs_suite_bf16": (lambda: bf16(lambda: main_phase_agent("pbrs")), 30),
     **{f"algo_{a}": ((lambda a=a: main_phase_agent(a)), 30 if a in ("cql", "brs", "pbrs", "sacn", "edac") else 200)
        for a in ("bc", "td3bc", "iql", "td3cvae", "cql", "brs", "pbrs", "rebrac", "sacn", "edac", "mopo")},
     # UWAC at the authors' settings evaluates 2 x 100 x 10 x 256 critic rows per target: seconds per update
@@ -223,9 +238,13 @@ def test_update_throughput(benchmark, name):
 
 PAIRS = {"sac": ("sac_suite", "sac_reference", 400), "td3bc": ("td3bc_suite", "td3bc_reference", 400),
          "cql": ("cql_suite", "cql_reference", 25),
+         "brs": ("algo_brs", "brs_reference", 25), "pbrs": ("algo_pbrs", "pbrs_reference", 25),
          # the suite with --precision bf16 against the fp32 reference (bf16's numerics: README, Precision)
          "sac_bf16": ("sac_suite_bf16", "sac_reference", 400), "td3bc_bf16": ("td3bc_suite_bf16", "td3bc_reference", 400),
          "cql_bf16": ("cql_suite_bf16", "cql_reference", 25),
+         "brs_bf16": ("brs_suite_bf16", "brs_reference", 25), "pbrs_bf16": ("pbrs_suite_bf16", "pbrs_reference", 25),
+         "cql_bf16_compiled": ("cql_suite_bf16_compiled", "cql_reference", 25),
+         "pbrs_bf16_compiled": ("pbrs_suite_bf16_compiled", "pbrs_reference", 25),
          "td3bc_compiled": ("td3bc_suite_compiled", "td3bc_reference", 400),
          "cql_compiled": ("cql_suite_compiled", "cql_reference", 25),
          # --vectorize-seeds: 4 seeds as one stack against the same 4 seeds updated one by one

@@ -48,8 +48,10 @@ def _score_axes(ax, title: str) -> None:
     ax.legend(fontsize=8)
 
 
-def seeds_report(algo: str, task: str = "hopper-medium-replica") -> int:
-    """bf16 against fp32 over whole cpu-preset runs of several seeds (see the module docstring)."""
+def seeds_report(algo: str, bf16_root: Path, task: str = "hopper-medium-replica") -> int:
+    """bf16 against fp32 over whole cpu-preset runs of several seeds (see the module docstring).
+    ``bf16_root``: the bf16 runs (``reports/precision/<name>/runs``); the report is
+    ``seeds-<algo>.md`` for ``cpu-bf16``, ``seeds-<algo>-<name minus cpu->.md`` otherwise."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -65,7 +67,14 @@ def seeds_report(algo: str, task: str = "hopper-medium-replica") -> int:
             raise SystemExit(f"no complete {prec} {algo} runs on {task} under {root}")
         return got
 
-    bf16, fp32 = runs(OUT / "cpu-bf16" / "runs", "bf16"), runs(Path("reports/cpu-hopper/runs"), "fp32")
+    bf16, fp32 = runs(bf16_root, "bf16"), runs(Path("reports/cpu-hopper/runs"), "fp32")
+    name = bf16_root.parent.name
+    stem = f"seeds-{algo}" + ("" if name == "cpu-bf16" else "-" + name.removeprefix("cpu-"))
+    details = {r.config.get("precision_detail", "") for r in bf16.values()}
+    if len(details) != 1:
+        raise SystemExit(f"{bf16_root}: bf16 runs of different precision schemes: {sorted(details)}")
+    detail = details.pop() or ("bfloat16 autocast for every hidden layer, the TD term's included (runs made before "
+                               "the TD term moved to fp32; their config.json has no precision_detail)")
     seeds = sorted(set(bf16) & set(fp32))
     if not seeds:
         raise SystemExit(f"no seed has both a bf16 and an fp32 run ({sorted(bf16)} / {sorted(fp32)})")
@@ -86,11 +95,13 @@ def seeds_report(algo: str, task: str = "hopper-medium-replica") -> int:
     d, lo, hi = stats.stratified_bootstrap_ci(lambda a, b: stats.mean(a) - stats.mean(b), x, y)
     p_imp = stats.probability_of_improvement(x, y)
     lines = [f"# bf16 against fp32: {algo}, {task}, cpu preset, {len(seeds)} seeds", "",
-             "Made by `python tests/benchmarks/precision_curves.py --seeds --algo " + algo + "` from the runs in "
-             "`reports/precision/cpu-bf16/runs` (bf16) and `reports/cpu-hopper/runs` (fp32): the same preset, "
+             "Made by `python tests/benchmarks/precision_curves.py --seeds --algo " + algo
+             + ("" if name == "cpu-bf16" else f" --bf16-runs {bf16_root}") + "` from the runs in "
+             f"`{bf16_root}` (bf16) and `reports/cpu-hopper/runs` (fp32): the same preset, "
              "steps, settings and seeds; only `--precision` differs. Final score: the mean of the last 10 "
              "evaluations. Update rates: the last main-phase train record's `update_steps_per_s` (one torch "
              "thread, 2-4 runs sharing the 2 cores, so they compare loosely).", "",
+             f"bf16 here: {detail}.", "",
              "| precision | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std | update steps/s (mean) |",
              "|---" * (len(seeds) + 3) + "|"]
     for p in ("fp32", "bf16"):
@@ -100,7 +111,7 @@ def seeds_report(algo: str, task: str = "hopper-medium-replica") -> int:
     lines += ["", f"bf16 - fp32, difference of the means: {d:+.1f}, 95% bootstrap interval over seeds "
               f"[{lo:+.1f}, {hi:+.1f}]; P(bf16 > fp32) = {p_imp:.2f}."]
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"seeds-{algo}.md").write_text("\n".join(lines) + "\n")
+    (OUT / f"{stem}.md").write_text("\n".join(lines) + "\n")
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     for p, color, runs_ in (("fp32", "C0", fp32), ("bf16", "C3", bf16)):
         for i, s in enumerate(seeds):
@@ -109,7 +120,7 @@ def seeds_report(algo: str, task: str = "hopper-medium-replica") -> int:
                     label=f"{p} (seeds {', '.join(map(str, seeds))})" if i == 0 else None)
     _score_axes(ax, f"{algo}, {task}: bf16 vs fp32, cpu preset")
     fig.tight_layout()
-    fig.savefig(OUT / f"seeds-{algo}.png", dpi=150)
+    fig.savefig(OUT / f"{stem}.png", dpi=150)
     print("\n".join(lines))
     return 0
 
@@ -119,9 +130,11 @@ def main() -> int:
     p.add_argument("--run", action="store_true")
     p.add_argument("--seeds", action="store_true", help="compare whole cpu-preset runs over seeds (docstring)")
     p.add_argument("--algo", default="cql")
+    p.add_argument("--bf16-runs", type=Path, default=OUT / "cpu-bf16" / "runs",
+                   help="the bf16 runs to compare with --seeds (default: reports/precision/cpu-bf16/runs)")
     a = p.parse_args()
     if a.seeds:
-        return seeds_report(a.algo)
+        return seeds_report(a.algo, a.bf16_runs)
     if a.run:
         run()
     import matplotlib
