@@ -1,6 +1,7 @@
 """Pinned metrics of a short, seeded sequence of updates for every algorithm (issue "Field":
-refactors keep behaviour unchanged). ``python -m tests.pin_metrics`` rewrites
-``tests/pinned_metrics.json``; do that only for a change meant to alter the numbers, and say so."""
+refactors keep behaviour unchanged). ``python -m tests.pin_metrics [ALGO ...]`` rewrites
+``tests/pinned_metrics.json`` (only the named algorithms' pins, or all); do that only for a
+change meant to alter the numbers, and say so."""
 
 from __future__ import annotations
 
@@ -45,11 +46,19 @@ def run(name: str, updates: int = 8) -> list[dict]:
     return out
 
 
-def main() -> None:
+def main(names: list[str]) -> None:
+    """Re-pin ``names`` (all algorithms when empty), keeping the other pins as they are."""
     torch.set_num_threads(1)
-    PINS.write_text(json.dumps({name: run(name) for name in ALGORITHMS}, indent=1, sort_keys=True))
-    print(f"wrote {PINS}")
+    pins = json.loads(PINS.read_text()) if names and PINS.exists() else {}
+    unknown = sorted(set(names) - set(ALGORITHMS))
+    if unknown:
+        raise SystemExit(f"unknown algorithm(s): {', '.join(unknown)}")
+    pins.update({name: run(name) for name in (names or ALGORITHMS)})
+    PINS.write_text(json.dumps(pins, indent=1, sort_keys=True))
+    print(f"wrote {PINS} ({', '.join(names) if names else 'every algorithm'})")
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main(sys.argv[1:])

@@ -115,3 +115,22 @@ def test_settings_checked():
         agent(mc_samples=1)
     with pytest.raises(ConfigError, match="weight_form"):
         agent(weight_form="linear")
+
+
+@pytest.mark.parametrize("p", [0.1, 0.5])
+def test_mc_dropout_keeps_each_element_with_probability_one_minus_p(p):
+    from offline_rl_bench.nets.layers import mc_dropout
+
+    torch.manual_seed(0)
+    x = torch.ones(2, 500, 256, requires_grad=True)
+    y = mc_dropout(x, p)
+    kept = (y != 0).float().flatten()
+    n = kept.numel()
+    assert abs(kept.mean().item() - (1 - p)) < 5 * (p * (1 - p) / n) ** 0.5  # within 5 standard errors
+    assert torch.allclose(y[y != 0], torch.tensor(1 / (1 - p)))  # inverted dropout: E[y] = x
+    # neighbours come from the same 64-bit draw (4 per draw): their decisions are uncorrelated
+    c = np.corrcoef(kept[:-1].numpy(), kept[1:].numpy())[0, 1]
+    assert abs(c) < 5 / n ** 0.5
+    assert not torch.equal(mc_dropout(x, p) != 0, y != 0)  # a new mask at every call
+    y.sum().backward()
+    assert torch.equal(x.grad, (y != 0).float() / (1 - p))

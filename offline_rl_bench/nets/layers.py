@@ -34,6 +34,21 @@ def td_in_fp32(x: torch.Tensor):
     return torch.autocast(x.device.type, enabled=False)
 
 
+def mc_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Inverted dropout that is always on (UWAC's MC dropout): each element kept with
+    probability 1 - p and scaled by 1 / (1 - p).
+
+    The keep decisions come from 16-bit slices of 64-bit random integers, four per draw:
+    ``nn.functional.dropout`` draws one random number per element, which on a CPU took a third
+    of a UWAC update (its critics run 5 x 3 dropout passes per target). DEVIATION: the keep
+    probability is rounded to a multiple of 2^-16 (p = 0.1 keeps 0.900009 of the elements, and
+    the scale stays 1 / (1 - p))."""
+    n = x.numel()
+    bits = torch.randint(-2**63, 2**63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=x.device)
+    keep = bits.view(torch.int16)[:n].view(x.shape) >= round((2 * p - 1) * 2**15)
+    return x * keep * (1.0 / (1.0 - p))
+
+
 class MLP(nn.Module):
     """``in -> hidden... -> out`` with ReLU between layers (none after the last)."""
 
@@ -142,5 +157,5 @@ class EnsembleMLP(nn.Module):
             if self.norms is not None:
                 x = self.norms[i](x, detach_params, members)
             if self.dropout:
-                x = nn.functional.dropout(x, self.dropout, training=True)
+                x = mc_dropout(x, self.dropout)
         return fp32_head(lambda h: head(h, detach_params, members), x)

@@ -40,10 +40,14 @@ def pytest_terminal_summary(terminalreporter):
         bf = RESULTS["peak_matmul"].get("bf16_gflops")
         if bf:
             w(f"  {'peak bf16 matmul (2048^2)':<28} {bf:8.1f} GFLOP/s")
-    for name, r in RESULTS.items():
-        if name.startswith("paired_"):
-            w(f"  {name[7:]:<8} suite {r['suite_steps_per_s']:6.1f} vs reference {r['ref_steps_per_s']:6.1f} steps/s "
-              f"(interleaved, median of {r['rounds']}): ratio {r['ratio']:.2f}x")
+    pairs = {name[7:]: r for name, r in RESULTS.items() if name.startswith("paired_")}
+    if pairs:  # the README's ratio table (Speed), as markdown
+        w("")
+        w("| pair (suite against the straightforward reference, interleaved) | suite steps/s | reference steps/s "
+          "| ratio | rounds |")
+        w("|---|---|---|---|---|")
+        for name, r in pairs.items():
+            w(f"| {name} | {r['suite_steps_per_s']:.1f} | {r['ref_steps_per_s']:.1f} | {r['ratio']:.2f}x | {r['rounds']} |")
     out = Path(".benchmarks")
     out.mkdir(exist_ok=True)
     (out / "summary.json").write_text(json.dumps({"threads": THREADS, "torch": torch.__version__, **RESULTS}, indent=2))
