@@ -92,6 +92,28 @@ def folder_result(out: Path, config: dict | None = None) -> dict:
     }
 
 
+#: What each ``--precision`` computes in which type; recorded in config.json as
+#: ``precision_detail``; a folder whose config.json has none was made before the field existed
+#: (:func:`recorded_precision`). A run resumes or counts as done only under the same detail.
+PRECISIONS = {
+    "fp32": "float32 throughout",
+    "bf16": "bfloat16 autocast for the hidden layers; float32 for output layers, losses, log-densities, "
+            "log-sum-exp, Adam and the TD term (Bellman targets and Q-values of dataset actions)",
+}  # the text is the scheme's name, compared on resume: keep it as it is while the scheme stays (README,
+#    Precision, lists what stays bf16: PBRS's shift b(s), MOPO's model rollouts)
+#: The bf16 of runs made before the TD term moved to float32 (their config.json has no detail).
+BF16_EVERYWHERE = "bfloat16 autocast for every hidden layer, the TD term's included (before precision_detail was recorded)"
+
+
+def recorded_precision(config: dict) -> dict:
+    """``config`` with its ``precision_detail`` filled in for folders made before the field:
+    fp32 meant what it means now; bf16 ran the TD term in bf16 too."""
+    if "precision_detail" in config:
+        return config
+    prec = config.get("precision", "fp32")
+    return {**config, "precision_detail": PRECISIONS["fp32"] if prec == "fp32" else BF16_EVERYWHERE}
+
+
 def config_differences(old: dict, new: dict, keys) -> list[str]:
     """What differs between a run folder's config.json (``old``) and the run asked for (``new``),
     for the error messages of ``bench run`` and ``bench sweep``: each key with both values, and

@@ -41,7 +41,16 @@ from offline_rl_bench.errors import ConfigError, DatasetError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
 from offline_rl_bench.loggers import Loggers
-from offline_rl_bench.records import DamagedRecords, config_differences, dumps, folder_result, read_records, run_folder
+from offline_rl_bench.records import (
+    PRECISIONS,
+    DamagedRecords,
+    config_differences,
+    dumps,
+    folder_result,
+    read_records,
+    recorded_precision,
+    run_folder,
+)
 
 #: States used for the property metrics, and how many per-state action distances each
 #: evaluation record keeps for the Figure 1 histograms.
@@ -50,15 +59,8 @@ HIST_SAMPLES = 256
 
 #: Fields of config.json that must match for a folder to be resumed (steps may grow).
 _MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
-               "eval_seed", "precision")
+               "eval_seed", "precision", "precision_detail")
 
-#: What each ``--precision`` computes in which type; recorded in config.json as
-#: ``precision_detail`` (bf16 runs made before the TD term moved to fp32 have no such field).
-PRECISIONS = {
-    "fp32": "float32 throughout",
-    "bf16": "bfloat16 autocast for the hidden layers; float32 for output layers, losses, log-densities, "
-            "log-sum-exp, Adam and the TD term (Bellman targets and Q-values of dataset actions)",
-}
 
 
 @dataclass
@@ -183,7 +185,7 @@ class Run:
                 raise ValueError("not a JSON object")
         except (ValueError, OSError) as e:
             raise RunError(f"{path}: damaged ({e}); the run is not resumed. {fix}") from None
-        diff = config_differences(old, self.config, _MUST_MATCH)
+        diff = config_differences(recorded_precision(old), self.config, _MUST_MATCH)
         if diff:
             raise RunError(f"{self.out}: this folder holds a run with a different {', '.join(diff)}; it is not "
                            f"overwritten. Use another --runs-dir, or --restart to move the folder aside and start again.")

@@ -8,6 +8,7 @@ import torch
 from offline_rl_bench.algos.brs import BRS, BRSConfig
 from offline_rl_bench.algos.pbrs import PBRS, PBRSConfig
 from offline_rl_bench.core.config import resolve
+from offline_rl_bench.core.sac import SACAgent
 from tests.conftest import ACT, OBS
 from tests.reference_brs import brs_critic_loss, gaussian_log_prob, pbrs_shift
 from tests.reference_cql import mlp
@@ -22,8 +23,13 @@ def _batch(g):
 
 
 def _fixed_actor(monkeypatch, agent, acts, logp):
-    """The agent's actor, asked for ``n`` actions per state, returns the given ones."""
+    """The agent's actor, asked for ``n`` actions per state, returns the given ones; single
+    samples (the actor's own loss) come from the real actor."""
+    real = agent.actor.forward
+
     def forward(obs, deterministic=False, n=None, eps=None):
+        if n is None:
+            return real(obs, deterministic, n, eps)
         assert n == acts.shape[0] and obs.shape[0] == acts.shape[1]
         return acts, logp
     monkeypatch.setattr(agent.actor, "forward", forward)
@@ -31,27 +37,27 @@ def _fixed_actor(monkeypatch, agent, acts, logp):
 
 @pytest.mark.parametrize("shift", ["constant", "per_state"])
 def test_batched_brs_matches_one_forward_per_critic(monkeypatch, shift):
+    """The critic loss of the agent's own ``losses()`` (TD term on y + b+, then the OOD term)
+    against the reference, with the backbone's target y fixed and the OOD actions given."""
     cfg, _ = resolve(BRSConfig, "brs", "t", {"hidden": HIDDEN, "batch_size": B, "n_ood_actions": K})
     torch.manual_seed(0)
     agent = BRS(cfg, OBS, ACT)
     g = torch.Generator().manual_seed(1)
-    batch = _batch(g)
+    batch = {**_batch(g), "rew": torch.randn(B, generator=g), "done": torch.zeros(B)}
     y = torch.randn(B, generator=g)
     ood = torch.rand(K, B, ACT, generator=g) * 2 - 1
     _fixed_actor(monkeypatch, agent, ood, torch.zeros(K, B))
-    if shift == "constant":
-        ctx = agent.prepare(batch)
-    else:  # PBRS's case: b+ = -b- differs per state
+    monkeypatch.setattr(SACAgent, "critic_target", lambda self, batch, ctx: (y, {}))  # BRS adds b+ to it
+    if shift == "per_state":  # PBRS's case: b+ = -b- differs per state
         b = torch.rand(B, generator=g) * 3
-        ctx = {"b_plus": b, "b_minus": -b, "shift_metrics": {}}
-    # the suite's critic loss: the backbone's TD term on critic_target + b+, plus the regulariser
-    q_data = agent.critic(batch["obs"], batch["act"])
-    td = ((q_data - (y + ctx["b_plus"])) ** 2).mean(-1).sum()
-    extra, _ = agent.critic_regulariser(batch, ctx, q_data)
-    suite = td + extra["critic"]
+        monkeypatch.setattr(agent, "shift", lambda batch: (b, -b, {}))
+    b_plus, b_minus, _ = agent.shift(batch)
+    losses, metrics = agent.losses(batch)
+    suite = losses["critic"]
     q1, q2 = _copy_member(agent.critic, 0, HIDDEN), _copy_member(agent.critic, 1, HIDDEN)
-    ref = brs_critic_loss(q1, q2, batch["obs"], batch["act"], y, ctx["b_plus"], ctx["b_minus"], ood)
+    ref = brs_critic_loss(q1, q2, batch["obs"], batch["act"], y, b_plus, b_minus, ood)
     torch.testing.assert_close(suite, ref, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(metrics["q/target_mean"], (y + b_plus).mean())
     suite.backward()
     ref.backward()
     for member, q in ((0, q1), (1, q2)):
@@ -59,6 +65,7 @@ def test_batched_brs_matches_one_forward_per_critic(monkeypatch, shift):
         for l_ref, layer in zip(lin, agent.critic.net.layers, strict=True):
             assert l_ref.weight.grad.abs().sum() > 0
             torch.testing.assert_close(layer.weight.grad[member], l_ref.weight.grad.T, rtol=1e-4, atol=1e-4)
+            torch.testing.assert_close(layer.bias.grad[member, 0], l_ref.bias.grad, rtol=1e-4, atol=1e-4)
 
 
 def test_brs_critic_target_adds_b_plus():

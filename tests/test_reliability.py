@@ -319,3 +319,34 @@ def test_every_variant_is_checked_before_anything_runs(tmp_path, data, capsys, e
     assert main(argv) == 2
     assert message in capsys.readouterr().err
     assert not runs.exists() and not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("precision, resumes", [("fp32", True), ("bf16", False)])
+def test_a_folder_from_before_precision_detail_resumes_only_under_the_same_scheme(tmp_path, data, capsys,
+                                                                                  precision, resumes):
+    """bf16 folders made before the TD term moved to fp32 (config.json without precision_detail)
+    are not resumed, nor counted done by a sweep, under the present bf16; fp32 meant what it means."""
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs, 200, "td3bc", "--precision", precision)) == 0
+    cfg_path = _folder(runs, "td3bc") / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    del cfg["precision_detail"]
+    cfg_path.write_text(json.dumps(cfg))
+    before = _snapshot(_folder(runs, "td3bc"))
+    sweep = ["sweep", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
+             "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress",
+             "--precision", precision, "--dry-run", *TINY]
+    code = main(sweep)
+    out, err = capsys.readouterr()
+    if resumes:
+        assert code == 0 and "1 done" in out
+    else:
+        assert code == 2 and "different precision_detail" in err and "nothing was run" in err
+    code = main(_argv(data, runs, 300, "td3bc", "--precision", precision))
+    if resumes:
+        assert code == 0
+    else:
+        assert code == 2
+        err = capsys.readouterr().err
+        assert "precision_detail" in err and "before precision_detail was recorded" in err
+        assert _snapshot(_folder(runs, "td3bc")) == before

@@ -127,10 +127,12 @@ def test_mc_dropout_keeps_each_element_with_probability_one_minus_p(p):
     kept = (y != 0).float().flatten()
     n = kept.numel()
     assert abs(kept.mean().item() - (1 - p)) < 5 * (p * (1 - p) / n) ** 0.5  # within 5 standard errors
-    assert torch.allclose(y[y != 0], torch.tensor(1 / (1 - p)))  # inverted dropout: E[y] = x
+    keep_p = (2**15 - round((2 * p - 1) * 2**15)) / 2**16  # 1 - p rounded to 2^-16
+    assert abs(keep_p - (1 - p)) < 2**-16
+    assert torch.allclose(y[y != 0], torch.tensor(1 / keep_p))  # inverted dropout: E[y] = x
     # neighbours come from the same 64-bit draw (4 per draw): their decisions are uncorrelated
     c = np.corrcoef(kept[:-1].numpy(), kept[1:].numpy())[0, 1]
     assert abs(c) < 5 / n ** 0.5
     assert not torch.equal(mc_dropout(x, p) != 0, y != 0)  # a new mask at every call
     y.sum().backward()
-    assert torch.equal(x.grad, (y != 0).float() / (1 - p))
+    assert torch.allclose(x.grad, (y != 0).float() / keep_p)

@@ -124,6 +124,7 @@ class UWAC(SACAgent):
             q_next = soft.max(0).values
             t_var = var.sum(0).max(0).values  # (B,)
             y = batch["rew"] + c.gamma * (1.0 - batch["done"]) * q_next
+        with torch.no_grad():
             # BEAR's MMD targets: CVAE samples (pre-tanh) with z ~ N(0, I) clipped to [-0.5, 0.5]
             obs_n = batch["obs"].expand(c.mmd_samples, *batch["obs"].shape)
             z = torch.randn(*obs_n.shape[:-1], self.vae.latent_dim, device=obs_n.device).clamp(-0.5, 0.5)

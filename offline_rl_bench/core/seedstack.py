@@ -96,6 +96,7 @@ class SeedStack:
             a.optimizer.zero_grad(set_to_none=True)
             for n, owner in self.train:
                 if owner in self._owners_stepped:
-                    a.get_parameter(n).grad = grads[n][k]
+                    # contiguous: the CPU fused Adam kernel reads a gradient's storage as dense
+                    a.get_parameter(n).grad = grads[n][k].contiguous()
             a.apply_step()
         return [{m: v[k].detach() for m, v in metrics.items()} for k in range(len(agents))]

@@ -41,12 +41,13 @@ def mc_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
     The keep decisions come from 16-bit slices of 64-bit random integers, four per draw:
     ``nn.functional.dropout`` draws one random number per element, which on a CPU took a third
     of a UWAC update (its critics run 5 x 3 dropout passes per target). DEVIATION: the keep
-    probability is rounded to a multiple of 2^-16 (p = 0.1 keeps 0.900009 of the elements, and
-    the scale stays 1 / (1 - p))."""
+    probability is rounded to a multiple of 2^-16 (p = 0.1 keeps 0.899994 of the elements); the
+    scale is 1 / (that probability), so E[output] = x still holds exactly."""
     n = x.numel()
+    threshold = round((2 * p - 1) * 2**15)  # an int16 is >= threshold with probability (2^15 - threshold) / 2^16
     bits = torch.randint(-2**63, 2**63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=x.device)
-    keep = bits.view(torch.int16)[:n].view(x.shape) >= round((2 * p - 1) * 2**15)
-    return x * keep * (1.0 / (1.0 - p))
+    keep = bits.view(torch.int16)[:n].view(x.shape) >= threshold
+    return x * keep * (2.0**16 / (2**15 - threshold))
 
 
 class MLP(nn.Module):

@@ -35,7 +35,14 @@ from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval import run_eval_seed
 from offline_rl_bench.loggers import parse_loggers
 from offline_rl_bench.paths import ALGORITHMS_DIR
-from offline_rl_bench.records import config_differences, folder_result, read_records, run_folder
+from offline_rl_bench.records import (
+    PRECISIONS,
+    config_differences,
+    folder_result,
+    read_records,
+    recorded_precision,
+    run_folder,
+)
 from offline_rl_bench.runner import Protocol
 
 
@@ -347,6 +354,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
                             *(x for item in sets for x in ("--set", item))]
                     expected = {"algo": algo, "task": task, "seed": seed, "eval_every": protocol.eval_every,
                                 "eval_episodes": protocol.eval_episodes, "precision": spec.precision,
+                                "precision_detail": PRECISIONS.get(spec.precision, ""),
                                 "env_id": env_id, "eval_seed": run_eval_seed(seed),
                                 "hparams": json.loads(json.dumps(dataclasses.asdict(cfg))), "steps": protocol.steps}
                     cells.append(Cell(seen[out], argv, out, log, task=task, algo=algo, label=label, seed=seed,
@@ -379,7 +387,7 @@ def classify(cell: Cell) -> Cell:
             cell.reason = (f"{cfg_path}: damaged ({e}); move the folder aside (or run that cell alone with `bench run "
                            f"... --restart`, which does)")
             return cell
-        diff = config_differences(old, cell.expected, [k for k in cell.expected if k != "steps"])
+        diff = config_differences(recorded_precision(old), cell.expected, [k for k in cell.expected if k != "steps"])
         sha = _sha(cell.data_path)
         if sha and old.get("dataset_sha256") and old["dataset_sha256"] != sha:
             diff.append(f"dataset ({cell.data_path} is not the file it was trained on)")

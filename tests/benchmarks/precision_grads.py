@@ -2,7 +2,8 @@
 
     python tests/benchmarks/precision_grads.py RUN_DIR [RUN_DIR ...]
 
-RUN_DIR is a finished or partial run folder with its ``checkpoint.pt`` (for example one made by
+RUN_DIR is a finished or partial run folder, of an algorithm on the SAC backbone (SAC, CQL,
+BRS, PBRS, SAC-N, EDAC, UWAC, MOPO), with its ``checkpoint.pt`` (for example one made by
 ``bench run --algo cql --task hopper-medium-replica --preset cpu --seeds 0``). The agent is
 rebuilt from ``config.json`` and the checkpoint, and on minibatches of the run's own dataset
 (normalised as the run trains) the critic's gradient is taken three ways, from the same random
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import sys
 from pathlib import Path
 from unittest import mock
 
@@ -26,6 +28,7 @@ import torch
 
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.buffer import TensorBuffer
+from offline_rl_bench.core.sac import SACAgent
 from offline_rl_bench.data.registry import get_task, load_task
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.fsutil import safe_load
@@ -33,14 +36,22 @@ from offline_rl_bench.fsutil import safe_load
 MODES = ("fp32", "bf16", "bf16_everywhere")
 
 
+def bf16_everywhere() -> contextlib.ExitStack:
+    """The TD term back in bf16: ``td_in_fp32`` made a no-op in every module that imported it."""
+    stack = contextlib.ExitStack()
+    for name, mod in list(sys.modules.items()):
+        if name.startswith("offline_rl_bench") and hasattr(mod, "td_in_fp32"):
+            stack.enter_context(mock.patch.object(mod, "td_in_fp32", lambda x: contextlib.nullcontext()))
+    return stack
+
+
 def critic_grads(agent, batch, mode: str) -> dict[str, torch.Tensor]:
     """The critic's gradient of its TD term, of the rest of its loss and of the whole, flattened."""
     out = {}
     params = list(agent.critic.parameters())
-    everywhere = mock.patch("offline_rl_bench.core.sac.td_in_fp32", lambda x: contextlib.nullcontext())
     for part in ("td", "rest", "total"):
         torch.manual_seed(7)  # the same sampled actions in every mode and part
-        with (everywhere if mode == "bf16_everywhere" else contextlib.nullcontext()), \
+        with (bf16_everywhere() if mode == "bf16_everywhere" else contextlib.nullcontext()), \
                 torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode != "fp32"):
             losses, metrics = agent.losses(batch)
         td = metrics["critic/td_loss"]
@@ -58,6 +69,9 @@ def main() -> None:
     for run in args.runs:
         config = json.loads((run / "config.json").read_text())
         cls = get_algo(config["algo"])
+        if not issubclass(cls, SACAgent):
+            raise SystemExit(f"{run}: {config['algo']} is not on the SAC backbone, whose metrics split the critic loss "
+                             f"into its TD term (critic/td_loss) and the rest; this script reads that split")
         cfg = cls.Config(**config["hparams"])
         ds = load_task(get_task(config["task"]), progress=False)
         buf = TensorBuffer(ds, StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states),
