@@ -8,12 +8,10 @@ critic loss, gradients and shifts."""
 
 from __future__ import annotations
 
-import copy
-
 import torch
 import torch.nn.functional as F
 
-from tests.reference_cql import mlp, tanh_gaussian_sample
+from tests.reference_cql import RefSACBase, mlp
 
 
 def repeat(t: torch.Tensor, n: int) -> torch.Tensor:
@@ -49,22 +47,13 @@ def pbrs_shift(kl: torch.Tensor, c: float, u: float = 10.0) -> torch.Tensor:
     return c * F.softplus(kl.clamp(0.0, u))
 
 
-class RefBRS:
+class RefBRS(RefSACBase):
     """The full BRS update (constant b+ and b-), for the benchmark."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], n_ood: int = 10,
                  b_plus: float = 5.0, b_minus: float = -5.0):
-        self.actor = mlp(obs_dim, 2 * act_dim, hidden)
-        self.q1, self.q2 = mlp(obs_dim + act_dim, 1, hidden), mlp(obs_dim + act_dim, 1, hidden)
-        self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
-        self.log_alpha = torch.zeros((), requires_grad=True)
-        self.opt_a = torch.optim.Adam(self.actor.parameters(), 3e-5, foreach=False)
-        self.opt_q = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], 3e-4, foreach=False)
-        self.opt_al = torch.optim.Adam([self.log_alpha], 3e-5, foreach=False)
-        self.n_ood, self.act_dim, self.b_plus, self.b_minus = n_ood, act_dim, b_plus, b_minus
-
-    def sample(self, obs):
-        return tanh_gaussian_sample(self.actor, obs)
+        super().__init__(obs_dim, act_dim, hidden, actor_lr=3e-5, alpha_lr=3e-5)
+        self.n_ood, self.b_plus, self.b_minus = n_ood, b_plus, b_minus
 
     def shifts(self, obs):
         ones = torch.ones(obs.shape[0])
@@ -72,32 +61,13 @@ class RefBRS:
 
     def update(self, b):
         obs, k = b["obs"], self.n_ood
-        bsz = obs.shape[0]
-        b_plus, b_minus = self.shifts(obs)
-        a_pi, lp = self.sample(obs)
-        al = -(self.log_alpha * (lp.detach() - self.act_dim)).mean()
-        self.opt_al.zero_grad()
-        al.backward()
-        self.opt_al.step()
-        alpha = self.log_alpha.exp().detach()
-        x = torch.cat([obs, a_pi], -1)
-        pl = (alpha * lp - torch.min(self.q1(x), self.q2(x)).squeeze(-1)).mean()
-        self.opt_a.zero_grad()
-        pl.backward()
-        self.opt_a.step()
+        b_plus, b_minus = self.shifts(obs)  # from the actor before its step, as the suite's
+        self.actor_and_alpha_step(obs)
+        y = self.target(b)
         with torch.no_grad():
-            na, _ = self.sample(b["next_obs"])
-            xn = torch.cat([b["next_obs"], na], -1)
-            y = b["rew"] + 0.99 * (1 - b["done"]) * torch.min(self.q1_t(xn), self.q2_t(xn)).squeeze(-1)
             ood, _ = self.sample(repeat(obs, k))
-        ql = brs_critic_loss(self.q1, self.q2, obs, b["act"], y, b_plus, b_minus, ood.view(k, bsz, -1))
-        self.opt_q.zero_grad()
-        ql.backward()
-        self.opt_q.step()
-        with torch.no_grad():
-            for t, s in ((self.q1_t, self.q1), (self.q2_t, self.q2)):
-                for pt, ps in zip(t.parameters(), s.parameters(), strict=True):
-                    pt.mul_(0.995).add_(0.005 * ps)
+        self.critic_step(brs_critic_loss(self.q1, self.q2, obs, b["act"], y, b_plus, b_minus,
+                                         ood.view(k, obs.shape[0], -1)))
 
 
 class RefPBRS(RefBRS):

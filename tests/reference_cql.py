@@ -48,25 +48,25 @@ def critic_loss(q1, q2, obs, act, y, sets, alpha: float, temp: float = 1.0):
     return total
 
 
-class RefCQL:
-    """The full update, for the benchmark."""
+class RefSACBase:
+    """What the straightforward CQL, BRS and PBRS share, written as CORL writes it: an actor, two
+    critics and their targets, one plain Adam per part; the temperature step, then the actor
+    step against the critics, the Bellman target, and the Polyak step after the critic's."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], n_actions: int = 10, alpha: float = 10.0):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], actor_lr: float, alpha_lr: float):
         self.actor = mlp(obs_dim, 2 * act_dim, hidden)
         self.q1, self.q2 = mlp(obs_dim + act_dim, 1, hidden), mlp(obs_dim + act_dim, 1, hidden)
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         self.log_alpha = torch.zeros((), requires_grad=True)
-        self.opt_a = torch.optim.Adam(self.actor.parameters(), 3e-5, foreach=False)
+        self.opt_a = torch.optim.Adam(self.actor.parameters(), actor_lr, foreach=False)
         self.opt_q = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], 3e-4, foreach=False)
-        self.opt_al = torch.optim.Adam([self.log_alpha], 3e-4, foreach=False)
-        self.n, self.alpha, self.act_dim = n_actions, alpha, act_dim
+        self.opt_al = torch.optim.Adam([self.log_alpha], alpha_lr, foreach=False)
+        self.act_dim = act_dim
 
     def sample(self, obs):
         return tanh_gaussian_sample(self.actor, obs)
 
-    def update(self, b):
-        obs, n = b["obs"], self.n
-        bsz = obs.shape[0]
+    def actor_and_alpha_step(self, obs) -> None:
         a_pi, lp = self.sample(obs)
         al = -(self.log_alpha * (lp.detach() - self.act_dim)).mean()
         self.opt_al.zero_grad()
@@ -78,21 +78,40 @@ class RefCQL:
         self.opt_a.zero_grad()
         pl.backward()
         self.opt_a.step()
+
+    @torch.no_grad()
+    def target(self, b) -> torch.Tensor:
+        na, _ = self.sample(b["next_obs"])
+        xn = torch.cat([b["next_obs"], na], -1)
+        return b["rew"] + 0.99 * (1 - b["done"]) * torch.min(self.q1_t(xn), self.q2_t(xn)).squeeze(-1)
+
+    def critic_step(self, loss) -> None:
+        self.opt_q.zero_grad()
+        loss.backward()
+        self.opt_q.step()
         with torch.no_grad():
-            na, _ = self.sample(b["next_obs"])
-            xn = torch.cat([b["next_obs"], na], -1)
-            y = b["rew"] + 0.99 * (1 - b["done"]) * torch.min(self.q1_t(xn), self.q2_t(xn)).squeeze(-1)
+            for t, s in ((self.q1_t, self.q1), (self.q2_t, self.q2)):
+                for pt, ps in zip(t.parameters(), s.parameters(), strict=True):
+                    pt.mul_(0.995).add_(0.005 * ps)
+
+
+class RefCQL(RefSACBase):
+    """The full update, for the benchmark."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], n_actions: int = 10, alpha: float = 10.0):
+        super().__init__(obs_dim, act_dim, hidden, actor_lr=3e-5, alpha_lr=3e-4)
+        self.n, self.alpha = n_actions, alpha
+
+    def update(self, b):
+        obs, n = b["obs"], self.n
+        bsz = obs.shape[0]
+        self.actor_and_alpha_step(obs)
+        y = self.target(b)
+        with torch.no_grad():
             rep = lambda t: t.unsqueeze(0).expand(n, *t.shape).reshape(n * bsz, -1)  # noqa: E731
             uni = torch.rand(n, bsz, self.act_dim) * 2 - 1
             cur, cur_lp = self.sample(rep(obs))
             nxt, nxt_lp = self.sample(rep(b["next_obs"]))
             sets = [(uni, torch.full((n, bsz), self.act_dim * math.log(0.5))),
                     (cur.view(n, bsz, -1), cur_lp.view(n, bsz)), (nxt.view(n, bsz, -1), nxt_lp.view(n, bsz))]
-        ql = critic_loss(self.q1, self.q2, obs, b["act"], y, sets, self.alpha)
-        self.opt_q.zero_grad()
-        ql.backward()
-        self.opt_q.step()
-        with torch.no_grad():
-            for t, s in ((self.q1_t, self.q1), (self.q2_t, self.q2)):
-                for pt, ps in zip(t.parameters(), s.parameters(), strict=True):
-                    pt.mul_(0.995).add_(0.005 * ps)
+        self.critic_step(critic_loss(self.q1, self.q2, obs, b["act"], y, sets, self.alpha))
