@@ -48,6 +48,10 @@ def _score_axes(ax, title: str) -> None:
     ax.legend(fontsize=8)
 
 
+def _flag(values: set) -> str:
+    return "mixed" if len(values) > 1 else ("yes" if values.pop() else "no")
+
+
 def seeds_report(algo: str, bf16_root: Path, task: str = "hopper-medium-replica") -> int:
     """bf16 against fp32 over whole cpu-preset runs of several seeds (see the module docstring).
     ``bf16_root``: the bf16 runs (``reports/precision/<name>/runs``); the report is
@@ -98,10 +102,12 @@ def seeds_report(algo: str, bf16_root: Path, task: str = "hopper-medium-replica"
              "Made by `python tests/benchmarks/precision_curves.py --seeds --algo " + algo
              + ("" if name == "cpu-bf16" else f" --bf16-runs {bf16_root}") + "` from the runs in "
              f"`{bf16_root}` (bf16) and `reports/cpu-hopper/runs` (fp32): the same preset, "
-             "steps, settings and seeds; only `--precision` differs. Final score: the mean of the last 10 "
+             "steps, settings and seeds; `--precision` differs (and `--compile` where said below). Final score: the mean of the last 10 "
              "evaluations. Update rates: the last main-phase train record's `update_steps_per_s` (one torch "
              "thread, 2-4 runs sharing the 2 cores, so they compare loosely).", "",
-             f"bf16 here: {detail}.", "",
+             f"bf16 here: {detail}. `--compile` (the same arithmetic, fused kernels): bf16 runs "
+             f"{_flag({r.config.get('compile', False) for r in bf16.values()})}, fp32 runs "
+             f"{_flag({r.config.get('compile', False) for r in fp32.values()})}.", "",
              "| precision | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std | update steps/s (mean) |",
              "|---" * (len(seeds) + 3) + "|"]
     for p in ("fp32", "bf16"):
