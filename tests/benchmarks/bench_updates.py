@@ -212,6 +212,7 @@ CASES = {
     "brs_suite_bf16": (lambda: bf16(lambda: main_phase_agent("brs")), 30),
     "cql_suite_bf16_compiled": (lambda: bf16(lambda: compiled("cql")), 30),
     "pbrs_suite_bf16_compiled": (lambda: bf16(lambda: compiled("pbrs")), 30),
+    "brs_suite_bf16_compiled": (lambda: bf16(lambda: compiled("brs")), 30),
     "pbrs_suite_bf16": (lambda: bf16(lambda: main_phase_agent("pbrs")), 30),
     **{f"algo_{a}": ((lambda a=a: main_phase_agent(a)), 30 if a in ("cql", "brs", "pbrs", "sacn", "edac") else 200)
        for a in ("bc", "td3bc", "iql", "td3cvae", "cql", "brs", "pbrs", "rebrac", "sacn", "edac", "mopo")},
@@ -245,6 +246,7 @@ PAIRS = {"sac": ("sac_suite", "sac_reference", 400), "td3bc": ("td3bc_suite", "t
          "brs_bf16": ("brs_suite_bf16", "brs_reference", 25), "pbrs_bf16": ("pbrs_suite_bf16", "pbrs_reference", 25),
          "cql_bf16_compiled": ("cql_suite_bf16_compiled", "cql_reference", 25),
          "pbrs_bf16_compiled": ("pbrs_suite_bf16_compiled", "pbrs_reference", 25),
+         "brs_bf16_compiled": ("brs_suite_bf16_compiled", "brs_reference", 25),
          "td3bc_compiled": ("td3bc_suite_compiled", "td3bc_reference", 400),
          "cql_compiled": ("cql_suite_compiled", "cql_reference", 25),
          # --vectorize-seeds: 4 seeds as one stack against the same 4 seeds updated one by one
