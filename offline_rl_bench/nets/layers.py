@@ -40,7 +40,8 @@ def mc_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
 
     The keep decisions come from 16-bit slices of 64-bit random integers, four per draw:
     ``nn.functional.dropout`` draws one random number per element, which on a CPU took a third
-    of a UWAC update (its critics run 5 x 3 dropout passes per target). DEVIATION: the keep
+    of a UWAC update's profile (its critics run 5 x 3 dropout passes per target); the whole
+    cpu-preset update runs 1.18x faster this way (quiet, interleaved). DEVIATION: the keep
     probability is rounded to a multiple of 2^-16 (p = 0.1 keeps 0.899994 of the elements); the
     scale is 1 / (that probability), so E[output] = x still holds exactly."""
     n = x.numel()
