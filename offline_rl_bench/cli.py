@@ -14,6 +14,7 @@ from pathlib import Path
 
 from offline_rl_bench.errors import BenchError, ConfigError
 from offline_rl_bench.paths import ALGORITHMS_DIR
+from offline_rl_bench.records import PRECISIONS
 
 
 def cmd_run(args) -> int:
@@ -417,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--eval-episodes", type=int, help="episodes per evaluation (overrides the preset)")
     r.add_argument("--log-every", type=int, help="write a train record every N steps")
     r.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
-    r.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
+    r.add_argument("--precision", default="fp32", choices=list(PRECISIONS),
                    help="fp32 (default), or bf16: updates under bfloat16 autocast; output layers, losses, Adam "
                         "and the TD term (Bellman targets, Q of dataset actions) in fp32 (see README, Precision)")
     r.add_argument("--compile", action="store_true",
@@ -461,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--eval-episodes", type=int, help="episodes per evaluation (overrides the preset)")
     sw.add_argument("--log-every", type=int, help="write a train record every N steps")
     sw.add_argument("--device", help="cpu or cuda (default: cpu)")
-    sw.add_argument("--precision", choices=["fp32", "bf16"], help="fp32 (default) or bf16")
+    sw.add_argument("--precision", choices=list(PRECISIONS), help="fp32 (default) or bf16")
     sw.add_argument("--compile", action="store_true", help="torch.compile the networks of every cell")
     sw.add_argument("--logger", help="record sinks: jsonl (always), tensorboard, wandb")
     sw.add_argument("--clip-actions", action="store_true", help="clip dataset actions into the env's action space")

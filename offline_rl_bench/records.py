@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval.scores import final_score
 
 
@@ -103,6 +104,12 @@ PRECISIONS = {
 #    Precision, lists what stays bf16: PBRS's shift b(s), MOPO's model rollouts)
 #: The bf16 of runs made before the TD term moved to float32 (their config.json has no detail).
 BF16_EVERYWHERE = "bfloat16 autocast for every hidden layer, the TD term's included (before precision_detail was recorded)"
+
+
+def check_precision(name: str) -> None:
+    """Refuse a ``--precision`` that is not one of :data:`PRECISIONS`."""
+    if name not in PRECISIONS:
+        raise ConfigError(f"--precision {name}: choose {' or '.join(PRECISIONS)}")
 
 
 def recorded_precision(config: dict) -> dict:

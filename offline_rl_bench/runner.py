@@ -44,6 +44,7 @@ from offline_rl_bench.loggers import Loggers
 from offline_rl_bench.records import (
     PRECISIONS,
     DamagedRecords,
+    check_precision,
     config_differences,
     dumps,
     folder_result,
@@ -60,7 +61,6 @@ HIST_SAMPLES = 256
 #: Fields of config.json that must match for a folder to be resumed (steps may grow).
 _MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
                "eval_seed", "precision", "precision_detail")
-
 
 
 @dataclass
@@ -115,6 +115,7 @@ def dataset_provenance(ds: Dataset) -> dict:
 
 class Run:
     def __init__(self, spec: RunSpec, provenance: dict | None = None):
+        check_precision(spec.precision)  # before anything is read or written
         self.spec = spec
         self._noise_gen: torch.Generator | None = None  # a stack seed's own (noise_generator)
         self.compiled = False
@@ -145,7 +146,7 @@ class Run:
             "preset": spec.preset,
             "eval_seed": run_eval_seed(spec.seed),
             "precision": spec.precision,
-            "precision_detail": PRECISIONS.get(spec.precision, ""),
+            "precision_detail": PRECISIONS[spec.precision],
             "compile": spec.compile,
             "run_id": f"{spec.task}/{spec.label.replace(' ', '-').replace('=', '') if spec.label else spec.algo}/seed{spec.seed}",
             "loggers": list(spec.loggers),
@@ -329,8 +330,6 @@ class Run:
                         Loggers(list(spec.loggers), self.out, self.config["run_id"], self.config,
                                 agent.num_updates if agent.num_updates else None))
         clock, n0 = self.clock or Clock(), agent.num_updates
-        if spec.precision not in PRECISIONS:
-            raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
         try:
             while agent.num_updates < total:
                 metrics = yield buffer.sample(cfg.batch_size)

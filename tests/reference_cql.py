@@ -20,6 +20,17 @@ def mlp(i: int, o: int, hidden: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers, nn.Linear(d, o))
 
 
+def copy_member(ens_critic, member: int, hidden: list[int]) -> nn.Sequential:
+    """One member of the suite's ``EnsembleCritic`` as a separate ``nn.Sequential`` critic."""
+    q = mlp(ens_critic.net.layers[0].in_dim, 1, hidden)
+    linears = [m for m in q if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for lin, layer in zip(linears, ens_critic.net.layers, strict=True):
+            lin.weight.copy_(layer.weight[member].T)
+            lin.bias.copy_(layer.bias[member, 0])
+    return q
+
+
 def tanh_gaussian_sample(actor: nn.Module, obs: torch.Tensor):
     """a = tanh(u), u ~ N(mean, std) from an MLP emitting (mean, log_std); with log pi(a|s)."""
     mean, log_std = actor(obs).chunk(2, -1)
@@ -46,6 +57,14 @@ def critic_loss(q1, q2, obs, act, y, sets, alpha: float, temp: float = 1.0):
         lse = temp * torch.logsumexp(torch.cat(cat, 0) / temp, dim=0)
         total = total + td + alpha * (lse.mean() - q_data.mean())
     return total
+
+
+@torch.no_grad()
+def polyak(*pairs, tau: float = 0.005) -> None:
+    """target <- (1 - tau) target + tau source, parameter by parameter, for each (target, source)."""
+    for target, source in pairs:
+        for pt, ps in zip(target.parameters(), source.parameters(), strict=True):
+            pt.mul_(1 - tau).add_(tau * ps)
 
 
 class RefSACBase:
@@ -89,10 +108,7 @@ class RefSACBase:
         self.opt_q.zero_grad()
         loss.backward()
         self.opt_q.step()
-        with torch.no_grad():
-            for t, s in ((self.q1_t, self.q1), (self.q2_t, self.q2)):
-                for pt, ps in zip(t.parameters(), s.parameters(), strict=True):
-                    pt.mul_(0.995).add_(0.005 * ps)
+        polyak((self.q1_t, self.q1), (self.q2_t, self.q2))
 
 
 class RefCQL(RefSACBase):

@@ -11,8 +11,7 @@ from offline_rl_bench.core.config import resolve
 from offline_rl_bench.core.sac import SACAgent
 from tests.conftest import ACT, OBS
 from tests.reference_brs import brs_critic_loss, gaussian_log_prob, pbrs_shift
-from tests.reference_cql import mlp
-from tests.test_cql import _copy_member
+from tests.reference_cql import copy_member, mlp
 
 HIDDEN, B, K = [32, 32, 32], 16, 4
 
@@ -54,7 +53,7 @@ def test_batched_brs_matches_one_forward_per_critic(monkeypatch, shift):
     b_plus, b_minus, _ = agent.shift(batch)
     losses, metrics = agent.losses(batch)
     suite = losses["critic"]
-    q1, q2 = _copy_member(agent.critic, 0, HIDDEN), _copy_member(agent.critic, 1, HIDDEN)
+    q1, q2 = copy_member(agent.critic, 0, HIDDEN), copy_member(agent.critic, 1, HIDDEN)
     ref = brs_critic_loss(q1, q2, batch["obs"], batch["act"], y, b_plus, b_minus, ood)
     torch.testing.assert_close(suite, ref, rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(metrics["q/target_mean"], (y + b_plus).mean())

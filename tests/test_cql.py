@@ -10,17 +10,7 @@ import offline_rl_bench.algos.cql as cql_mod
 from offline_rl_bench.algos.cql import CQL, CQLConfig
 from offline_rl_bench.core.config import resolve
 from tests.conftest import ACT, OBS
-from tests.reference_cql import critic_loss, mlp
-
-
-def _copy_member(ens_critic, member: int, hidden) -> torch.nn.Sequential:
-    q = mlp(OBS + ACT, 1, hidden)
-    linears = [m for m in q if isinstance(m, torch.nn.Linear)]
-    with torch.no_grad():
-        for lin, layer in zip(linears, ens_critic.net.layers, strict=True):
-            lin.weight.copy_(layer.weight[member].T)
-            lin.bias.copy_(layer.bias[member, 0])
-    return q
+from tests.reference_cql import copy_member, critic_loss
 
 
 @pytest.mark.parametrize("lagrange", [False, True])
@@ -41,7 +31,7 @@ def test_batched_cql_matches_one_forward_per_action_set(monkeypatch, lagrange):
     td = ((q_data - y) ** 2).mean(-1).sum()
     extra, _ = agent.critic_regulariser(batch, {}, q_data)
     suite = td + extra["critic"]
-    q1, q2 = _copy_member(agent.critic, 0, hidden), _copy_member(agent.critic, 1, hidden)
+    q1, q2 = copy_member(agent.critic, 0, hidden), copy_member(agent.critic, 1, hidden)
     # The Lagrange penalty is alpha alpha' (gap - tau) per critic; log alpha' starts at 1.0 (CORL's
     # Scalar(1.0)), so alpha' = e at the first step.
     ap = math.e if lagrange else 1.0

@@ -37,6 +37,7 @@ from offline_rl_bench.loggers import parse_loggers
 from offline_rl_bench.paths import ALGORITHMS_DIR
 from offline_rl_bench.records import (
     PRECISIONS,
+    check_precision,
     config_differences,
     folder_result,
     read_records,
@@ -295,8 +296,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
             raise ConfigError(f"--{key.replace('_', '-')} {v!r}: must be an integer >= 1")
         return v
 
-    if spec.precision not in ("fp32", "bf16"):
-        raise ConfigError(f"--precision {spec.precision}: choose fp32 or bf16")
+    check_precision(spec.precision)
     try:
         torch.device(spec.device)
     except (RuntimeError, TypeError) as e:
@@ -354,7 +354,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
                             *(x for item in sets for x in ("--set", item))]
                     expected = {"algo": algo, "task": task, "seed": seed, "eval_every": protocol.eval_every,
                                 "eval_episodes": protocol.eval_episodes, "precision": spec.precision,
-                                "precision_detail": PRECISIONS.get(spec.precision, ""),
+                                "precision_detail": PRECISIONS[spec.precision],
                                 "env_id": env_id, "eval_seed": run_eval_seed(seed),
                                 "hparams": json.loads(json.dumps(dataclasses.asdict(cfg))), "steps": protocol.steps}
                     cells.append(Cell(seen[out], argv, out, log, task=task, algo=algo, label=label, seed=seed,

@@ -23,7 +23,7 @@ from tests.benchmarks._results import RESULTS
 from tests.benchmarks.conftest import record
 from tests.conftest import tiny_buffer
 from tests.reference_brs import RefBRS, RefPBRS
-from tests.reference_cql import RefCQL, tanh_gaussian_sample
+from tests.reference_cql import RefCQL, polyak, tanh_gaussian_sample
 
 OBS, ACT, B, H = 17, 6, 256, 256  # walker2d / halfcheetah sizes, paper nets
 
@@ -84,10 +84,7 @@ class RefSAC:
         self.opt_al.zero_grad()
         tl.backward()
         self.opt_al.step()
-        with torch.no_grad():
-            for t, s in ((self.q1_t, self.q1), (self.q2_t, self.q2)):
-                for pt, ps in zip(t.parameters(), s.parameters(), strict=True):
-                    pt.mul_(0.995).add_(0.005 * ps)
+        polyak((self.q1_t, self.q1), (self.q2_t, self.q2))
 
 
 class RefTD3BC:
@@ -122,10 +119,7 @@ class RefTD3BC:
             self.opt_a.zero_grad()
             al.backward()
             self.opt_a.step()
-            with torch.no_grad():
-                for t, s in ((self.q1_t, self.q1), (self.q2_t, self.q2), (self.actor_t, self.actor)):
-                    for pt, ps in zip(t.parameters(), s.parameters(), strict=True):
-                        pt.mul_(0.995).add_(0.005 * ps)
+            polyak((self.q1_t, self.q1), (self.q2_t, self.q2), (self.actor_t, self.actor))
 
 
 def count_flops(fn, steps: int = 2) -> float:
@@ -135,28 +129,34 @@ def count_flops(fn, steps: int = 2) -> float:
     return fc.get_total_flops() / steps
 
 
-def main_phase_agent(name):
-    """The suite's agent with any pretraining phase and BC warm-up skipped, so the steady main
-    update is timed (MOPO: with its model buffer filled by the first update's rollout, which the
-    warm-up runs)."""
+def data_agent(name):
+    """The suite's agent with a dataset attached, as the runner gives it (MOPO's model data)."""
     agent = suite_agent(name)
     agent.attach_data(tiny_buffer(n=5000, obs_dim=OBS, act_dim=ACT))
+    return agent
+
+
+def steady_agent(name):
+    """:func:`data_agent` with any pretraining phase and BC warm-up skipped, so that the steady
+    main update is timed (MOPO: with its model buffer filled by the first update's rollout,
+    which the warm-up runs)."""
+    agent = data_agent(name)
     agent.num_updates = agent.cfg.pretrain_steps + getattr(agent.cfg, "bc_warmup_steps", 0)
-    return agent.update
+    return agent
+
+
+def main_phase_agent(name):
+    return steady_agent(name).update
 
 
 def pretrain_agent(name):
     """The pretraining phase's update (MOPO's 7 dynamics models)."""
-    agent = suite_agent(name)
-    agent.attach_data(tiny_buffer(n=5000, obs_dim=OBS, act_dim=ACT))
-    return agent.update
+    return data_agent(name).update
 
 
 def compiled(name):
-    """The suite's update with ``--compile`` (every network through torch.compile), main phase."""
-    agent = suite_agent(name)
-    agent.attach_data(tiny_buffer(n=5000, obs_dim=OBS, act_dim=ACT))
-    agent.num_updates = agent.cfg.pretrain_steps + getattr(agent.cfg, "bc_warmup_steps", 0)
+    """The suite's steady update with ``--compile`` (every network through torch.compile)."""
+    agent = steady_agent(name)
     agent.compile_networks(torch.device("cpu"))
     return agent.update
 
