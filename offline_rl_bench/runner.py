@@ -330,10 +330,16 @@ class Run:
                         Loggers(list(spec.loggers), self.out, self.config["run_id"], self.config,
                                 agent.num_updates if agent.num_updates else None))
         clock, n0 = self.clock or Clock(), agent.num_updates
+        # Every update's losses are checked for non-finite values without a host sync: a flag per
+        # loss, accumulated on the device and read at records and evaluations. An inf loss
+        # at an update between two records (its Adam state then holds inf, and the weights it
+        # touches stop moving) ends the run as diverged as surely as one at a record.
+        watch = FiniteWatch()
         try:
             while agent.num_updates < total:
                 metrics = yield buffer.sample(cfg.batch_size)
                 n = agent.num_updates
+                watch.add(metrics, n)
                 main_step = n - cfg.pretrain_steps
                 pre = main_step <= 0
                 if n % p.log_every == 0 or (pre and main_step == 0) or n == total:  # always a record at the end
@@ -354,6 +360,8 @@ class Run:
                     bad = [k for k, v in values.items() if not math.isfinite(v)]
                     if bad:
                         return self._diverged(log, n, main_step, f"{bad[0]} = {values[bad[0]]} at update {n:,}")
+                    if (reason := watch.check()) is not None:
+                        return self._diverged(log, n, main_step, reason)
                 if pre and (main_step == 0 or n % p.eval_every == 0):  # a long pretraining resumes too
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
@@ -367,9 +375,8 @@ class Run:
                     if not math.isfinite(ev["return_mean"]):
                         return self._diverged(log, n, main_step, f"evaluation return {ev['return_mean']} at step "
                                                                  f"{main_step:,}")
-                    bad = [k for k, v in metrics.items() if not math.isfinite(float(v))]  # between train records
-                    if bad:
-                        return self._diverged(log, n, main_step, f"{bad[0]} = {float(metrics[bad[0]])} at update {n:,}")
+                    if (reason := watch.check()) is not None:  # at any update since the last check
+                        return self._diverged(log, n, main_step, reason)
                     scores.append(_shown_score(ev))
                     self._checkpoint(agent, buffer, main_step)
                     clock.other_s += time.perf_counter() - te
@@ -386,7 +393,7 @@ class Run:
 
     def _diverged(self, log, update: int, main_step: int, reason: str) -> dict:
         """End the run: a status record, ``status: diverged`` in config.json, and a result that says so.
-        (Losses are checked at every train record and every evaluation.)"""
+        (Every update's metrics are checked, read at every train record and every evaluation.)"""
         log.write({"type": "status", "step": max(main_step, 0), "update": update, "status": "diverged",
                    "reason": reason})
         self.config.update(status="diverged", status_reason=reason)
@@ -615,6 +622,41 @@ class FolderLock:
         fcntl.flock(self.f, fcntl.LOCK_UN)
         self.f.close()
         return False
+
+
+class FiniteWatch:
+    """Whether any update's losses were non-finite, kept as one boolean per loss on the metrics'
+    device (a few small ops an update, no host sync) and read at :meth:`check`. A non-finite value
+    anywhere in an update reaches its losses, so the metrics named ``*loss*`` are the ones watched
+    (all metrics if none is)."""
+
+    def __init__(self):
+        self.keys: list[str] | None = None
+        self.bad: torch.Tensor | None = None
+        self.since = self.last = 0
+        self.pending: str | None = None  # found when the watched keys changed (pretraining -> main)
+
+    def add(self, metrics: dict, update: int) -> None:
+        keys = [k for k in metrics if "loss" in k] or list(metrics)
+        if keys != self.keys:
+            if self.pending is None:
+                self.pending = self.check()
+            self.keys, self.since = keys, self.last
+            self.bad = torch.zeros(len(keys), dtype=torch.bool, device=metrics[keys[0]].device)
+        self.bad |= ~torch.isfinite(torch.stack([metrics[k].float() for k in keys]))
+        self.last = update
+
+    def check(self) -> str | None:
+        """None if every watched value was finite at every update since the last check; else why not."""
+        if self.pending is not None:
+            return self.pending
+        if self.bad is None:
+            return None
+        hit = self.bad.nonzero().flatten().tolist()  # the host sync
+        if hit:
+            return f"{self.keys[hit[0]]} was not finite at an update between {self.since + 1:,} and {self.last:,}"
+        self.since = self.last
+        return None
 
 
 def _shown_score(rec: dict) -> float:

@@ -285,6 +285,22 @@ def test_divergence_found_at_an_evaluation_ends_as_diverged_not_a_traceback(tmp_
     assert json.loads((_folder(runs) / "config.json").read_text())["status"] == "diverged"
 
 
+def test_an_inf_loss_between_train_records_ends_the_run_as_diverged(tmp_path, capsys):
+    """One reward of 1e30 makes the critic loss inf at the updates that sample its row; with
+    train records only every 150 updates, none need fall on one (a hostile user's find: the run
+    ended "ok" with inf in the critic's Adam state). Every update's losses are watched."""
+    arrays = synthetic_arrays(n=400)
+    arrays["rewards"][10] = 1e30
+    path = write_h5(tmp_path / "hopper_tiny-v2.hdf5", arrays)
+    runs = tmp_path / "runs"
+    argv = ["run", "--algo", "td3bc", "--dataset", str(path), "--steps", "200", "--eval-every", "100",
+            "--eval-episodes", "1", "--log-every", "150", "--runs-dir", str(runs), "--no-progress", *TINY]
+    assert main(argv) == 3
+    assert "diverged" in capsys.readouterr().err
+    cfg = json.loads((_folder(runs, "td3bc") / "config.json").read_text())
+    assert cfg["status"] == "diverged" and "critic/" in cfg["status_reason"], cfg.get("status_reason")
+
+
 def test_a_diverged_folder_is_reported_and_the_rest_of_the_grid_runs(tmp_path, data, capsys):
     runs = tmp_path / "runs"
     bad = _argv(data, runs, 400, "td3bc", "--set", "actor_lr=1e6", "--set", "critic_lr=1e6")
