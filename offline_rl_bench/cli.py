@@ -20,7 +20,15 @@ from offline_rl_bench.records import PRECISIONS
 def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
     from offline_rl_bench.core.config import resolve
-    from offline_rl_bench.data.registry import dataset_label, default_task, get_task, load_path
+    from offline_rl_bench.data.registry import (
+        all_tasks,
+        dataset_label,
+        default_task,
+        env_families,
+        family_of,
+        get_task,
+        load_path,
+    )
     from offline_rl_bench.loggers import parse_loggers
     from offline_rl_bench.progress import console, run_progress
     from offline_rl_bench.replicas import load_task
@@ -56,16 +64,35 @@ def cmd_run(args) -> int:
     loggers = parse_loggers(args.logger)
     if args.task:
         check_name(args.task, "--task")
+    budget = preset.get("overrides", {})
+    variants = sweep_variants(args.sweep, algos, overrides)
+
+    def check_settings(task_name: str) -> None:
+        for a, _label, over in variants:  # every variant's settings checked before anything runs
+            layers = [(f"preset {args.preset}", budget.get(a, {}))] if budget.get(a) else []
+            resolve(get_algo(a).Config, a, task_name, over, layers=layers)
+
+    # --set values checked before a dataset is read (or a replica made, which takes minutes)
+    check_settings(args.task or (Path(args.dataset).name if args.dataset else default_task()))
     if args.dataset:
         ds, env_id = load_path(args.dataset, args.env, clip_actions=args.clip_actions)
         if args.task:
             task_name, task_why = args.task, "--task"
+            known = {t.id: t for t in all_tasks()}.get(args.task)
+            if known is not None and family_of(env_id) != known.env:
+                raise ConfigError(f"--task {args.task} is a registry task on {known.gym_id}, but {args.dataset} is "
+                                  f"{env_id} data: its results would be filed, normalised and compared as "
+                                  f"{args.task}'s. Leave --task out (the file's name is used) or give a name "
+                                  f"that is not a registry task's")
         else:
             task_name, task_why = dataset_label(ds, args.dataset)
             check_name(task_name, "the dataset's name")
         ds.meta["task_from"] = task_why
     else:
         task = get_task(args.task or default_task())
+        if args.env and family_of(env_families().get(args.env, args.env)) != task.env:
+            raise ConfigError(f"--env {args.env} does not fit --task {task.id}, whose env is {task.gym_id} "
+                              f"(--env is for --dataset files)")
         ds = load_task(task, progress=not args.no_progress, clip_actions=args.clip_actions)
         env_id, task_name = task.gym_id, task.id
     console.print(f"[bold]dataset[/] {ds.source} ({ds.kind}, {len(ds):,} transitions, env {env_id}); "
@@ -76,11 +103,7 @@ def cmd_run(args) -> int:
     if ds.meta.get("dropped_transitions"):
         console.print(f"  the file has no next_observations: {ds.meta['dropped_transitions']} timeout "
                       f"transitions without a successor state were dropped")
-    budget = preset.get("overrides", {})
-    variants = sweep_variants(args.sweep, algos, overrides)
-    for a, _label, over in variants:  # every variant's settings checked before anything runs
-        layers = [(f"preset {args.preset}", budget.get(a, {}))] if budget.get(a) else []
-        resolve(get_algo(a).Config, a, task_name, over, layers=layers)
+    check_settings(task_name)  # again, under the task's own name (its per-task table)
     if args.vectorize_seeds:
         from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, check_vectorizable
 
@@ -249,7 +272,7 @@ def cmd_list(args) -> int:
 
 def cmd_data_random(args) -> int:
     from offline_rl_bench.data.registry import env_families
-    from offline_rl_bench.replicas.generate import make_random
+    from offline_rl_bench.replicas.generate import D4RL_SIZE, make_random
 
     env_id = env_families().get(args.env, args.env)
     if args.out:
@@ -259,6 +282,12 @@ def cmd_data_random(args) -> int:
         if family is None:
             raise ConfigError(f"--env {args.env}: give --out for an env outside the registry")
         path = _replica_path(family, "random", "v4")
+        if (args.size, args.seed) != (D4RL_SIZE, 0):  # the task's file is the registry's recipe, nothing else
+            raise ConfigError(f"--size {args.size:,} --seed {args.seed}: not the recipe of task "
+                              f"{family}-random-replica (1,000,000 transitions, seed 0), whose file is the default "
+                              f"output; give --out for another dataset")
+    if path.exists() and not args.force:
+        raise ConfigError(f"{path}: exists (runs record its sha256); remove it first, or pass --force to replace it")
     make_random(env_id, path, size=args.size, seed=args.seed, progress=not args.no_progress)
     print(path)
     return 0
@@ -508,7 +537,9 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--env", default="hopper", help="env family or gymnasium id (default: hopper)")
     dr.add_argument("--size", type=int, default=1_000_000, help="transitions (default: 1M, as D4RL)")
     dr.add_argument("--seed", type=int, default=0)
-    dr.add_argument("--out", help="output file (default: the replica task's cache path)")
+    dr.add_argument("--out", help="output file (default: the replica task's cache path; other --size or --seed "
+                                  "need --out)")
+    dr.add_argument("--force", action="store_true", help="replace an existing output file")
     dr.add_argument("--no-progress", action="store_true")
     dr.set_defaults(func=cmd_data_random)
 

@@ -272,10 +272,12 @@ class Run:
         if self.ckpt_path.exists():
             ckpt = safe_load(self.ckpt_path)
             try:
+                if not isinstance(ckpt, dict):
+                    raise TypeError(f"it holds a {type(ckpt).__name__}, not a checkpoint's dict")
                 agent.load_full_state(ckpt["agent"])
                 buffer.generator.set_state(ckpt["buffer_rng"])
                 torch.set_rng_state(ckpt["torch_rng"])
-            except (KeyError, RuntimeError, ValueError, TypeError) as e:
+            except (KeyError, IndexError, RuntimeError, ValueError, TypeError, AttributeError) as e:
                 raise RunError(f"{self.ckpt_path}: does not hold this run's state ({str(e).splitlines()[0]}). "
                                f"Use --restart to move the folder aside and start again.") from None
             if self.device.type == "cuda" and ckpt.get("cuda_rng") is not None:

@@ -49,6 +49,19 @@ def test_bench_data_random_cli(tmp_path, capsys):
     out = tmp_path / "w.hdf5"
     assert main(["data", "random", "--env", "walker2d", "--size", "500", "--out", str(out), "--no-progress"]) == 0
     assert read_d4rl(out).env_id == "Walker2d-v4"
+    before = out.read_bytes()
+    assert main(["data", "random", "--env", "walker2d", "--size", "400", "--out", str(out), "--no-progress"]) == 2
+    assert "exists" in capsys.readouterr().err and out.read_bytes() == before  # never replaced unasked
+    assert main(["data", "random", "--env", "walker2d", "--size", "400", "--out", str(out), "--no-progress",
+                 "--force"]) == 0
+    assert len(read_d4rl(out)) == 400
+
+
+def test_bench_data_random_keeps_the_task_file_to_its_recipe(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("OFFLINE_RL_BENCH_CACHE", str(tmp_path / "cache"))
+    assert main(["data", "random", "--env", "hopper", "--size", "2000", "--no-progress"]) == 2
+    assert "give --out" in capsys.readouterr().err
+    assert not (tmp_path / "cache" / "replicas").exists() or not any((tmp_path / "cache" / "replicas").iterdir())
 
 
 def test_evaluation_uses_fixed_seeds():

@@ -47,6 +47,8 @@ def test_a_second_writer_is_refused_and_changes_nothing(tmp_path, data, capsys):
     ("config_deleted", "checkpoint.pt without config.json"),
     ("config_not_json", "config.json: damaged"),
     ("checkpoint_cut", "cannot be read as a checkpoint"),
+    ("checkpoint_text", "cannot be read as a checkpoint"),
+    ("checkpoint_tensor", "does not hold this run's state (it holds a Tensor"),
     ("metrics_lost", "has no evaluation record at step 200"),
 ])
 def test_damaged_state_is_refused_with_the_file_named(tmp_path, data, capsys, damage, message):
@@ -70,6 +72,12 @@ def test_damaged_state_is_refused_with_the_file_named(tmp_path, data, capsys, da
     elif damage == "checkpoint_cut":
         ck = f / "checkpoint.pt"
         ck.write_bytes(ck.read_bytes()[: 2000])
+    elif damage == "checkpoint_text":
+        (f / "checkpoint.pt").write_text("not a checkpoint\n")
+    elif damage == "checkpoint_tensor":
+        import torch
+
+        torch.save(torch.zeros(3), f / "checkpoint.pt")
     elif damage == "metrics_lost":
         metrics.write_text("\n".join(lines[:3]) + "\n")
     before = _snapshot(f)
@@ -366,3 +374,34 @@ def test_a_folder_from_before_precision_detail_resumes_only_under_the_same_schem
         err = capsys.readouterr().err
         assert "precision_detail" in err and "before precision_detail was recorded" in err
         assert _snapshot(_folder(runs, "td3bc")) == before
+
+
+def test_a_registry_task_name_is_refused_for_another_envs_data(tmp_path, capsys):
+    """--task hopper-medium-v2 on walker2d data would file, normalise and compare walker2d
+    results as hopper-medium-v2's (hostile tryout); --env that contradicts --task is refused too."""
+    path = write_h5(tmp_path / "w.hdf5", synthetic_arrays(n=400, obs_dim=17, act_dim=6))
+    runs = tmp_path / "runs"
+    argv = ["run", "--algo", "bc", "--dataset", str(path), "--env", "walker2d", "--steps", "100",
+            "--eval-every", "100", "--eval-episodes", "1", "--runs-dir", str(runs), "--no-progress", *TINY]
+    assert main([*argv, "--task", "hopper-medium-v2"]) == 2
+    err = capsys.readouterr().err
+    assert "registry task on Hopper-v4" in err and "Walker2d-v4 data" in err
+    assert not runs.exists()
+    assert main(["run", "--algo", "bc", "--task", "hopper-medium-replica", "--env", "walker2d",
+                 "--runs-dir", str(runs), "--no-progress"]) == 2
+    assert "does not fit --task hopper-medium-replica" in capsys.readouterr().err
+    assert not runs.exists()
+
+
+def test_set_values_are_checked_before_a_dataset_is_read_or_made(tmp_path, monkeypatch, capsys):
+    """A typo'd --set value on a task whose replica is not made yet used to start the
+    minutes-long generation first (hostile tryout)."""
+    import offline_rl_bench.replicas as replicas
+
+    def no_data(*a, **k):
+        raise AssertionError("the dataset was read before --set was checked")
+
+    monkeypatch.setattr(replicas, "load_task", no_data)
+    assert main(["run", "--algo", "cql", "--task", "hopper-medium-replica", "--set", "cql_alpha=abc",
+                 "--runs-dir", str(tmp_path / "runs"), "--no-progress"]) == 2
+    assert "cql_alpha" in capsys.readouterr().err
