@@ -47,10 +47,27 @@ def test_without_next_observations_derives_them_and_drops_only_timeout_transitio
 def test_write_then_read_roundtrip_keeps_env_and_kind(tmp_path):
     arrays = synthetic_arrays()
     write_d4rl(tmp_path / "r.hdf5", arrays, infos={"qpos": np.zeros((300, 6))},
-               attrs={"env_id": "Hopper-v4", "dataset_kind": "replica"})
+               attrs={"env_id": "Hopper-v4", "dataset_kind": "replica", "generator": "offline-rl-bench"})
     ds = read_d4rl(tmp_path / "r.hdf5")
     assert ds.env_id == "Hopper-v4" and ds.kind == "replica"
     np.testing.assert_array_equal(ds.actions, arrays["actions"])
+
+
+@pytest.mark.parametrize("attrs", [{"dataset_kind": "d4rl"}, {"dataset_kind": "replica"},
+                                   {"dataset_kind": "d4rl", "generator": "offline-rl-bench"}])
+def test_a_files_own_attributes_cannot_claim_d4rl_or_replica_provenance(tmp_path, attrs):
+    """A user's file is d4rl-layout data whatever it says of itself; only the suite's own generator
+    marks a replica, and only the registry marks real D4RL data (hostile tryout)."""
+    write_d4rl(tmp_path / "mine.hdf5", synthetic_arrays(), attrs={"env_id": "Hopper-v4", **attrs})
+    assert read_d4rl(tmp_path / "mine.hdf5").kind == "d4rl-layout"
+
+
+def test_non_numeric_rewards_are_refused_with_the_key_named(tmp_path):
+    arrays = synthetic_arrays()
+    arrays["rewards"] = np.array([b"abc"] * len(arrays["rewards"]))
+    path = write_h5(tmp_path / "strrew.hdf5", arrays)
+    with pytest.raises(DatasetError, match=r"strrew\.hdf5: key 'rewards' has dtype \|S3, expected numbers"):
+        read_d4rl(path)
 
 
 def test_missing_key_names_file_and_key(tmp_path):

@@ -81,3 +81,86 @@ def test_wrong_env_for_dataset(isolated_paths):
     assert json.loads(meta["env_spec"])["id"] == "HalfCheetah-v4"
     with pytest.raises(DatasetError, match="does not fit env HalfCheetah-v4"):
         load_path(data)
+
+
+def _rewrite(data, fn):
+    meta = json.loads((data / "metadata.json").read_text())
+    fn(meta)
+    (data / "metadata.json").write_text(json.dumps(meta))
+
+
+def _spec(**changes):
+    def fn(meta):
+        spec = json.loads(meta["env_spec"])
+        spec.update(changes)
+        meta["env_spec"] = json.dumps(spec)
+    return fn
+
+
+@pytest.mark.parametrize("change, message", [
+    (_spec(kwargs={"ctrl_cost_weight": 0.5, "render_mode": None}), r'kwargs \{"ctrl_cost_weight": 0.5\}, which change'),
+    (_spec(kwargs={"exclude_current_positions_from_observation": False}), "exclude_current_positions"),
+    (_spec(max_episode_steps=500), "max_episode_steps is 500, Hopper-v4's is 1000"),
+])
+def test_an_env_spec_that_changes_the_env_is_refused(isolated_paths, change, message):
+    """The data of a Hopper with other rewards, observations or episode limit would be evaluated on
+    gymnasium.make('Hopper-v4'): refused, with metadata.json named (hostile tryout)."""
+    data = write_minari(isolated_paths / "minari", "kw", synthetic_arrays())
+    _rewrite(data, change)
+    with pytest.raises(DatasetError, match=r"metadata\.json: .*" + message):
+        read_minari("kw")
+
+
+def test_an_env_spec_with_the_defaults_spelled_out_is_read(isolated_paths):
+    data = write_minari(isolated_paths / "minari", "kw", synthetic_arrays())
+    _rewrite(data, _spec(kwargs={"ctrl_cost_weight": 1e-3, "render_mode": "rgb_array",
+                                 "healthy_z_range": [0.7, float("inf")]}))
+    assert len(read_minari("kw")) == 300
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("metadata_list", "holds a JSON list, not the object"),
+    ("episode_as_dataset", "'episode_3' is a dataset, not the group"),
+    ("mixed_sizes", "'episode_2' has observations of 17 and actions of 3 values, the episodes before it 11 and 3"),
+    ("all_empty", "no transitions"),
+])
+def test_malformed_minari_files_are_refused_with_the_place_named(isolated_paths, damage, message):
+    data = write_minari(isolated_paths / "minari", "bad", synthetic_arrays())
+    with h5py.File(data / "main_data.hdf5", "a") as f:
+        if damage == "metadata_list":
+            (data / "metadata.json").write_text("[1, 2, 3]")
+        elif damage == "episode_as_dataset":
+            del f["episode_3"]
+            f["episode_3"] = np.zeros(4)
+        elif damage == "mixed_sizes":
+            obs = f["episode_2/observations"][()]
+            del f["episode_2/observations"]
+            f["episode_2/observations"] = np.zeros((len(obs), 17), np.float32)
+        elif damage == "all_empty":
+            for name in list(f):
+                for key in ("actions", "rewards", "terminations", "truncations"):
+                    arr = f[f"{name}/{key}"][()]
+                    del f[f"{name}/{key}"]
+                    f[f"{name}/{key}"] = arr[:0]
+                del f[f"{name}/observations"]
+                f[f"{name}/observations"] = np.zeros((1, 11), np.float32)
+    with pytest.raises(DatasetError, match=message):
+        read_minari("bad")
+
+
+def test_an_episode_of_zero_steps_is_skipped(isolated_paths):
+    data = write_minari(isolated_paths / "minari", "gap", synthetic_arrays())
+    with h5py.File(data / "main_data.hdf5", "a") as f:
+        g = f.create_group("episode_99")
+        g["observations"] = np.zeros((1, 11), np.float32)
+        for key in ("actions",):
+            g[key] = np.zeros((0, 3), np.float32)
+        for key in ("rewards", "terminations", "truncations"):
+            g[key] = np.zeros(0)
+    assert len(read_minari("gap")) == 300
+
+
+def test_the_episode_file_itself_reads_as_its_minari_dataset(isolated_paths):
+    data = write_minari(isolated_paths / "elsewhere", "hop", synthetic_arrays())
+    ds, env = load_path(data / "main_data.hdf5")
+    assert ds.kind == "minari" and len(ds) == 300 and env == "Hopper-v4"

@@ -49,10 +49,19 @@ def _read(f, key: str, path: Path) -> np.ndarray:
     except KeyError:
         raise DatasetError(
             f"{path}: missing key '{key}' (the D4RL layout needs {', '.join(REQUIRED_KEYS)}; "
-            f"this file has {', '.join(sorted(f.keys())) or 'no keys'})"
+            f"this file has {_listed(f.keys())})"
+            + (". It looks like a Minari episode file: pass the Minari dataset's directory (the one holding "
+               "metadata.json) with --dataset" if any(k.startswith("episode_") for k in f.keys()) else "")
         ) from None
     except (OSError, ValueError, TypeError) as e:
         raise DatasetError(f"{path}: key '{key}' cannot be read (truncated or corrupt file?): {e}") from None
+
+
+def _listed(keys, most: int = 12) -> str:
+    keys = sorted(keys)
+    if not keys:
+        return "no keys"
+    return ", ".join(keys[:most]) + (f" and {len(keys) - most:,} more" if len(keys) > most else "")
 
 
 def _flat(arr: np.ndarray, key: str, path: Path) -> np.ndarray:
@@ -111,6 +120,8 @@ def read_d4rl(path: str | Path, kind: str = "d4rl-layout") -> Dataset:
 
     for key in ("rewards", "terminals", "timeouts"):
         raw[key] = _flat(raw[key], key, path)
+        if raw[key].dtype.kind not in "fiub":
+            raise DatasetError(f"{path}: key '{key}' has dtype {raw[key].dtype}, expected numbers")
     for key in ("observations", "actions") + (("next_observations",) if has_next else ()):
         if raw[key].ndim != 2:
             raise DatasetError(f"{path}: key '{key}' has shape {raw[key].shape}, expected (N, dim)")
@@ -156,10 +167,19 @@ def read_d4rl(path: str | Path, kind: str = "d4rl-layout") -> Dataset:
         terminals=terminals[keep],
         timeouts=timeouts[keep],
         source=str(path),
-        kind=str(attrs.get("dataset_kind", kind)),
+        kind=_kind(attrs, kind),
         env_id=str(env_id) if env_id else None,
         meta=meta,
     )
+
+
+def _kind(attrs: dict, default: str) -> str:
+    """What the file is recorded as: ``replica`` only for a file this suite's generator wrote (its
+    ``dataset_kind`` and ``generator`` attributes); never ``d4rl`` from an attribute (a registry D4RL
+    task's file is marked so by the registry, which knows where it came from); else ``default``."""
+    if attrs.get("dataset_kind") == "replica" and attrs.get("generator") == "offline-rl-bench":
+        return "replica"
+    return default
 
 
 def _attr(v):

@@ -54,6 +54,9 @@ def read_minari(id_or_path: str | Path) -> Dataset:
         metadata = json.loads(meta_path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise DatasetError(f"{meta_path}: not valid JSON: {e}") from None
+    if not isinstance(metadata, dict):
+        raise DatasetError(f"{meta_path}: holds a JSON {type(metadata).__name__}, not the object of a Minari "
+                           f"dataset's metadata")
     fmt = metadata.get("data_format", "hdf5")
     if fmt != "hdf5":
         raise DatasetError(f"{meta_path}: data_format '{fmt}' is not supported (only 'hdf5')")
@@ -61,9 +64,11 @@ def read_minari(id_or_path: str | Path) -> Dataset:
     spec = metadata.get("env_spec")
     if spec:
         try:
-            env_id = (json.loads(spec) if isinstance(spec, str) else spec).get("id")
+            spec = json.loads(spec) if isinstance(spec, str) else spec
+            env_id = spec.get("id")
         except (json.JSONDecodeError, AttributeError):
             raise DatasetError(f"{meta_path}: 'env_spec' is not a JSON env spec") from None
+        check_env_spec(spec, meta_path)
 
     main = data_dir / "main_data.hdf5"
     if not main.is_file():
@@ -79,6 +84,8 @@ def read_minari(id_or_path: str | Path) -> Dataset:
             raise DatasetError(f"{main}: no 'episode_<i>' groups")
         for name in sorted(names, key=lambda s: int(s.split("_")[1])):
             g = f[name]
+            if not isinstance(g, h5py.Group):
+                raise DatasetError(f"{main}: '{name}' is a dataset, not the group of arrays a Minari episode is")
             ep = {}
             for key in EPISODE_KEYS:
                 if key not in g:
@@ -103,10 +110,17 @@ def read_minari(id_or_path: str | Path) -> Dataset:
                         f"{main}: lengths don't match in '{name}': '{key}' has "
                         f"{ep[key].reshape(-1).shape[0]} rows, 'actions' has {t}"
                     )
+            if t == 0:  # a reset with no step after it: no transition
+                continue
             obs = ep["observations"].reshape(t + 1, -1)
+            act = ep["actions"].reshape(t, -1)
+            if parts["obs"] and (obs.shape[1], act.shape[1]) != (parts["obs"][0].shape[1], parts["act"][0].shape[1]):
+                raise DatasetError(
+                    f"{main}: '{name}' has observations of {obs.shape[1]} and actions of {act.shape[1]} values, "
+                    f"the episodes before it {parts['obs'][0].shape[1]} and {parts['act'][0].shape[1]}")
             parts["obs"].append(obs[:-1])
             parts["next"].append(obs[1:])
-            parts["act"].append(ep["actions"].reshape(t, -1))
+            parts["act"].append(act)
             parts["rew"].append(ep["rewards"].reshape(-1))
             term = as_flags(ep["terminations"].reshape(-1), f"{name}/terminations", str(main))
             trunc = as_flags(ep["truncations"].reshape(-1), f"{name}/truncations", str(main)).copy()
@@ -115,6 +129,8 @@ def read_minari(id_or_path: str | Path) -> Dataset:
             parts["term"].append(term)
             parts["trunc"].append(trunc & ~term)
 
+    if not parts["obs"]:
+        raise DatasetError(f"{main}: no transitions (every episode has 0 steps)")
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     return Dataset(
         observations=cat["obs"].astype(np.float32),
@@ -132,6 +148,50 @@ def read_minari(id_or_path: str | Path) -> Dataset:
             "ref_max_score": metadata.get("ref_max_score"),
         },
     )
+
+
+#: env_spec kwargs that change how an env is shown, never its dynamics, rewards or observations.
+_DISPLAY_KWARGS = {"render_mode", "width", "height", "camera_id", "camera_name", "default_camera_config",
+                   "visual_options", "max_geom"}
+
+
+def check_env_spec(spec: dict, meta_path: Path) -> None:
+    """Refuse a dataset whose env_spec makes its env differ from the one this suite evaluates on
+    (``gymnasium.make(id)`` with its defaults): kwargs that change rewards, termination or
+    observations (``ctrl_cost_weight``, ``terminate_when_unhealthy``,
+    ``exclude_current_positions_from_observation``, ...), or another episode limit. Scores would
+    otherwise compare a policy trained on one task against another's evaluation."""
+    import inspect
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    env_id = spec.get("id")
+    kwargs = {k: v for k, v in (spec.get("kwargs") or {}).items() if k not in _DISPLAY_KWARGS}
+    try:
+        registered = gym.spec(env_id)
+    except Exception:  # noqa: BLE001 - an unknown id is reported where the env is made
+        return
+    defaults = dict(registered.kwargs)
+    try:
+        for name, par in inspect.signature(load_env_creator(registered.entry_point)).parameters.items():
+            if par.default is not inspect.Parameter.empty:
+                defaults.setdefault(name, par.default)
+    except Exception:  # noqa: BLE001 - an entry point that cannot be inspected: compare with the registered kwargs
+        pass
+
+    def same(a, b) -> bool:
+        return list(a) == list(b) if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)) else a == b
+
+    differ = {k: v for k, v in kwargs.items() if k not in defaults or not same(v, defaults[k])}
+    if differ:
+        raise DatasetError(f"{meta_path}: env_spec sets {env_id} kwargs {json.dumps(differ)}, which change the env "
+                           f"from gymnasium.make('{env_id}') (the env this suite evaluates on, with its defaults); "
+                           f"such datasets are not supported")
+    limit = spec.get("max_episode_steps")
+    if limit is not None and registered.max_episode_steps is not None and int(limit) != registered.max_episode_steps:
+        raise DatasetError(f"{meta_path}: env_spec's max_episode_steps is {limit}, {env_id}'s is "
+                           f"{registered.max_episode_steps}; the evaluation would run other episodes than the data's")
 
 
 def write_minari(ds: Dataset, dataset_id: str, root: Path | None = None, env_id: str | None = None,

@@ -138,8 +138,10 @@ def resolve_env(dataset: Dataset, env: str | None) -> str:
 def load_path(path: str | Path, env: str | None = None, clip_actions: bool = False) -> tuple[Dataset, str]:
     """Read a D4RL-layout file or a Minari dataset (directory or id) and check it fits its env."""
     p = Path(path).expanduser()
+    if p.name == "main_data.hdf5" and (p.parent / "metadata.json").is_file():  # a Minari dataset's episode file
+        p = p.parent
     if is_minari(p) or (not p.exists() and not p.suffix):
-        ds = read_minari(path)
+        ds = read_minari(p if p.exists() else path)
     else:
         ds = read_d4rl(p)
     env_id = resolve_env(ds, env)
