@@ -395,6 +395,9 @@ def cmd_data_export(args) -> int:
 def cmd_report(args) -> int:
     from offline_rl_bench.report.build import build_report
 
+    missing = [r for r in args.runs if not Path(r).exists()]
+    if missing:
+        raise ConfigError(f"{', '.join(missing)}: no such folder")
     out = args.out or str(Path("reports") / Path(args.runs[0]).resolve().name)
     res = build_report(args.runs, out)
     print(res["markdown"])
@@ -411,8 +414,20 @@ def cmd_export(args) -> int:
     runs = load_runs(args.runs)
     if not runs:
         raise ConfigError(f"no run folders under {', '.join(args.runs)}")
-    out = Path(args.out or f"runs.{args.format}")
-    export(runs, out, args.format)
+    fmt = args.format
+    by_ext = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}.get(Path(args.out).suffix.lower()) if args.out else None
+    if fmt and by_ext and fmt != by_ext:
+        raise ConfigError(f"--out {args.out} names a {by_ext} file and --format is {fmt}: choose one")
+    if args.out and fmt is None:  # the format from the file's extension
+        fmt = by_ext
+        if fmt is None:
+            raise ConfigError(f"--out {args.out}: the extension names no format this writes (.csv or .parquet); "
+                              f"give --format")
+    fmt = fmt or "csv"
+    out = Path(args.out or f"runs.{fmt}")
+    if out.is_dir():
+        raise ConfigError(f"--out {out}: is a directory; give a file name")
+    export(runs, out, fmt)
     print(f"wrote {out}: one row per (task, algorithm, seed, evaluation step) of {len(runs)} run(s)")
     return 0
 
@@ -520,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ex = sub.add_parser("export", help="every evaluation of run folders as one long table (csv or parquet)")
     ex.add_argument("runs", nargs="+", help="run directories (searched recursively)")
-    ex.add_argument("--format", default="csv", choices=["csv", "parquet"])
+    ex.add_argument("--format", choices=["csv", "parquet"], help="default: from --out's extension, else csv")
     ex.add_argument("--out", help="output file (default: runs.csv / runs.parquet)")
     ex.set_defaults(func=cmd_export)
 
@@ -580,6 +595,12 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except BenchError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except (NotADirectoryError, FileExistsError, IsADirectoryError, PermissionError) as e:
+        # an output path that is a file where a folder goes (--runs-dir, --out), or not writable
+        where = e.filename if e.filename2 is None else f"{e.filename} -> {e.filename2}"
+        print(f"error: {where}: {e.strerror} (check the output paths: --runs-dir and --out name folders)",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted: run the same command again to resume from the last checkpoint", file=sys.stderr)

@@ -108,6 +108,7 @@ def test_a_torn_last_line_is_repaired_silently(tmp_path, data):
     (["--set", "actor_lr=-1e-3"], "actor_lr must be > 0"),
     (["--set", "hidden=[]"], "a non-empty list of positive layer sizes"),
     (["--seeds", "-1"], "'-1' is not a non-negative integer"),
+    (["--seeds", "1,,2"], "an empty entry between commas"),
     (["--seeds", "0,0"], "a seed is repeated"),
     (["--task", "../../etc/passwd"], "may hold only letters, digits"),
     (["--task", "/abs/path"], "may hold only letters, digits"),
@@ -405,3 +406,19 @@ def test_set_values_are_checked_before_a_dataset_is_read_or_made(tmp_path, monke
     assert main(["run", "--algo", "cql", "--task", "hopper-medium-replica", "--set", "cql_alpha=abc",
                  "--runs-dir", str(tmp_path / "runs"), "--no-progress"]) == 2
     assert "cql_alpha" in capsys.readouterr().err
+
+
+def test_an_output_path_that_is_a_file_is_an_error_not_a_traceback(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    runs.write_text("a file where the runs folder goes\n")
+    assert main(_argv(data, runs)) == 2
+    err = capsys.readouterr().err
+    assert str(runs) in err and "Traceback" not in err
+    assert runs.read_text() == "a file where the runs folder goes\n"
+    good = tmp_path / "good"
+    assert main(_argv(data, good)) == 0
+    (tmp_path / "rep").write_text("x")
+    assert main(["report", str(good), "--out", str(tmp_path / "rep")]) == 2
+    assert str(tmp_path / "rep") in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere: no such folder" in capsys.readouterr().err

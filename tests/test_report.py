@@ -145,6 +145,11 @@ def test_per_seed_scores_and_long_export(tmp_path, capsys):
     assert df[df.seed == 1].score.tolist() == [20.0, 22.0, 24.0]
     assert main(["export", str(root), "--out", str(tmp_path / "x.csv")]) == 0
     assert len(list(csv.DictReader(open(tmp_path / "x.csv")))) == 6
+    assert main(["export", str(root), "--out", str(tmp_path / "y.parquet")]) == 0  # the format from the extension
+    assert len(pd.read_parquet(tmp_path / "y.parquet")) == 6
+    assert main(["export", str(root), "--out", str(tmp_path / "y.xlsx")]) == 2  # no writer for it: not CSV under that name
+    assert main(["export", str(root), "--format", "csv", "--out", str(tmp_path / "z.parquet")]) == 2
+    assert not (tmp_path / "y.xlsx").exists() and not (tmp_path / "z.parquet").exists()
 
 
 def test_a_cell_that_averages_runs_with_different_settings_says_so():

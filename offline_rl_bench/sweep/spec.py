@@ -66,6 +66,8 @@ def load_preset(name: str) -> dict:
 def parse_seeds(text: str) -> list[int]:
     """``0,1,2`` -> [0, 1, 2]; each a non-negative integer, no repeats."""
     out = []
+    if any(not t.strip() for t in text.split(",")) and text.strip():
+        raise ConfigError(f"--seeds {text}: an empty entry between commas")
     for t in csv_list(text):
         if not t.isdigit():
             raise ConfigError(f"--seeds {text}: '{t}' is not a non-negative integer")
