@@ -21,11 +21,10 @@ def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
     from offline_rl_bench.core.config import resolve
     from offline_rl_bench.data.registry import (
-        all_tasks,
+        check_env_for_task,
+        check_task_name_for_data,
         dataset_label,
         default_task,
-        env_families,
-        family_of,
         get_task,
         load_path,
     )
@@ -78,21 +77,15 @@ def cmd_run(args) -> int:
         ds, env_id = load_path(args.dataset, args.env, clip_actions=args.clip_actions)
         if args.task:
             task_name, task_why = args.task, "--task"
-            known = {t.id: t for t in all_tasks()}.get(args.task)
-            if known is not None and family_of(env_id) != known.env:
-                raise ConfigError(f"--task {args.task} is a registry task on {known.gym_id}, but {args.dataset} is "
-                                  f"{env_id} data: its results would be filed, normalised and compared as "
-                                  f"{args.task}'s. Leave --task out (the file's name is used) or give a name "
-                                  f"that is not a registry task's")
+            check_task_name_for_data(args.task, env_id, args.dataset)
         else:
             task_name, task_why = dataset_label(ds, args.dataset)
             check_name(task_name, "the dataset's name")
         ds.meta["task_from"] = task_why
     else:
         task = get_task(args.task or default_task())
-        if args.env and family_of(env_families().get(args.env, args.env)) != task.env:
-            raise ConfigError(f"--env {args.env} does not fit --task {task.id}, whose env is {task.gym_id} "
-                              f"(--env is for --dataset files)")
+        if args.env:
+            check_env_for_task(args.env, task)
         ds = load_task(task, progress=not args.no_progress, clip_actions=args.clip_actions)
         env_id, task_name = task.gym_id, task.id
     console.print(f"[bold]dataset[/] {ds.source} ({ds.kind}, {len(ds):,} transitions, env {env_id}); "
@@ -271,25 +264,33 @@ def cmd_list(args) -> int:
 
 
 def cmd_data_random(args) -> int:
-    from offline_rl_bench.data.registry import env_families
+    from offline_rl_bench.data.registry import env_families, get_task
+    from offline_rl_bench.replicas import load_task
     from offline_rl_bench.replicas.generate import D4RL_SIZE, make_random
 
     env_id = env_families().get(args.env, args.env)
     if args.out:
         path = Path(args.out)
-    else:
-        family = next((f for f, g in env_families().items() if g == env_id), None)
-        if family is None:
-            raise ConfigError(f"--env {args.env}: give --out for an env outside the registry")
-        path = _replica_path(family, "random", "v4")
-        if (args.size, args.seed) != (D4RL_SIZE, 0):  # the task's file is the registry's recipe, nothing else
-            raise ConfigError(f"--size {args.size:,} --seed {args.seed}: not the recipe of task "
-                              f"{family}-random-replica (1,000,000 transitions, seed 0), whose file is the default "
-                              f"output; give --out for another dataset")
-    if path.exists() and not args.force:
-        raise ConfigError(f"{path}: exists (runs record its sha256); remove it first, or pass --force to replace it")
-    make_random(env_id, path, size=args.size, seed=args.seed, progress=not args.no_progress)
-    print(path)
+        if path.exists() and not args.force:
+            raise ConfigError(f"{path}: exists; remove it first, or pass --force to replace it")
+        make_random(env_id, path, size=D4RL_SIZE if args.size is None else args.size,
+                    seed=0 if args.seed is None else args.seed, progress=not args.no_progress)
+        print(path)
+        return 0
+    family = next((f for f, g in env_families().items() if g == env_id), None)
+    if family is None:
+        raise ConfigError(f"--env {args.env}: give --out for an env outside the registry")
+    task = get_task(f"{family}-random-replica")
+    if args.size is not None or args.seed is not None:
+        raise ConfigError(f"--size/--seed: the default output is task {task.id}'s file, which is made by the task's own "
+                          f"recipe (its size and seed; `bench list` shows it); give --out for another dataset")
+    if task.path.exists():
+        if not args.force:
+            raise ConfigError(f"{task.path}: task {task.id}'s file exists (runs record its sha256); pass --force to "
+                              f"make it again")
+        task.path.unlink()
+    load_task(task, progress=not args.no_progress)  # made as every run of the task would make it
+    print(task.path)
     return 0
 
 
@@ -550,10 +551,10 @@ def build_parser() -> argparse.ArgumentParser:
     dsub = d.add_subparsers(dest="data_command", required=True)
     dr = dsub.add_parser("random", help="collect a uniform-random-action dataset in D4RL layout (a replica)")
     dr.add_argument("--env", default="hopper", help="env family or gymnasium id (default: hopper)")
-    dr.add_argument("--size", type=int, default=1_000_000, help="transitions (default: 1M, as D4RL)")
-    dr.add_argument("--seed", type=int, default=0)
-    dr.add_argument("--out", help="output file (default: the replica task's cache path; other --size or --seed "
-                                  "need --out)")
+    dr.add_argument("--size", type=int, help="transitions (default: 1M, as D4RL; needs --out)")
+    dr.add_argument("--seed", type=int, help="rollout seed (default: 0; needs --out)")
+    dr.add_argument("--out", help="output file (default: the random replica task's file, made by that task's recipe, "
+                                  "as a run of it would make it)")
     dr.add_argument("--force", action="store_true", help="replace an existing output file")
     dr.add_argument("--no-progress", action="store_true")
     dr.set_defaults(func=cmd_data_random)
@@ -596,11 +597,17 @@ def main(argv: list[str] | None = None) -> int:
     except BenchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except (NotADirectoryError, FileExistsError, IsADirectoryError, PermissionError) as e:
-        # an output path that is a file where a folder goes (--runs-dir, --out), or not writable
+    except (NotADirectoryError, FileExistsError, IsADirectoryError, PermissionError, FileNotFoundError) as e:
+        # a path the readers and writers did not name themselves: a file where a folder goes
+        # (--runs-dir, a report's --out), a folder that does not exist, one that is not writable
+        if e.filename is None:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         where = e.filename if e.filename2 is None else f"{e.filename} -> {e.filename2}"
-        print(f"error: {where}: {e.strerror} (check the output paths: --runs-dir and --out name folders)",
-              file=sys.stderr)
+        hint = {NotADirectoryError: " (a file stands where a folder is needed)",
+                FileExistsError: " (a file stands where a folder is needed)",
+                IsADirectoryError: " (a folder stands where a file is needed)"}.get(type(e), "")
+        print(f"error: {where}: {e.strerror}{hint}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted: run the same command again to resume from the last checkpoint", file=sys.stderr)

@@ -41,3 +41,30 @@ def env_dims(env_id: str) -> tuple[int, int]:
         return int(obs.shape[0]), int(act.shape[0])
     finally:
         env.close()
+
+
+#: Env kwargs that change how an env is shown, never its dynamics, rewards or observations.
+DISPLAY_KWARGS = frozenset({"render_mode", "width", "height", "camera_id", "camera_name", "default_camera_config",
+                            "visual_options", "max_geom"})
+
+
+def env_default_kwargs(env_id: str) -> tuple[dict, int | None] | None:
+    """What ``make_env(env_id)`` builds: the env's keyword defaults (its registered kwargs over its
+    constructor's defaults) and its episode limit; None for an id gymnasium does not know."""
+    import inspect
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    try:
+        spec = gym.spec(env_id)
+    except gym.error.Error:
+        return None
+    defaults = dict(spec.kwargs)
+    try:
+        for name, par in inspect.signature(load_env_creator(spec.entry_point)).parameters.items():
+            if par.default is not inspect.Parameter.empty:
+                defaults.setdefault(name, par.default)
+    except (ImportError, AttributeError, ValueError, TypeError):  # an entry point that cannot be inspected
+        pass
+    return defaults, spec.max_episode_steps

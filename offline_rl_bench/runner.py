@@ -336,7 +336,7 @@ class Run:
         # loss, accumulated on the device and read at records and evaluations. An inf loss
         # at an update between two records (its Adam state then holds inf, and the weights it
         # touches stop moving) ends the run as diverged as surely as one at a record.
-        watch = FiniteWatch()
+        watch = FiniteWatch(start=agent.num_updates)
         try:
             while agent.num_updates < total:
                 metrics = yield buffer.sample(cfg.batch_size)
@@ -365,6 +365,8 @@ class Run:
                     if (reason := watch.check()) is not None:
                         return self._diverged(log, n, main_step, reason)
                 if pre and (main_step == 0 or n % p.eval_every == 0):  # a long pretraining resumes too
+                    if (reason := watch.check()) is not None:  # never checkpoint a state that holds inf
+                        return self._diverged(log, n, main_step, reason)
                     self._checkpoint(agent, buffer, 0)
                 if not pre and (main_step % p.eval_every == 0 or main_step == p.steps):
                     te = time.perf_counter()
@@ -627,36 +629,34 @@ class FolderLock:
 
 
 class FiniteWatch:
-    """Whether any update's losses were non-finite, kept as one boolean per loss on the metrics'
-    device (a few small ops an update, no host sync) and read at :meth:`check`. A non-finite value
-    anywhere in an update reaches its losses, so the metrics named ``*loss*`` are the ones watched
-    (all metrics if none is)."""
+    """Whether any update's losses were non-finite, kept on the metrics' device (a few small ops an
+    update, no host sync) and read at :meth:`check`, which the runner calls at train records,
+    evaluations and checkpoints. A non-finite value anywhere in an update reaches its losses, so
+    the metrics named ``*loss*`` are the ones watched (all metrics if none is). Updates that log
+    different losses (TD3's actor loss every ``policy_freq`` updates) each keep a flag vector of
+    their own set of names."""
 
-    def __init__(self):
-        self.keys: list[str] | None = None
-        self.bad: torch.Tensor | None = None
-        self.since = self.last = 0
-        self.pending: str | None = None  # found when the watched keys changed (pretraining -> main)
+    def __init__(self, start: int = 0):
+        self.flags: dict[tuple[str, ...], torch.Tensor] = {}
+        self.since = self.last = start  # the updates checked so far
 
     def add(self, metrics: dict, update: int) -> None:
-        keys = [k for k in metrics if "loss" in k] or list(metrics)
-        if keys != self.keys:
-            if self.pending is None:
-                self.pending = self.check()
-            self.keys, self.since = keys, self.last
-            self.bad = torch.zeros(len(keys), dtype=torch.bool, device=metrics[keys[0]].device)
-        self.bad |= ~torch.isfinite(torch.stack([metrics[k].float() for k in keys]))
+        keys = tuple(k for k in metrics if "loss" in k) or tuple(metrics)
+        if keys:
+            vals = torch.stack([metrics[k].float() if metrics[k].numel() == 1
+                                else torch.where(metrics[k].isfinite().all(), 0.0, torch.inf) for k in keys])
+            bad = ~torch.isfinite(vals.reshape(len(keys)))
+            self.flags[keys] = bad if keys not in self.flags else self.flags[keys] | bad
         self.last = update
 
     def check(self) -> str | None:
         """None if every watched value was finite at every update since the last check; else why not."""
-        if self.pending is not None:
-            return self.pending
-        if self.bad is None:
-            return None
-        hit = self.bad.nonzero().flatten().tolist()  # the host sync
-        if hit:
-            return f"{self.keys[hit[0]]} was not finite at an update between {self.since + 1:,} and {self.last:,}"
+        for keys, bad in self.flags.items():
+            hit = bad.nonzero().flatten().tolist()  # the host sync
+            if hit:
+                first, last = self.since + 1, self.last
+                when = f"update {last:,}" if first == last else f"an update between {first:,} and {last:,}"
+                return f"{keys[hit[0]]} was not finite at {when}"
         self.since = self.last
         return None
 

@@ -57,11 +57,26 @@ def test_bench_data_random_cli(tmp_path, capsys):
     assert len(read_d4rl(out)) == 400
 
 
-def test_bench_data_random_keeps_the_task_file_to_its_recipe(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("OFFLINE_RL_BENCH_CACHE", str(tmp_path / "cache"))
+def test_bench_data_random_makes_the_task_file_by_the_tasks_recipe(isolated_paths, monkeypatch, capsys):
+    """The default output is the random replica task's file, made as a run of the task makes it
+    (the shipped manifest's seed and size, the replica's reference returns); never replaced
+    unasked, and never by other --size/--seed (hostile tryout and review)."""
+    import offline_rl_bench.replicas.generate as gen
+
+    real = gen.read_manifest
+    monkeypatch.setattr(gen, "read_manifest", lambda pdir: {**real(pdir), "size": 800})
     assert main(["data", "random", "--env", "hopper", "--size", "2000", "--no-progress"]) == 2
     assert "give --out" in capsys.readouterr().err
-    assert not (tmp_path / "cache" / "replicas").exists() or not any((tmp_path / "cache" / "replicas").iterdir())
+    task = get_task("hopper-random-replica")
+    assert not task.path.exists()
+    assert main(["data", "random", "--env", "hopper", "--no-progress"]) == 0
+    made = task.path.read_bytes()
+    ds = read_d4rl(task.path)
+    assert len(ds) == 800 and ds.meta["attrs"]["seed"] == real(gen.policy_dir("hopper"))["rollout_seeds"]["random"]
+    assert main(["data", "random", "--env", "hopper", "--no-progress"]) == 2  # exists: not replaced unasked
+    assert "pass --force" in capsys.readouterr().err and task.path.read_bytes() == made
+    assert main(["data", "random", "--env", "hopper", "--no-progress", "--force"]) == 0
+    assert read_d4rl(task.path).observations.tobytes() == ds.observations.tobytes()  # the same recipe, the same data
 
 
 def test_evaluation_uses_fixed_seeds():

@@ -388,9 +388,18 @@ def test_a_registry_task_name_is_refused_for_another_envs_data(tmp_path, capsys)
     err = capsys.readouterr().err
     assert "registry task on Hopper-v4" in err and "Walker2d-v4 data" in err
     assert not runs.exists()
-    assert main(["run", "--algo", "bc", "--task", "hopper-medium-replica", "--env", "walker2d",
-                 "--runs-dir", str(runs), "--no-progress"]) == 2
-    assert "does not fit --task hopper-medium-replica" in capsys.readouterr().err
+    for env in ("walker2d", "Hopper-v5"):  # another family, or another version of the task's env
+        assert main(["run", "--algo", "bc", "--task", "hopper-medium-replica", "--env", env,
+                     "--runs-dir", str(runs), "--no-progress"]) == 2
+        assert "does not fit --task hopper-medium-replica, whose env is Hopper-v4" in capsys.readouterr().err
+    assert not runs.exists()
+    # a sweep refuses the same before any cell runs
+    assert main(["sweep", "--algo", "bc", "--dataset", str(path), "--env", "walker2d", "--task", "hopper-medium-v2",
+                 "--runs-dir", str(runs), "--steps", "100", "--no-progress"]) == 2
+    assert "registry task on Hopper-v4" in capsys.readouterr().err
+    assert main(["sweep", "--algo", "bc", "--task", "hopper-medium-replica,walker2d-medium-replica", "--env", "hopper",
+                 "--runs-dir", str(runs), "--steps", "100", "--no-progress"]) == 2
+    assert "does not fit --task walker2d-medium-replica" in capsys.readouterr().err
     assert not runs.exists()
 
 

@@ -150,6 +150,7 @@ def test_per_seed_scores_and_long_export(tmp_path, capsys):
     assert main(["export", str(root), "--out", str(tmp_path / "y.xlsx")]) == 2  # no writer for it: not CSV under that name
     assert main(["export", str(root), "--format", "csv", "--out", str(tmp_path / "z.parquet")]) == 2
     assert not (tmp_path / "y.xlsx").exists() and not (tmp_path / "z.parquet").exists()
+    assert main(["export", str(root), "--out", str(tmp_path / "no" / "x.csv")]) == 2  # a folder that is not there
 
 
 def test_a_cell_that_averages_runs_with_different_settings_says_so():

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offline_rl_bench.data.dataset import Dataset, as_flags
+from offline_rl_bench.data.dataset import Dataset, as_flags, as_numbers
 from offline_rl_bench.errors import DatasetError
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -120,13 +120,11 @@ def read_d4rl(path: str | Path, kind: str = "d4rl-layout") -> Dataset:
 
     for key in ("rewards", "terminals", "timeouts"):
         raw[key] = _flat(raw[key], key, path)
-        if raw[key].dtype.kind not in "fiub":
-            raise DatasetError(f"{path}: key '{key}' has dtype {raw[key].dtype}, expected numbers")
+    as_numbers(raw["rewards"], "rewards", str(path))  # terminals and timeouts: as_flags below
     for key in ("observations", "actions") + (("next_observations",) if has_next else ()):
         if raw[key].ndim != 2:
             raise DatasetError(f"{path}: key '{key}' has shape {raw[key].shape}, expected (N, dim)")
-        if raw[key].dtype.kind not in "fiu":
-            raise DatasetError(f"{path}: key '{key}' has dtype {raw[key].dtype}, expected numbers")
+        as_numbers(raw[key], key, str(path))
 
     n = raw["observations"].shape[0]
     for key, arr in raw.items():

@@ -131,6 +131,14 @@ def validate_arrays(arrays: dict[str, np.ndarray], source: str) -> None:
         )
 
 
+def as_numbers(arr: np.ndarray, key: str, source: str) -> np.ndarray:
+    """``arr`` if it holds numbers (floats, integers or booleans); strings or objects, which numpy
+    would parse or refuse at the float32 cast, are an error naming the file and the key."""
+    if arr.dtype.kind not in "fiub":
+        raise DatasetError(f"{source}: key '{key}' has dtype {arr.dtype}, expected numbers")
+    return arr
+
+
 def as_flags(arr: np.ndarray, key: str, source: str) -> np.ndarray:
     """``terminals`` / ``timeouts`` as booleans: stored as bool, or as numbers that are all 0 or 1.
     Anything else (0.5, strings) is an error naming the file, the key and the first bad row."""

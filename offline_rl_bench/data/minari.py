@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from offline_rl_bench.data.dataset import Dataset, as_flags
-from offline_rl_bench.envs import make_env
+from offline_rl_bench.data.dataset import Dataset, as_flags, as_numbers
+from offline_rl_bench.envs import DISPLAY_KWARGS, env_default_kwargs, make_env
 from offline_rl_bench.errors import DatasetError
 from offline_rl_bench.paths import minari_dir
 
@@ -98,6 +98,8 @@ def read_minari(id_or_path: str | Path) -> Dataset:
                     ep[key] = np.asarray(g[key][()])
                 except (OSError, ValueError) as e:
                     raise DatasetError(f"{main}: '{name}/{key}' cannot be read: {e}") from None
+                if key in ("observations", "actions", "rewards"):  # terminations, truncations: as_flags
+                    as_numbers(ep[key], f"{name}/{key}", str(main))
             t = len(ep["actions"])
             if ep["observations"].shape[0] != t + 1:
                 raise DatasetError(
@@ -150,48 +152,42 @@ def read_minari(id_or_path: str | Path) -> Dataset:
     )
 
 
-#: env_spec kwargs that change how an env is shown, never its dynamics, rewards or observations.
-_DISPLAY_KWARGS = {"render_mode", "width", "height", "camera_id", "camera_name", "default_camera_config",
-                   "visual_options", "max_geom"}
-
-
 def check_env_spec(spec: dict, meta_path: Path) -> None:
     """Refuse a dataset whose env_spec makes its env differ from the one this suite evaluates on
     (``gymnasium.make(id)`` with its defaults): kwargs that change rewards, termination or
     observations (``ctrl_cost_weight``, ``terminate_when_unhealthy``,
-    ``exclude_current_positions_from_observation``, ...), or another episode limit. Scores would
-    otherwise compare a policy trained on one task against another's evaluation."""
-    import inspect
-
-    import gymnasium as gym
-    from gymnasium.envs.registration import load_env_creator
-
+    ``exclude_current_positions_from_observation``, ...), wrappers, or another episode limit.
+    Scores would otherwise compare a policy trained on one task against another's evaluation."""
     env_id = spec.get("id")
-    kwargs = {k: v for k, v in (spec.get("kwargs") or {}).items() if k not in _DISPLAY_KWARGS}
-    try:
-        registered = gym.spec(env_id)
-    except Exception:  # noqa: BLE001 - an unknown id is reported where the env is made
-        return
-    defaults = dict(registered.kwargs)
-    try:
-        for name, par in inspect.signature(load_env_creator(registered.entry_point)).parameters.items():
-            if par.default is not inspect.Parameter.empty:
-                defaults.setdefault(name, par.default)
-    except Exception:  # noqa: BLE001 - an entry point that cannot be inspected: compare with the registered kwargs
-        pass
+    made = env_default_kwargs(env_id) if isinstance(env_id, str) else None
+    if made is None:
+        return  # an unknown id is reported where the env is made
+    defaults, limit_default = made
+    kwargs = spec.get("kwargs") or {}
+    if not isinstance(kwargs, dict):
+        raise DatasetError(f"{meta_path}: env_spec's kwargs is a {type(kwargs).__name__}, not an object")
 
-    def same(a, b) -> bool:
-        return list(a) == list(b) if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)) else a == b
+    def plain(v):  # tuples and lists alike, at any depth; inf as JSON writes it
+        return json.loads(json.dumps(v, default=str))
 
-    differ = {k: v for k, v in kwargs.items() if k not in defaults or not same(v, defaults[k])}
+    differ = {k: v for k, v in kwargs.items()
+              if k not in DISPLAY_KWARGS and (k not in defaults or plain(v) != plain(defaults[k]))}
     if differ:
-        raise DatasetError(f"{meta_path}: env_spec sets {env_id} kwargs {json.dumps(differ)}, which change the env "
-                           f"from gymnasium.make('{env_id}') (the env this suite evaluates on, with its defaults); "
-                           f"such datasets are not supported")
+        raise DatasetError(f"{meta_path}: env_spec sets {env_id} kwargs {json.dumps(differ, default=str)}, which change "
+                           f"the env from gymnasium.make('{env_id}') (the env this suite evaluates on, with its "
+                           f"defaults); such datasets are not supported")
+    wrappers = spec.get("additional_wrappers") or []
+    if wrappers:
+        names = [w.get("name", "?") if isinstance(w, dict) else str(w) for w in wrappers]
+        raise DatasetError(f"{meta_path}: env_spec adds wrappers ({', '.join(names)}) to {env_id}; the suite evaluates "
+                           f"on the bare gymnasium.make('{env_id}'), so such datasets are not supported")
     limit = spec.get("max_episode_steps")
-    if limit is not None and registered.max_episode_steps is not None and int(limit) != registered.max_episode_steps:
-        raise DatasetError(f"{meta_path}: env_spec's max_episode_steps is {limit}, {env_id}'s is "
-                           f"{registered.max_episode_steps}; the evaluation would run other episodes than the data's")
+    if limit is not None and limit_default is not None:
+        if not isinstance(limit, int) or isinstance(limit, bool):
+            raise DatasetError(f"{meta_path}: env_spec's max_episode_steps is {limit!r}, not an integer")
+        if limit != limit_default:
+            raise DatasetError(f"{meta_path}: env_spec's max_episode_steps is {limit}, {env_id}'s is {limit_default}; "
+                               f"the evaluation would run other episodes than the data's")
 
 
 def write_minari(ds: Dataset, dataset_id: str, root: Path | None = None, env_id: str | None = None,

@@ -87,6 +87,24 @@ def get_task(task_id: str) -> Task:
     )
 
 
+def check_task_name_for_data(task_name: str, env_id: str, source: str | Path) -> None:
+    """``--task NAME`` with ``--dataset``: NAME labels the results. A registry task's name is
+    refused for data of another env (another family or version): the results would be filed,
+    normalised and set against published numbers as that task's."""
+    known = next((t for t in all_tasks() if t.id == task_name), None)
+    if known is not None and env_id != known.gym_id:
+        raise ConfigError(f"--task {task_name} is a registry task on {known.gym_id}, but {source} is {env_id} data: "
+                          f"its results would be filed, normalised and compared as {task_name}'s. Leave --task out "
+                          f"(the file's name is used) or give a name that is not a registry task's")
+
+
+def check_env_for_task(env: str, task: Task) -> None:
+    """``--env`` beside a registry ``--task`` (no ``--dataset``) must name the task's own env."""
+    if env_families().get(env, env) != task.gym_id:
+        raise ConfigError(f"--env {env} does not fit --task {task.id}, whose env is {task.gym_id} "
+                          f"(--env is for --dataset files)")
+
+
 def load_task(task: Task, progress: bool = True, clip_actions: bool = False) -> Dataset:
     """Read a task's dataset file. A missing D4RL file is an error that says where it looked;
     a missing replica is made by ``offline_rl_bench.replicas.load_task``, which calls this."""

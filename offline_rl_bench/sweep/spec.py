@@ -30,7 +30,14 @@ import torch
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.config import parse_override, resolve
 from offline_rl_bench.data.dataset import file_sha256
-from offline_rl_bench.data.registry import dataset_label, default_task, get_task, load_path
+from offline_rl_bench.data.registry import (
+    check_env_for_task,
+    check_task_name_for_data,
+    dataset_label,
+    default_task,
+    get_task,
+    load_path,
+)
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval import run_eval_seed
 from offline_rl_bench.loggers import parse_loggers
@@ -329,12 +336,17 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
             if g["task"] and len(csv_list(g["task"])) > 1:
                 raise ConfigError("--dataset: give one task name (the label of the dataset's runs), not several")
             label, env_id = _dataset_task(spec)
-            tasks = [(check_name(g["task"], "--task") if g["task"] else label, env_id, dataset)]
+            if g["task"]:
+                check_task_name_for_data(check_name(g["task"], "--task"), env_id, spec.dataset)
+            tasks = [(g["task"] or label, env_id, dataset)]
         else:
             names = csv_list(g["task"]) if g["task"] is not None else [default_task()]
             if not names:
                 raise ConfigError(f"{spec.source}: an empty task list")
-            tasks = [(t.id, t.gym_id, str(t.path)) for t in map(get_task, names)]
+            found = [get_task(n) for n in names]
+            for t in found if spec.env else []:
+                check_env_for_task(spec.env, t)
+            tasks = [(t.id, t.gym_id, str(t.path)) for t in found]
         for task, env_id, data_path in tasks:
             for a, _label, over in variants:  # settings checked before anything runs
                 layers = [(f"preset {spec.preset}", budget.get(a, {}))] if budget.get(a) else []
