@@ -293,6 +293,9 @@ class Run:
             if agent.num_updates < total:
                 print(f"{spec.algo} {spec.task} s{spec.seed}: resuming from update {agent.num_updates:,} of "
                       f"{total:,} ({self.ckpt_path})", file=sys.stderr)
+            elif agent.num_updates > total:
+                print(f"{spec.algo} {spec.task} s{spec.seed}: already trained for {main_step:,} steps, more than "
+                      f"--steps {p.steps:,}; its result is reported as it is ({self.out})", file=sys.stderr)
         elif self.metrics_path.exists():
             self.metrics_path.unlink()  # records without a checkpoint cannot be continued
         if agent.num_updates < total:  # a finished run's records describe how it was made: left as they are

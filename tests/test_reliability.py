@@ -431,3 +431,11 @@ def test_an_output_path_that_is_a_file_is_an_error_not_a_traceback(tmp_path, dat
     assert str(tmp_path / "rep") in capsys.readouterr().err
     assert main(["report", str(tmp_path / "nowhere")]) == 2
     assert "nowhere: no such folder" in capsys.readouterr().err
+
+
+def test_a_finished_run_asked_for_fewer_steps_says_it_reports_its_own(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    capsys.readouterr()
+    assert main(_argv(data, runs, steps=100)) == 0
+    assert "already trained for 200 steps, more than --steps 100" in capsys.readouterr().err
