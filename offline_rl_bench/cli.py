@@ -19,7 +19,7 @@ from offline_rl_bench.records import PRECISIONS
 
 def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
-    from offline_rl_bench.core.config import resolve
+    from offline_rl_bench.core.config import preset_layers, resolve
     from offline_rl_bench.data.registry import (
         check_env_for_task,
         check_task_name_for_data,
@@ -68,8 +68,7 @@ def cmd_run(args) -> int:
 
     def check_settings(task_name: str) -> None:
         for a, _label, over in variants:  # every variant's settings checked before anything runs
-            layers = [(f"preset {args.preset}", budget.get(a, {}))] if budget.get(a) else []
-            resolve(get_algo(a).Config, a, task_name, over, layers=layers)
+            resolve(get_algo(a).Config, a, task_name, over, layers=preset_layers(args.preset, budget.get(a)))
 
     # --set values checked before a dataset is read (or a replica made, which takes minutes)
     check_settings(args.task or (Path(args.dataset).name if args.dataset else default_task()))

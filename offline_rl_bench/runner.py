@@ -33,7 +33,7 @@ import torch
 from offline_rl_bench import __version__
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.buffer import TensorBuffer
-from offline_rl_bench.core.config import resolve
+from offline_rl_bench.core.config import preset_layers, resolve
 from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, SeedStack, check_vectorizable
 from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
@@ -124,7 +124,7 @@ class Run:
         #: A replica's own measured reference returns (random, expert), when its file has them.
         self.own_refs = (float(lo), float(hi)) if lo is not None and hi is not None and hi > lo else None
         self.Algo = get_algo(spec.algo)
-        layers = [(f"preset {spec.preset}", spec.preset_overrides)] if spec.preset_overrides else []
+        layers = preset_layers(spec.preset, spec.preset_overrides)
         self.cfg, self.sources = resolve(self.Algo.Config, spec.algo, spec.task, spec.overrides, layers=layers)
         if len(spec.dataset) < self.cfg.batch_size:
             raise DatasetError(f"{spec.dataset.source}: {len(spec.dataset):,} transition(s), fewer than one batch of "
@@ -400,7 +400,8 @@ class Run:
 
     def _diverged(self, log, update: int, main_step: int, reason: str) -> dict:
         """End the run: a status record, ``status: diverged`` in config.json, and a result that says so.
-        (Every update's metrics are checked, read at every train record and every evaluation.)"""
+        (Every update's losses are watched (:class:`FiniteWatch`), read at every train record, evaluation
+        and checkpoint.)"""
         log.write({"type": "status", "step": max(main_step, 0), "update": update, "status": "diverged",
                    "reason": reason})
         self.config.update(status="diverged", status_reason=reason)

@@ -86,6 +86,11 @@ def match_ids(task_id: str) -> list[str]:
     return [task_id]
 
 
+def preset_layers(preset: str, overrides: dict | None) -> list[tuple[str, dict]]:
+    """A preset's departures for one algorithm as :func:`resolve`'s ``layers`` (none if it has none)."""
+    return [(f"preset {preset}", overrides)] if overrides else []
+
+
 def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_path: Path | None = None,
             layers: list[tuple[str, dict]] | None = None):
     """Build ``cls`` from the TOML defaults, the matching task overrides and ``overrides``.

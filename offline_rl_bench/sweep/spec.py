@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 from offline_rl_bench.algos import get_algo
-from offline_rl_bench.core.config import parse_override, resolve
+from offline_rl_bench.core.config import parse_override, preset_layers, resolve
 from offline_rl_bench.data.dataset import file_sha256
 from offline_rl_bench.data.registry import (
     check_env_for_task,
@@ -349,13 +349,12 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
             tasks = [(t.id, t.gym_id, str(t.path)) for t in found]
         for task, env_id, data_path in tasks:
             for a, _label, over in variants:  # settings checked before anything runs
-                layers = [(f"preset {spec.preset}", budget.get(a, {}))] if budget.get(a) else []
-                resolve(get_algo(a).Config, a, task, over, layers=layers)
+                resolve(get_algo(a).Config, a, task, over, layers=preset_layers(spec.preset, budget.get(a)))
             where = ["--dataset", dataset, "--task", task] if dataset else ["--task", task]
             for seed in seeds:
                 for algo, label, over in variants:
-                    layers = [(f"preset {spec.preset}", budget.get(algo, {}))] if budget.get(algo) else []
-                    cfg, _ = resolve(get_algo(algo).Config, algo, task, over, layers=layers)
+                    cfg, _ = resolve(get_algo(algo).Config, algo, task, over,
+                                     layers=preset_layers(spec.preset, budget.get(algo)))
                     sets = [f"{algo}.{k}={toml_literal(v)}" for k, v in over.items() if k != sweep_key]
                     extra = ["--sweep", f"{sweep_key}={label.split('=', 1)[1]}"] if label else []
                     out = run_folder(runs_dir, task, algo, label, seed)
