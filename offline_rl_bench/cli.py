@@ -463,8 +463,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--log-every", type=int, help="write a train record every N steps")
     r.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
     r.add_argument("--precision", default="fp32", choices=list(PRECISIONS),
-                   help="fp32 (default), or bf16: updates under bfloat16 autocast; output layers, losses, Adam "
-                        "and the TD term (Bellman targets, Q of dataset actions) in fp32 (see README, Precision)")
+                   help="fp32 (default), or bf16: the losses under bfloat16 autocast; output layers, losses, Adam "
+                        "and the TD term (Bellman targets, Q of dataset actions; its gradient too) in fp32 (see README, "
+                        "Precision)")
     r.add_argument("--compile", action="store_true",
                    help="torch.compile every network of the agent (falls back to eager, with a warning, where it "
                         "cannot compile); see README, Tests, lint, benchmarks")

@@ -101,7 +101,9 @@ PRECISIONS = {
     "bf16": "bfloat16 autocast for the hidden layers; float32 for output layers, losses, log-densities, "
             "log-sum-exp, Adam and the TD term (Bellman targets and Q-values of dataset actions)",
 }  # the text is the scheme's name, compared on resume: keep it as it is while the scheme stays (README,
-#    Precision, lists what stays bf16: PBRS's shift b(s), MOPO's model rollouts)
+#    Precision, lists what stays bf16: PBRS's shift b(s), MOPO's model rollouts). Eager runs made
+#    before autocast left the backward pass (2026-12-15) bear the same name: their TD term's
+#    backward matmuls ran in bf16 (0.2% on its gradient); compiled ones ran the scheme as named.
 #: The bf16 of runs made before the TD term moved to float32 (their config.json has no detail).
 BF16_EVERYWHERE = "bfloat16 autocast for every hidden layer, the TD term's included (before precision_detail was recorded)"
 

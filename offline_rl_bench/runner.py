@@ -87,7 +87,8 @@ class RunSpec:
     label: str = ""
     """Column name in reports for a sweep member, e.g. ``pbrs c=0.3`` (folder ``pbrs-c0.3``)."""
     precision: str = "fp32"
-    """``fp32``, or ``bf16``: updates under bfloat16 autocast (what stays fp32: ``PRECISIONS``)."""
+    """``fp32``, or ``bf16``: the losses under bfloat16 autocast, the backward pass outside it
+    (``Agent.forward``; what stays fp32: ``PRECISIONS``)."""
     loggers: tuple[str, ...] = ("jsonl",)
     """Extra record sinks besides metrics.jsonl: ``tensorboard``, ``wandb`` (loggers.py)."""
     compile: bool = False
@@ -237,10 +238,6 @@ class Run:
         finally:
             steps.close()  # an exception in an update: the run's records are closed at once
 
-    def autocast(self):
-        """The precision every update of this run runs under (``--precision``)."""
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.spec.precision == "bf16")
-
     def steps(self, progress=None):
         """The run as a generator: sets up (or resumes) the run, then yields each minibatch and
         takes back that update's metrics (``send``), writing records, evaluations and checkpoints
@@ -262,6 +259,8 @@ class Run:
         normalizer = StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states)
         reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
         agent = self.agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
+        # --precision: the losses under bf16 autocast, their backward pass outside it (Agent.forward)
+        agent.autocast_dtype = torch.bfloat16 if self.spec.precision == "bf16" else None
         self.compiled = spec.compile and agent.compile_networks(self.device)
         agent.horizon = p.steps  # learning-rate schedules run over the main phase
         buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed,
@@ -508,8 +507,7 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
             while live:
                 stack = SeedStack([r.agent for _, r, *_ in live], [x[4] for x in live])
                 while live:
-                    with runs[0].autocast():
-                        metrics = stack.update([x[3] for x in live])
+                    metrics = stack.update([x[3] for x in live])
                     ended = False
                     for x, m in zip(list(live), metrics, strict=True):
                         try:
@@ -533,17 +531,16 @@ def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> 
     own = {} if generator is None else {"generator": generator}
     try:
         while True:
-            with run.autocast():
-                try:
-                    metrics = run.agent.update(batch, **own)
-                except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
-                    if not run.compiled:
-                        raise
-                    run.compiled = False
-                    run.agent.eager_networks()
-                    print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
-                          f"continuing eager", file=sys.stderr)
-                    metrics = run.agent.update(batch, **own)
+            try:
+                metrics = run.agent.update(batch, **own)
+            except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
+                if not run.compiled:
+                    raise
+                run.compiled = False
+                run.agent.eager_networks()
+                print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                      f"continuing eager", file=sys.stderr)
+                metrics = run.agent.update(batch, **own)
             batch = steps.send(metrics)
     except StopIteration as done:
         return done.value

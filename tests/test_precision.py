@@ -26,12 +26,13 @@ def _batch(n=256, seed=0):
 
 
 def _one_update(agent, b, bf16: bool):
+    """One update's losses and gradients, the way the runner computes them (``Agent.forward``
+    under the agent's own autocast, the backward outside it), without the optimiser step."""
     agent = copy.deepcopy(agent)
+    agent.autocast_dtype = torch.bfloat16 if bf16 else None
     torch.manual_seed(1)
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        losses, _ = agent.pretrain_losses(b) if agent.in_pretraining else agent.losses(b)
-        total = sum(losses.values())
-    total.backward()
+    losses, _ = agent(b)
+    sum(losses.values()).backward()
     grads = {o: torch.cat([p.grad.reshape(-1) for p in ps if p.grad is not None])
              for o, (ps, _) in agent.owners().items() if any(p.grad is not None for p in ps)}
     return {k: v.detach().float() for k, v in losses.items()}, grads
@@ -99,3 +100,32 @@ def test_the_td_term_runs_in_fp32_under_bf16(name):
         torch.testing.assert_close(got[True][k], got[False][k], rtol=1e-6, atol=1e-6, msg=f"{name} {k}")
     if name in ("cql", "brs", "pbrs"):  # the OOD passes do run in bf16: their values differ a little
         assert got[True]["q/ood_mean"] != got[False]["q/ood_mean"]
+
+
+@pytest.mark.parametrize("stacked", [False, True], ids=["alone", "seed-stack"])
+@pytest.mark.parametrize("name", ["sac", "td3bc"])
+def test_the_td_gradient_is_fp32_under_bf16(name, stacked):
+    """The TD term is float32 in its backward pass too: a whole update under ``--precision
+    bf16`` (``Agent.update``, or a seed stack's) gives the critic the same gradient as fp32 (for
+    SAC and TD3+BC the critic's loss is its TD term alone), while the actor's differs (its passes
+    do run in bf16). Under an autocast wrapping ``backward()`` the critic's gradient moved by
+    about 2e-3 relative: autocast recast the backward matmuls to bf16."""
+    from offline_rl_bench.core.seedstack import SeedStack
+
+    cls = ALGORITHMS[name]
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", {"hidden": [256, 256]})
+    grads = {}
+    for bf16 in (False, True):
+        torch.manual_seed(0)
+        agent = cls(cfg, OBS, ACT)
+        agent.num_updates = 1  # TD3+BC: an actor step
+        agent.autocast_dtype = torch.bfloat16 if bf16 else None
+        b = _batch()
+        if stacked:
+            SeedStack([agent], [torch.Generator().manual_seed(3)]).update([b])
+        else:
+            torch.manual_seed(3)
+            agent.update(b)
+        grads[bf16] = {o: torch.cat([p.grad.reshape(-1) for p in ps]) for o, (ps, _) in agent.owners().items()}
+    torch.testing.assert_close(grads[True]["critic"], grads[False]["critic"], rtol=1e-5, atol=1e-7)
+    assert not torch.allclose(grads[True]["actor"], grads[False]["actor"], rtol=1e-5, atol=1e-7)

@@ -15,6 +15,7 @@ runner decides when to read them.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import shutil
 import sys
@@ -44,6 +45,10 @@ class Agent(nn.Module):
         #: Main-phase updates of the run (set by the runner from the protocol): the horizon of
         #: learning-rate schedules (IQL's cosine actor schedule). None: no schedule applies.
         self.horizon: int | None = None
+        #: The autocast type of the update's forward pass (``--precision bf16``: torch.bfloat16,
+        #: set by the runner); None: no autocast of the agent's own (float32, or whatever autocast
+        #: the caller has entered). See :meth:`forward`.
+        self.autocast_dtype: torch.dtype | None = None
 
     # -- what subclasses provide -------------------------------------------------------------
     def owners(self) -> dict[str, tuple[list[nn.Parameter], float]]:
@@ -136,8 +141,21 @@ class Agent(nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor]):
         """(losses by owner, metrics) of the next update: the pretraining or the main-phase losses
-        (the module call that ``torch.func.functional_call`` runs for a seed stack)."""
-        return self.pretrain_losses(batch) if self.in_pretraining else self.losses(batch)
+        (the module call that ``torch.func.functional_call`` runs for a seed stack).
+
+        With :attr:`autocast_dtype` set, the losses are computed under autocast and nothing else
+        is: the backward pass runs after this returns, outside it, so each backward op takes the
+        types of its forward op (PyTorch's AMP guidance: autocast wraps the forward pass only).
+        Under an autocast that also wrapped ``backward()``, autocast would recast the backward
+        matmuls of float32 regions (the TD term, ``nets.td_in_fp32``) to bf16: 0.2% relative error
+        on those gradients, measured (``tests/test_precision.py``)."""
+        with self._forward_autocast(batch["obs"].device):
+            return self.pretrain_losses(batch) if self.in_pretraining else self.losses(batch)
+
+    def _forward_autocast(self, device: torch.device):
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device.type, dtype=self.autocast_dtype)
 
     def draw_noise(self, batch_size: int, device, generator: torch.Generator | None = None) -> tuple:
         """The next update's :meth:`noise_shapes` draws (from ``generator``, or the global one)."""

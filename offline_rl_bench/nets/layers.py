@@ -109,7 +109,10 @@ class EnsembleLinear(nn.Module):
             # activation contiguous (E, B, out): measured faster here than one (in, E*out) matmul
             # whose transposed output makes bmm copy each wide activation in forward and backward.
             x = x.expand(w.shape[0], *x.shape).contiguous()
-        return torch.bmm(x, w).add_(b)
+        out = torch.bmm(x, w)
+        # under bf16 autocast the product is bf16: add the bias in that dtype (an fp32 bias
+        # would make the in-place add convert the whole activation, several times slower)
+        return out.add_(b.to(out.dtype))
 
     def extra_repr(self) -> str:
         return f"in={self.in_dim}, out={self.out_dim}, ensemble={self.ensemble}"

@@ -162,13 +162,11 @@ def compiled(name):
 
 
 def bf16(make):
-    """An update under bfloat16 autocast (``--precision bf16``)."""
+    """The agent's update with ``--precision bf16``, set as the runner sets it (the losses under
+    bfloat16 autocast, their backward outside it: ``Agent.forward``)."""
     update = make()
-
-    def run(b):
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            return update(b)
-    return run
+    update.__self__.autocast_dtype = torch.bfloat16
+    return update
 
 
 def ref_cql():
