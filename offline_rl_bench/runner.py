@@ -594,8 +594,6 @@ class FolderLock:
         self.f = None
 
     def __enter__(self):
-
-
         for _ in range(10):
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.f = open(self.path, "a+")
@@ -622,8 +620,15 @@ class FolderLock:
         return self
 
     def __exit__(self, *exc):
-
-
+        # The file goes with the lock, so a finished folder holds no .lock. Removed while still
+        # locked: a process that opened it before then finds it gone once it holds the lock (the
+        # inode check in __enter__) and locks a new one. A folder moved aside (--restart) took
+        # this file with it: the path then names another file, or none, and is left alone.
+        try:
+            if os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino:
+                self.path.unlink()
+        except FileNotFoundError:
+            pass
         fcntl.flock(self.f, fcntl.LOCK_UN)
         self.f.close()
         return False

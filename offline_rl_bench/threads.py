@@ -9,6 +9,7 @@ default minus the 1-minute load average, at least 1.
 from __future__ import annotations
 
 import os
+import sys
 
 from offline_rl_bench.errors import ConfigError
 
@@ -21,6 +22,10 @@ def choose_threads(requested: int | None) -> tuple[int, str]:
         if requested < 1:
             raise ConfigError(f"--threads {requested}: must be >= 1")
         n, why = requested, "--threads"
+        cores = os.cpu_count()
+        if cores and n > cores:
+            print(f"--threads {n}: more threads than this machine's {cores} cores; torch's threads will contend "
+                  f"for them, which runs slower, not faster (README, Commands)", file=sys.stderr)
     else:
         default = torch.get_num_threads()
         try:

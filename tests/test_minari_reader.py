@@ -55,12 +55,31 @@ def test_observation_length_must_be_actions_plus_one(isolated_paths):
         read_minari("bad")
 
 
-def test_nan_in_minari(isolated_paths):
-    arrays = synthetic_arrays()
-    arrays["rewards"][3] = np.nan
+@pytest.mark.parametrize("key, row, message", [
+    ("rewards", 3, r"'episode_0/rewards' contains NaN \(1 value\(s\), first at step 3 of the episode\)"),
+    ("actions", 120, r"'episode_2/actions' contains NaN \(1 value\(s\), first at step 20 of the episode\)"),
+    ("observations", 61, r"'episode_1/observations' contains NaN \(1 value\(s\), first at step 10 \(its next "
+                              r"observation\) of the episode\)"),
+    ("observations", 50, r"'episode_1/observations' contains NaN \(1 value\(s\), first at the reset observation"),
+])
+def test_nan_in_minari_names_the_episode_and_step(isolated_paths, key, row, message):
+    arrays = synthetic_arrays()  # episodes of 50 steps
+    arrays[key][row, ...] = np.nan
+    if key == "actions":
+        arrays[key][row, 1:] = 0.0  # one value
+    if key == "observations":  # the episode's observation at index row - 50 (its reset is index 0)
+        arrays[key][row, 1:] = 0.0
     write_minari(isolated_paths / "minari", "nan", arrays)
-    with pytest.raises(DatasetError, match=r"key 'rewards' contains NaN"):
+    with pytest.raises(DatasetError, match=message):
         read_minari("nan")
+
+
+def test_a_step_count_unlike_the_metadata_is_refused(isolated_paths):
+    data = write_minari(isolated_paths / "minari", "cut", synthetic_arrays())
+    with h5py.File(data / "main_data.hdf5", "a") as f:
+        del f["episode_5"]  # a file cut short: metadata.json still says 300 steps
+    with pytest.raises(DatasetError, match=r"'total_steps' is 300 but .*main_data.hdf5 holds 250 steps"):
+        read_minari("cut")
 
 
 def test_no_dataset_there(isolated_paths):

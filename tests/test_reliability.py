@@ -41,6 +41,14 @@ def test_a_second_writer_is_refused_and_changes_nothing(tmp_path, data, capsys):
     assert main(_argv(data, runs, steps=300)) == 0  # once released, it resumes
 
 
+def test_a_run_that_ends_leaves_no_lock_file(tmp_path, data):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    assert not (_folder(runs) / ".lock").exists()
+    assert main(_argv(data, runs, steps=300)) == 0  # resumed, then ended
+    assert not (_folder(runs) / ".lock").exists()
+
+
 @pytest.mark.parametrize("damage, message", [
     ("metrics_middle", "line 2 is not valid JSON"),
     ("record_without_update", "is not a run record"),

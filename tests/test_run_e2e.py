@@ -122,6 +122,9 @@ def test_a_finished_run_without_its_checkpoint_is_read_not_retrained(tmp_path, t
     (["run", "--task", "walker2d-medium-v2"], "dataset file not found at"),
     (["run", "--dataset", "/no/such/file.hdf5"], "no such file"),
     (["run", "--preset", "fast"], "unknown preset 'fast'"),
+    (["run", "--algo", "pbrs", "--sweep", "c=0.3,0.5", "--set", "pbrs.c=0.9"], "--set also sets pbrs's 'c' (to 0.9)"),
+    (["sweep", "--algo", "pbrs", "--task", "hopper-medium-replica", "--seeds", "0", "--sweep", "c=0.3,0.5", "--set",
+      "c=0.9", "--dry-run"], "--set also sets pbrs's 'c'"),
 ])
 def test_cli_errors_are_one_clear_line(argv, message, capsys, isolated_paths):
     rc = main(argv)
@@ -335,3 +338,20 @@ def test_rerunning_a_finished_run_leaves_its_records_and_resuming_says_so(tmp_pa
     assert main([*base, "--steps", "150"]) == 0  # extended: resumed from its checkpoint, and it says so
     assert "resuming from update 100 of 150" in capsys.readouterr().err
     assert json.loads(cfg_path.read_text())["steps"] == 150
+
+
+def test_more_threads_than_cores_warns(capsys):
+    import os
+
+    import torch
+
+    from offline_rl_bench.threads import choose_threads
+
+    before = torch.get_num_threads()
+    try:
+        assert choose_threads((os.cpu_count() or 1) + 1)[0] == (os.cpu_count() or 1) + 1
+        assert "more threads than this machine's" in capsys.readouterr().err
+        choose_threads(1)
+        assert capsys.readouterr().err == ""
+    finally:
+        torch.set_num_threads(before)

@@ -114,14 +114,9 @@ def validate_arrays(arrays: dict[str, np.ndarray], source: str) -> None:
                 f"{source}: lengths don't match: '{key}' has {arr.shape[0]} rows, "
                 f"'{next(iter(arrays))}' has {n}"
             )
-        if arr.dtype.kind == "f":
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                row = int(np.flatnonzero(bad.reshape(arr.shape[0], -1).any(axis=1))[0])
-                what = "NaN" if np.isnan(arr).any() else "inf"
-                raise DatasetError(
-                    f"{source}: key '{key}' contains {what} ({int(bad.sum())} value(s), first at row {row})"
-                )
+        bad = nonfinite(arr)
+        if bad:
+            raise DatasetError(f"{source}: key '{key}' contains {bad[0]} ({bad[1]} value(s), first at row {bad[2]})")
     if n == 0:
         raise DatasetError(f"{source}: the dataset is empty (0 transitions)")
     if arrays["observations"].shape[1] != arrays["next_observations"].shape[1]:
@@ -129,6 +124,18 @@ def validate_arrays(arrays: dict[str, np.ndarray], source: str) -> None:
             f"{source}: 'next_observations' has {arrays['next_observations'].shape[1]} columns, "
             f"'observations' has {arrays['observations'].shape[1]}"
         )
+
+
+def nonfinite(arr: np.ndarray) -> tuple[str, int, int] | None:
+    """``(what, count, first row)`` of a float array's non-finite values (``what``: "NaN" if
+    there is one, else "inf"), or None when all are finite (or the array holds no floats)."""
+    if arr.dtype.kind != "f" or arr.size == 0:
+        return None
+    bad = ~np.isfinite(arr)
+    if not bad.any():
+        return None
+    row = int(np.flatnonzero(bad.reshape(arr.shape[0], -1).any(axis=1))[0])
+    return ("NaN" if np.isnan(arr).any() else "inf"), int(bad.sum()), row
 
 
 def as_numbers(arr: np.ndarray, key: str, source: str) -> np.ndarray:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offline_rl_bench.data.dataset import Dataset, as_flags, as_numbers
+from offline_rl_bench.data.dataset import Dataset, as_flags, as_numbers, nonfinite
 from offline_rl_bench.envs import DISPLAY_KWARGS, env_default_kwargs, make_env
 from offline_rl_bench.errors import DatasetError
 from offline_rl_bench.paths import minari_dir
@@ -100,6 +100,12 @@ def read_minari(id_or_path: str | Path) -> Dataset:
                     raise DatasetError(f"{main}: '{name}/{key}' cannot be read: {e}") from None
                 if key in ("observations", "actions", "rewards"):  # terminations, truncations: as_flags
                     as_numbers(ep[key], f"{name}/{key}", str(main))
+                    bad = nonfinite(np.atleast_1d(ep[key]))
+                    if bad:  # named by episode and step (the reader's concatenated rows mean nothing to a user)
+                        where = "the reset observation" if key == "observations" and bad[2] == 0 else (
+                            f"step {bad[2] - 1} (its next observation)" if key == "observations" else f"step {bad[2]}")
+                        raise DatasetError(f"{main}: '{name}/{key}' contains {bad[0]} ({bad[1]} value(s), first at "
+                                           f"{where} of the episode)")
             t = len(ep["actions"])
             if ep["observations"].shape[0] != t + 1:
                 raise DatasetError(
@@ -133,6 +139,11 @@ def read_minari(id_or_path: str | Path) -> Dataset:
 
     if not parts["obs"]:
         raise DatasetError(f"{main}: no transitions (every episode has 0 steps)")
+    steps, said = sum(len(a) for a in parts["act"]), metadata.get("total_steps")
+    # a count that disagrees with the file: a main_data.hdf5 cut short, or another dataset's
+    if isinstance(said, int) and not isinstance(said, bool) and said != steps:
+        raise DatasetError(f"{meta_path}: 'total_steps' is {said:,} but {main} holds {steps:,} steps; the file is "
+                           f"incomplete or belongs to another dataset")
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     return Dataset(
         observations=cat["obs"].astype(np.float32),

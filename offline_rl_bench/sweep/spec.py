@@ -140,6 +140,9 @@ def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list
     for a in algos:
         if key not in {f.name for f in dataclasses.fields(get_algo(a).Config)}:
             raise ConfigError(f"--sweep {sweep}: algorithm '{a}' has no field '{key}'")
+        if key in overrides[a]:  # the sweep's value would silently replace the --set one
+            raise ConfigError(f"--sweep {sweep}: --set also sets {a}'s '{key}' (to {overrides[a][key]!r}); give the "
+                              f"field in one of them")
         for raw, v in zip(raws, parsed, strict=True):
             check_name(f"{key}{raw}", f"--sweep value '{raw}'", hint=" (sweep over numbers or words)")
             out.append((a, f"{a} {key}={raw}", {**overrides[a], key: v}))
