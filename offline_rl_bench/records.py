@@ -98,14 +98,20 @@ def folder_result(out: Path, config: dict | None = None) -> dict:
 #: (:func:`recorded_precision`). A run resumes or counts as done only under the same detail.
 PRECISIONS = {
     "fp32": "float32 throughout",
-    "bf16": "bfloat16 autocast for the hidden layers; float32 for output layers, losses, log-densities, "
-            "log-sum-exp, Adam and the TD term (Bellman targets and Q-values of dataset actions)",
+    "bf16": "bfloat16 autocast over the forward pass for the hidden layers, the backward pass in the forward's "
+            "types; float32 for output layers, losses, log-densities, log-sum-exp, Adam and the TD term (Bellman "
+            "targets and Q-values of dataset actions, and their gradient)",
 }  # the text is the scheme's name, compared on resume: keep it as it is while the scheme stays (README,
-#    Precision, lists what stays bf16: PBRS's shift b(s), MOPO's model rollouts). Eager runs made
-#    before autocast left the backward pass (2026-12-15) bear the same name: their TD term's
-#    backward matmuls ran in bf16 (0.2% on its gradient); compiled ones ran the scheme as named.
+#    Precision, lists what stays bf16: PBRS's shift b(s), MOPO's model rollouts)
 #: The bf16 of runs made before the TD term moved to float32 (their config.json has no detail).
 BF16_EVERYWHERE = "bfloat16 autocast for every hidden layer, the TD term's included (before precision_detail was recorded)"
+#: The name bf16 runs recorded from the TD term's move to float32 until autocast left the backward
+#: pass (2026-12-15). Compiled runs ran :data:`PRECISIONS` ``bf16`` under it (a compiled network's
+#: backward graph keeps its forward's types); eager ones ran :data:`BF16_TD_BACKWARD_IN_BF16`.
+BF16_NAME_BEFORE = ("bfloat16 autocast for the hidden layers; float32 for output layers, losses, log-densities, "
+                    "log-sum-exp, Adam and the TD term (Bellman targets and Q-values of dataset actions)")
+BF16_TD_BACKWARD_IN_BF16 = (BF16_NAME_BEFORE + " in the forward pass; every backward matmul in bf16, the TD term's "
+                            "included (eager runs while autocast wrapped the backward pass, before 2026-12-15 17:00)")
 
 
 def check_precision(name: str) -> None:
@@ -115,9 +121,13 @@ def check_precision(name: str) -> None:
 
 
 def recorded_precision(config: dict) -> dict:
-    """``config`` with its ``precision_detail`` filled in for folders made before the field:
-    fp32 meant what it means now; bf16 ran the TD term in bf16 too."""
-    if "precision_detail" in config:
+    """``config`` with its ``precision_detail`` as the scheme it ran: filled in for folders made
+    before the field (fp32 meant what it means now; bf16 ran the TD term in bf16 too), and the
+    name :data:`BF16_NAME_BEFORE` read as what it meant with and without ``--compile``."""
+    detail = config.get("precision_detail")
+    if detail == BF16_NAME_BEFORE:
+        return {**config, "precision_detail": PRECISIONS["bf16"] if config.get("compile") else BF16_TD_BACKWARD_IN_BF16}
+    if detail is not None:
         return config
     prec = config.get("precision", "fp32")
     return {**config, "precision_detail": PRECISIONS["fp32"] if prec == "fp32" else BF16_EVERYWHERE}

@@ -447,3 +447,27 @@ def test_a_finished_run_asked_for_fewer_steps_says_it_reports_its_own(tmp_path, 
     capsys.readouterr()
     assert main(_argv(data, runs, steps=100)) == 0
     assert "already trained for 200 steps, more than --steps 100" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "eager"])
+def test_a_bf16_folder_from_while_autocast_wrapped_backward_counts_as_the_scheme_it_ran(tmp_path, data, capsys,
+                                                                                        compiled):
+    """bf16 folders named before autocast left the backward pass: a compiled one ran the present
+    scheme (its backward graphs kept the forward's types) and is resumed and counted done; an
+    eager one ran the TD term's backward in bf16 and is neither."""
+    from offline_rl_bench.records import BF16_NAME_BEFORE
+
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs, 200, "td3bc", "--precision", "bf16")) == 0
+    cfg_path = _folder(runs, "td3bc") / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["precision_detail"], cfg["compile"] = BF16_NAME_BEFORE, compiled
+    cfg_path.write_text(json.dumps(cfg))
+    code = main(["sweep", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
+                 "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress",
+                 "--precision", "bf16", "--dry-run", *TINY])
+    out, err = capsys.readouterr()
+    if compiled:
+        assert code == 0 and "1 done" in out
+    else:
+        assert code == 2 and "different precision_detail" in err and "every backward matmul in bf16" in err

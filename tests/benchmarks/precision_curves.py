@@ -61,6 +61,7 @@ def seeds_report(algo: str, bf16_root: Path, task: str = "hopper-medium-replica"
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from offline_rl_bench.records import recorded_precision
     from offline_rl_bench.report import stats
     from offline_rl_bench.report.runs import load_runs
 
@@ -74,11 +75,10 @@ def seeds_report(algo: str, bf16_root: Path, task: str = "hopper-medium-replica"
     bf16, fp32 = runs(bf16_root, "bf16"), runs(Path("reports/cpu-hopper/runs"), "fp32")
     name = bf16_root.parent.name
     stem = f"seeds-{algo}" + ("" if name == "cpu-bf16" else "-" + name.removeprefix("cpu-"))
-    details = {r.config.get("precision_detail", "") for r in bf16.values()}
+    details = {recorded_precision(r.config)["precision_detail"] for r in bf16.values()}
     if len(details) != 1:
         raise SystemExit(f"{bf16_root}: bf16 runs of different precision schemes: {sorted(details)}")
-    detail = details.pop() or ("bfloat16 autocast for every hidden layer, the TD term's included (runs made before "
-                               "the TD term moved to fp32; their config.json has no precision_detail)")
+    detail = details.pop()
     seeds = sorted(set(bf16) & set(fp32))
     if not seeds:
         raise SystemExit(f"no seed has both a bf16 and an fp32 run ({sorted(bf16)} / {sorted(fp32)})")
