@@ -29,7 +29,10 @@ def _agent(name: str, precision: str):
     if hasattr(cfg, "bc_warmup_steps"):
         cfg.bc_warmup_steps = 0
     torch.manual_seed(0)
-    return cls(cfg, OBS, ACT).cuda()
+    agent = cls(cfg, OBS, ACT).cuda()
+    # --precision bf16 as the runner sets it: the losses under autocast, the backward outside it
+    agent.autocast_dtype = torch.bfloat16 if precision == "bf16" else None
+    return agent
 
 
 def _batch():
@@ -45,25 +48,21 @@ def _batch():
 @pytest.mark.parametrize("name", ["cql", "pbrs", "td3bc"])
 def test_cuda_update_rate_and_no_sync(name, precision):
     agent, b = _agent(name, precision), _batch()
-    amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=precision == "bf16")
     for _ in range(10):  # warm-up (kernels, allocator)
-        with amp:
-            agent.update(b)
+        agent.update(b)
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")  # a synchronising call inside update() raises
     try:
-        with amp:
-            agent.update(b)
+        agent.update(b)
     finally:
         torch.cuda.set_sync_debug_mode("default")
-    with FlopCounterMode(display=False) as fc, amp:
+    with FlopCounterMode(display=False) as fc:
         agent.update(b)
     flops = fc.get_total_flops()
     torch.cuda.synchronize()
     n, t = 200, time.perf_counter()
     for _ in range(n):
-        with amp:
-            agent.update(b)
+        agent.update(b)
     torch.cuda.synchronize()
     rate = n / (time.perf_counter() - t)
     print(f"\n{torch.cuda.get_device_name()}: {name} {precision}: {rate:,.0f} steps/s, "

@@ -11,8 +11,9 @@ committed records in ``reports/precision/`` are plotted. Writes ``reports/precis
 
 compares whole cpu-preset runs over seeds instead: the bf16 runs of ``reports/precision/cpu-bf16/runs``
 (made by ``bench sweep --preset cpu --algo cql --task hopper-medium-replica --seeds 0,1,2
---precision bf16 --runs-dir reports/precision/cpu-bf16/runs --jobs 2``) against the fp32 runs of
-the same algorithm, task and seeds in ``reports/cpu-hopper/runs``: final scores per seed, mean ±
+--precision bf16 --compile --runs-dir reports/precision/cpu-bf16/runs --jobs 2``, and ``--seeds 3,4``
+for CQL) against the fp32 runs of the same algorithm, task and seeds in ``reports/cpu-hopper/runs``
+and ``reports/precision/cpu-fp32/runs`` (:data:`FP32_ROOTS`): final scores per seed, mean ±
 std, the difference of the means with a 95% bootstrap interval over seeds, P(bf16 > fp32), update
 rates; writes ``reports/precision/seeds-<algo>.md`` and ``.png``.
 """
@@ -28,6 +29,10 @@ from pathlib import Path
 import numpy as np
 
 OUT = Path("reports/precision")
+#: fp32 runs compared with --seeds: the cpu-hopper grid's seeds 0-2 and the extra seeds (3, 4) run
+#: for the comparison (``bench sweep --preset cpu --algo cql --task hopper-medium-replica --seeds 3,4
+#: --runs-dir reports/precision/cpu-fp32/runs --jobs 2``)
+FP32_ROOTS = (Path("reports/cpu-hopper/runs"), OUT / "cpu-fp32" / "runs")
 ALGOS = ("td3bc", "cql", "pbrs")
 
 
@@ -65,14 +70,20 @@ def seeds_report(algo: str, bf16_root: Path, task: str = "hopper-medium-replica"
     from offline_rl_bench.report import stats
     from offline_rl_bench.report.runs import load_runs
 
-    def runs(root: Path, prec: str) -> dict:
-        got = {r.seed: r for r in load_runs([root]) if r.algo == algo and r.task == task and r.status == "complete"
-               and r.config.get("precision", "fp32") == prec}
+    def runs(roots: list[Path], prec: str) -> dict:
+        got = {}
+        for r in load_runs([p for p in roots if p.is_dir()]):
+            if r.algo == algo and r.task == task and r.status == "complete" and r.config.get("precision", "fp32") == prec:
+                if r.seed in got:
+                    raise SystemExit(f"seed {r.seed} of {prec} {algo} twice: {got[r.seed].path} and {r.path}")
+                got[r.seed] = r
         if not got:
-            raise SystemExit(f"no complete {prec} {algo} runs on {task} under {root}")
+            raise SystemExit(f"no complete {prec} {algo} runs on {task} under {', '.join(map(str, roots))}")
         return got
 
-    bf16, fp32 = runs(bf16_root, "bf16"), runs(Path("reports/cpu-hopper/runs"), "fp32")
+    # fp32: the grid's seeds (reports/cpu-hopper) and any further seeds run for this comparison
+    fp32_roots = [p for p in FP32_ROOTS if p.is_dir()]
+    bf16, fp32 = runs([bf16_root], "bf16"), runs(fp32_roots, "fp32")
     name = bf16_root.parent.name
     stem = f"seeds-{algo}" + ("" if name == "cpu-bf16" else "-" + name.removeprefix("cpu-"))
     details = {recorded_precision(r.config)["precision_detail"] for r in bf16.values()}
@@ -101,7 +112,7 @@ def seeds_report(algo: str, bf16_root: Path, task: str = "hopper-medium-replica"
     lines = [f"# bf16 against fp32: {algo}, {task}, cpu preset, {len(seeds)} seeds", "",
              "Made by `python tests/benchmarks/precision_curves.py --seeds --algo " + algo
              + ("" if name == "cpu-bf16" else f" --bf16-runs {bf16_root}") + "` from the runs in "
-             f"`{bf16_root}` (bf16) and `reports/cpu-hopper/runs` (fp32): the same preset, "
+             f"`{bf16_root}` (bf16) and " + " and ".join(f"`{p}`" for p in fp32_roots) + " (fp32): the same preset, "
              "steps, settings and seeds; `--precision` differs (and `--compile` where said below). Final score: the mean of the last 10 "
              "evaluations. Update rates: the last main-phase train record's `update_steps_per_s` (one torch "
              "thread, 2-4 runs sharing the 2 cores, so they compare loosely).", "",
