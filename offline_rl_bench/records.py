@@ -106,12 +106,16 @@ PRECISIONS = {
 #: The bf16 of runs made before the TD term moved to float32 (their config.json has no detail).
 BF16_EVERYWHERE = "bfloat16 autocast for every hidden layer, the TD term's included (before precision_detail was recorded)"
 #: The name bf16 runs recorded from the TD term's move to float32 until autocast left the backward
-#: pass (2026-12-15). Compiled runs ran :data:`PRECISIONS` ``bf16`` under it (a compiled network's
-#: backward graph keeps its forward's types); eager ones ran :data:`BF16_TD_BACKWARD_IN_BF16`.
+#: pass (commit e20fffa, 2026-12-15). Compiled runs ran :data:`PRECISIONS` ``bf16`` under it (a
+#: compiled network's backward graph keeps its forward's types; its bias was added before rounding,
+#: an ulp apart); eager ones ran :data:`BF16_TD_BACKWARD_IN_BF16`. Which a folder was is read from
+#: its config.json's ``compile``, which records what was asked: a run that asked for --compile and
+#: fell back to eager (no C++ compiler, a failed compile), or an eager run resumed with --compile,
+#: is taken for compiled. Its log says so ("running eager", "continuing eager"); --restart it.
 BF16_NAME_BEFORE = ("bfloat16 autocast for the hidden layers; float32 for output layers, losses, log-densities, "
                     "log-sum-exp, Adam and the TD term (Bellman targets and Q-values of dataset actions)")
 BF16_TD_BACKWARD_IN_BF16 = (BF16_NAME_BEFORE + " in the forward pass; every backward matmul in bf16, the TD term's "
-                            "included (eager runs while autocast wrapped the backward pass, before 2026-12-15 17:00)")
+                            "included (eager runs while autocast wrapped the backward pass, before commit e20fffa)")
 
 
 def check_precision(name: str) -> None:

@@ -160,3 +160,12 @@ def test_task_file_present_is_read(isolated_paths):
     write_h5(isolated_paths / "d4rl" / "hopper_medium-v2.hdf5", synthetic_arrays(), extra=True)
     ds = load_task(get_task("hopper-medium-v2"))
     assert ds.kind == "d4rl" and ds.env_id == "Hopper-v4" and len(ds) == 300
+
+
+def test_nonfinite_says_which_kinds_and_where():
+    from offline_rl_bench.data.dataset import nonfinite
+
+    assert nonfinite(np.array([1.0, 2.0])) is None and nonfinite(np.array([1, 2])) is None
+    assert nonfinite(np.array([1.0, np.inf, np.nan])) == ("NaN and inf", 2, 1)
+    assert nonfinite(np.array([[0.0, 0.0], [0.0, -np.inf]])) == ("inf", 1, 1)
+    assert nonfinite(np.zeros((0, 3))) is None

@@ -58,8 +58,8 @@ def test_observation_length_must_be_actions_plus_one(isolated_paths):
 @pytest.mark.parametrize("key, row, message", [
     ("rewards", 3, r"'episode_0/rewards' contains NaN \(1 value\(s\), first at step 3 of the episode\)"),
     ("actions", 120, r"'episode_2/actions' contains NaN \(1 value\(s\), first at step 20 of the episode\)"),
-    ("observations", 61, r"'episode_1/observations' contains NaN \(1 value\(s\), first at step 10 \(its next "
-                              r"observation\) of the episode\)"),
+    ("observations", 61, r"'episode_1/observations' contains NaN \(1 value\(s\), first at observation 11, the one "
+                         r"after step 10, of the episode\)"),
     ("observations", 50, r"'episode_1/observations' contains NaN \(1 value\(s\), first at the reset observation"),
 ])
 def test_nan_in_minari_names_the_episode_and_step(isolated_paths, key, row, message):

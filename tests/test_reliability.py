@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 
 from offline_rl_bench.cli import main
 from offline_rl_bench.records import read_records
@@ -471,3 +472,28 @@ def test_a_bf16_folder_from_while_autocast_wrapped_backward_counts_as_the_scheme
         assert code == 0 and "1 done" in out
     else:
         assert code == 2 and "different precision_detail" in err and "every backward matmul in bf16" in err
+
+
+@pytest.mark.parametrize("extra", [[], ["--seeds", "0,1", "--vectorize-seeds"]], ids=["alone", "seed-stack"])
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_bench_run_computes_the_losses_under_its_precision_and_the_backward_outside_autocast(
+        tmp_path, data, monkeypatch, precision, extra):
+    """What ``--precision`` does in a real ``bench run``: the losses under bf16 autocast (or none),
+    the backward pass never under autocast (a hook on the loss reads the autocast state while
+    the backward runs)."""
+    from offline_rl_bench.algos.sac import SACAgent
+
+    seen = {"forward": set(), "backward": set()}
+    losses = SACAgent.losses
+
+    def spy(self, batch):
+        seen["forward"].add(torch.is_autocast_enabled("cpu"))
+        out, metrics = losses(self, batch)
+        if not torch._C._functorch.is_functorch_wrapped_tensor(out["critic"]):  # a stack's vmap: no hooks
+            out["critic"].register_hook(lambda g: seen["backward"].add(torch.is_autocast_enabled("cpu")) or g)
+        return out, metrics
+
+    monkeypatch.setattr(SACAgent, "losses", spy)
+    assert main(_argv(data, tmp_path / "runs", 100, "sac", "--precision", precision, *extra)) == 0
+    assert seen["forward"] == {precision == "bf16"}
+    assert seen["backward"] == ({False} if not extra else set())

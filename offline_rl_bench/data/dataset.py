@@ -127,15 +127,17 @@ def validate_arrays(arrays: dict[str, np.ndarray], source: str) -> None:
 
 
 def nonfinite(arr: np.ndarray) -> tuple[str, int, int] | None:
-    """``(what, count, first row)`` of a float array's non-finite values (``what``: "NaN" if
-    there is one, else "inf"), or None when all are finite (or the array holds no floats)."""
+    """``(what, count, first row)`` of a float array's non-finite values (``what``: "NaN",
+    "inf" or "NaN and inf"), or None when all are finite (or the array holds no floats)."""
     if arr.dtype.kind != "f" or arr.size == 0:
         return None
     bad = ~np.isfinite(arr)
     if not bad.any():
         return None
     row = int(np.flatnonzero(bad.reshape(arr.shape[0], -1).any(axis=1))[0])
-    return ("NaN" if np.isnan(arr).any() else "inf"), int(bad.sum()), row
+    nan = int(np.isnan(arr).sum())
+    what = "NaN" if nan == bad.sum() else ("inf" if nan == 0 else "NaN and inf")
+    return what, int(bad.sum()), row
 
 
 def as_numbers(arr: np.ndarray, key: str, source: str) -> np.ndarray:

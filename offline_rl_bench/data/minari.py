@@ -102,8 +102,10 @@ def read_minari(id_or_path: str | Path) -> Dataset:
                     as_numbers(ep[key], f"{name}/{key}", str(main))
                     bad = nonfinite(np.atleast_1d(ep[key]))
                     if bad:  # named by episode and step (the reader's concatenated rows mean nothing to a user)
+                        # observation i > 0 follows step i - 1 (and is step i's own, but for the last)
                         where = "the reset observation" if key == "observations" and bad[2] == 0 else (
-                            f"step {bad[2] - 1} (its next observation)" if key == "observations" else f"step {bad[2]}")
+                            f"observation {bad[2]}, the one after step {bad[2] - 1}," if key == "observations"
+                            else f"step {bad[2]}")
                         raise DatasetError(f"{main}: '{name}/{key}' contains {bad[0]} ({bad[1]} value(s), first at "
                                            f"{where} of the episode)")
             t = len(ep["actions"])
