@@ -205,6 +205,12 @@ class Agent(nn.Module):
             print("--compile: no C++ compiler on this machine (torch.compile's CPU backend needs one); "
                   "running eager", file=sys.stderr)
             return False
+        # One compiled agent at a time per process: the code compiled for earlier agents (the runs
+        # before this one in a multi-algorithm or multi-seed `bench run`) is dropped. Kept, it
+        # counted against dynamo's recompile limit (8 graphs per function: the networks' forward
+        # code is shared by every agent), which a `--algo cql,brs,pbrs,td3bc,sac` run reached
+        # within its third algorithm, after which the networks' new shapes ran eager.
+        torch._dynamo.reset()
         for m in self.networks():
             m.compile()
         return True
