@@ -8,7 +8,10 @@ field of every algorithm without generating flags.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
+import threading
 import tomllib
 from pathlib import Path
 
@@ -442,6 +445,17 @@ def cmd_verify(args) -> int:
     return verify_theorem1(out=args.out)
 
 
+class _Once(argparse.Action):
+    """An option that may be given once: a second one would silently replace the first (a grid
+    over two fields is a grid file's job, bench sweep GRID.toml)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if getattr(namespace, self.dest, None) is not None:
+            parser.error(f"{option_string} given twice ('{getattr(namespace, self.dest)}' and '{values}'): one field "
+                         f"per run; sweep several fields with a grid file (bench sweep GRID.toml)")
+        setattr(namespace, self.dest, values)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from offline_rl_bench import __version__
 
@@ -472,7 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set alpha=2.5 or --set td3bc.actor_lr=1e-4 (repeatable)")
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
-    r.add_argument("--sweep", metavar="FIELD=V1,V2", help="one run per value, e.g. --sweep c=0.3,0.5,0.7,0.9 (Figure 2)")
+    r.add_argument("--sweep", metavar="FIELD=V1,V2", action=_Once,
+                   help="one run per value, e.g. --sweep c=0.3,0.5,0.7,0.9 (Figure 2)")
     r.add_argument("--report", action="store_true", help="write `bench report` of --runs-dir at the end")
     r.add_argument("--logger", default="jsonl",
                    help="record sinks, comma-separated: jsonl (always), tensorboard, wandb (offline unless WANDB_MODE)")
@@ -497,7 +512,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--algo", help="comma-separated algorithms")
     sw.add_argument("--task", help="comma-separated task ids (default: the registry's default)")
     sw.add_argument("--seeds", help="comma-separated seeds (default: 0)")
-    sw.add_argument("--sweep", metavar="FIELD=V1,V2", help="one cell per value, e.g. --sweep c=0.3,0.5,0.7,0.9")
+    sw.add_argument("--sweep", metavar="FIELD=V1,V2", action=_Once,
+                    help="one cell per value, e.g. --sweep c=0.3,0.5,0.7,0.9")
     sw.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a hyperparameter (repeatable)")
     sw.add_argument("--dataset", help="one D4RL-layout file or Minari dataset instead of registry tasks")
     sw.add_argument("--env", help="gymnasium env for --dataset")
@@ -590,10 +606,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``timeout``, a cluster scheduler, a sweep stopping its cells), raised where the
+    process is, so that it ends as an interrupt does: records closed, the folder's lock released."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    if threading.current_thread() is not threading.main_thread():  # handlers live in the main thread
+        yield
+        return
+    before = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        with _sigterm_as_interrupt():
+            return args.func(args)
     except BenchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -609,9 +647,10 @@ def main(argv: list[str] | None = None) -> int:
                 IsADirectoryError: " (a folder stands where a file is needed)"}.get(type(e), "")
         print(f"error: {where}: {e.strerror}{hint}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted: run the same command again to resume from the last checkpoint", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+        print(f"{how}: run the same command again to resume from the last checkpoint", file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
 
 
 if __name__ == "__main__":

@@ -13,6 +13,10 @@ import sys
 
 from offline_rl_bench.errors import ConfigError
 
+#: The most --threads per core accepted: beyond the cores threads only contend, and far beyond
+#: them torch overflows (2^31) or the simulator crashes (100,000 segfaulted mujoco here).
+MAX_PER_CORE = 8
+
 
 def choose_threads(requested: int | None) -> tuple[int, str]:
     """(threads, why) and set them in torch."""
@@ -23,6 +27,9 @@ def choose_threads(requested: int | None) -> tuple[int, str]:
             raise ConfigError(f"--threads {requested}: must be >= 1")
         n, why = requested, "--threads"
         cores = os.cpu_count()
+        if cores and n > MAX_PER_CORE * cores:  # torch overflows, or the env's threads crash, far before
+            raise ConfigError(f"--threads {n}: at most {MAX_PER_CORE * cores} ({MAX_PER_CORE} per core of this "
+                              f"machine's {cores}); more threads than cores only contend for them")
         if cores and n > cores:
             print(f"--threads {n}: more threads than this machine's {cores} cores; torch's threads will contend "
                   f"for them, which runs slower, not faster (README, Commands)", file=sys.stderr)

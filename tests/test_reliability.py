@@ -342,7 +342,7 @@ def test_a_scheduled_run_is_not_extended_onto_another_schedule(tmp_path, data, c
 @pytest.mark.parametrize("extra, message", [
     (["--algo", "bc,pbrs", "--set", "pbrs.g=bogus"], "g = 'bogus' is out of range: g must be one of softplus, identity"),
     (["--algo", "bc,bc"], "an algorithm is repeated"),
-    (["--algo", "pbrs", "--sweep", "c=../../x"], "--sweep value '../../x'"),
+    (["--algo", "pbrs", "--sweep", "actor_style=../../x"], "--sweep value '../../x'"),  # a str field: no type check stops it
     (["--algo", "edac", "--set", "n_critics=1"], "the diversity term needs at least 2 critics"),
     (["--algo", "brs", "--set", "b_minus=2.0"], "b_minus must be <= 0"),
 ])
@@ -497,3 +497,31 @@ def test_bench_run_computes_the_losses_under_its_precision_and_the_backward_outs
     assert main(_argv(data, tmp_path / "runs", 100, "sac", "--precision", precision, *extra)) == 0
     assert seen["forward"] == {precision == "bf16"}
     assert seen["backward"] == ({False} if not extra else set())
+
+
+def test_sigterm_ends_a_run_as_an_interrupt_and_it_resumes(tmp_path, data):
+    """SIGTERM (timeout, a scheduler, a sweep stopping its cells) ends `bench run` as Ctrl-C
+    does: a message, exit 143, records closed, no .lock left; the same command resumes it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = _argv(data, tmp_path / "runs", 20_000, "td3bc", "--threads", "1")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    metrics = _folder(tmp_path / "runs", "td3bc") / "metrics.jsonl"
+    p = subprocess.Popen([sys.executable, "-m", "offline_rl_bench.cli", *argv], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.perf_counter() + 120
+    while p.poll() is None and not (metrics.exists() and '"eval"' in metrics.read_text()) \
+            and time.perf_counter() < deadline:
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be terminated"
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    assert "terminated (SIGTERM): run the same command again to resume" in err
+    assert not (_folder(tmp_path / "runs", "td3bc") / ".lock").exists()
+    read_records(metrics, strict=True)  # every record whole
+    assert main(_argv(data, tmp_path / "runs", 300, "td3bc", "--threads", "1")) in (0,)

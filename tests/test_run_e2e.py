@@ -125,6 +125,9 @@ def test_a_finished_run_without_its_checkpoint_is_read_not_retrained(tmp_path, t
     (["run", "--algo", "pbrs", "--sweep", "c=0.3,0.5", "--set", "pbrs.c=0.9"], "--set also sets pbrs's 'c' (to 0.9)"),
     (["sweep", "--algo", "pbrs", "--task", "hopper-medium-replica", "--seeds", "0", "--sweep", "c=0.3,0.5", "--set",
       "c=0.9", "--dry-run"], "--set also sets pbrs's 'c'"),
+    (["run", "--algo", "pbrs", "--sweep", "c=abc,0.5"], "--sweep c=abc,0.5: field 'c' must be float, got 'abc'"),
+    (["run", "--algo", "pbrs", "--sweep", "pbrs.c=0.3,0.5"], "give the field without an algorithm ('c=...')"),
+    (["run", "--algo", "bc", "--threads", "99999999999999999999"], "--threads 99999999999999999999: at most"),
 ])
 def test_cli_errors_are_one_clear_line(argv, message, capsys, isolated_paths):
     rc = main(argv)
@@ -376,3 +379,11 @@ def test_each_compiled_agent_starts_from_a_clean_compiler_cache(monkeypatch):
     assert calls[0] == "reset" and calls.count("reset") == 2
     second = calls.index("reset", 1)
     assert len(calls[1:second]) >= 2 and len(calls[second + 1:]) >= 2  # each agent's networks after its reset
+
+
+@pytest.mark.parametrize("cmd", ["run", "sweep"])
+def test_a_second_sweep_option_is_refused(cmd, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([cmd, "--algo", "pbrs", "--sweep", "c=0.3", "--sweep", "c=0.5"])
+    assert e.value.code == 2
+    assert "--sweep given twice ('c=0.3' and 'c=0.5')" in capsys.readouterr().err

@@ -61,7 +61,9 @@ def parse_override(text: str) -> tuple[str, object]:
     return key, value
 
 
-def _coerce(cls, name: str, value, source: str):
+def coerce_field(cls, name: str, value, source: str):
+    """``value`` as field ``name`` of ``cls`` takes it (an int for a float field), or a ConfigError
+    naming ``source``."""
     hint = typing.get_type_hints(cls)[name]
     origin = typing.get_origin(hint) or hint
     ok = True
@@ -114,7 +116,7 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
                 raise ConfigError(
                     f"{where}: unknown field '{k}' for {algo}; fields are: {', '.join(sorted(names))}"
                 )
-            values[k] = _coerce(cls, k, v, where)
+            values[k] = coerce_field(cls, k, v, where)
             sources[k] = where
 
     apply(data.get("defaults", {}), f"{path} [defaults]")

@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 from offline_rl_bench.algos import get_algo
-from offline_rl_bench.core.config import parse_override, preset_layers, resolve
+from offline_rl_bench.core.config import coerce_field, parse_override, preset_layers, resolve
 from offline_rl_bench.data.dataset import file_sha256
 from offline_rl_bench.data.registry import (
     check_env_for_task,
@@ -128,6 +128,10 @@ def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list
     if "=" not in sweep:
         raise ConfigError(f"--sweep {sweep}: expected field=v1,v2,...")
     key, values = sweep.split("=", 1)
+    key = key.strip()
+    if "." in key:
+        raise ConfigError(f"--sweep {sweep}: give the field without an algorithm ('{key.split('.', 1)[1]}=...'); "
+                          f"the sweep applies to every selected algorithm that has it")
     raws = csv_list(values)
     if not raws:
         raise ConfigError(f"--sweep {sweep}: no values; give them as field=v1,v2,...")
@@ -138,12 +142,14 @@ def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list
                               f"value would be a run folder of the same settings")
     out = []
     for a in algos:
-        if key not in {f.name for f in dataclasses.fields(get_algo(a).Config)}:
+        cls = get_algo(a).Config
+        if key not in {f.name for f in dataclasses.fields(cls)}:
             raise ConfigError(f"--sweep {sweep}: algorithm '{a}' has no field '{key}'")
+        parsed_a = [coerce_field(cls, key, v, f"--sweep {sweep}") for v in parsed]
         if key in overrides[a]:  # the sweep's value would silently replace the --set one
             raise ConfigError(f"--sweep {sweep}: --set also sets {a}'s '{key}' (to {overrides[a][key]!r}); give the "
                               f"field in one of them")
-        for raw, v in zip(raws, parsed, strict=True):
+        for raw, v in zip(raws, parsed_a, strict=True):
             check_name(f"{key}{raw}", f"--sweep value '{raw}'", hint=" (sweep over numbers or words)")
             out.append((a, f"{a} {key}={raw}", {**overrides[a], key: v}))
     return out
