@@ -117,6 +117,7 @@ def cmd_run(args) -> int:
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
                         preset=args.preset, preset_overrides=budget.get(a, {}), label=label,
+                        swept=args.sweep.split("=", 1)[0].strip() if label else None,
                         precision=args.precision, loggers=tuple(loggers), compile=args.compile), prov)
             for s in seeds for a, label, over in variants]
     results = []

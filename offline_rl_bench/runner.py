@@ -86,6 +86,9 @@ class RunSpec:
     preset_overrides: dict = field(default_factory=dict)
     label: str = ""
     """Column name in reports for a sweep member, e.g. ``pbrs c=0.3`` (folder ``pbrs-c0.3``)."""
+    swept: str | None = None
+    """The field ``--sweep`` sets in this run (its value is in ``overrides``): its source in
+    config.json's ``hparam_sources`` is ``--sweep``, not ``--set``."""
     precision: str = "fp32"
     """``fp32``, or ``bf16``: the losses under bfloat16 autocast, the backward pass outside it
     (``Agent.forward``; what stays fp32: ``PRECISIONS``)."""
@@ -126,7 +129,10 @@ class Run:
         self.own_refs = (float(lo), float(hi)) if lo is not None and hi is not None and hi > lo else None
         self.Algo = get_algo(spec.algo)
         layers = preset_layers(spec.preset, spec.preset_overrides)
-        self.cfg, self.sources = resolve(self.Algo.Config, spec.algo, spec.task, spec.overrides, layers=layers)
+        overrides = dict(spec.overrides)
+        if spec.swept:  # never also in --set (sweep_variants refuses that), so the order is free
+            layers.append(("--sweep", {spec.swept: overrides.pop(spec.swept)}))
+        self.cfg, self.sources = resolve(self.Algo.Config, spec.algo, spec.task, overrides, layers=layers)
         if len(spec.dataset) < self.cfg.batch_size:
             raise DatasetError(f"{spec.dataset.source}: {len(spec.dataset):,} transition(s), fewer than one batch of "
                                f"{spec.algo} (batch_size {self.cfg.batch_size}); nothing to train on")

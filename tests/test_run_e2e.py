@@ -194,6 +194,7 @@ def test_sweep_makes_one_labelled_run_per_value_and_report(tmp_path, tiny_file, 
     for v in ("0.3", "0.9"):
         cfg = json.loads((tmp_path / f"runs/hopper_tiny-v2/pbrs-c{v}/seed0/config.json").read_text())
         assert cfg["hparams"]["c"] == float(v) and cfg["label"] == f"pbrs c={v}"
+        assert cfg["hparam_sources"]["c"] == "--sweep" and cfg["hparam_sources"]["n_ood_actions"] == "--set"
     assert (tmp_path / "reports/runs/figure2.png").exists()
     assert main(["run", "--algo", "bc", "--sweep", "c=1", "--dataset", str(tiny_file)]) == 2
 
