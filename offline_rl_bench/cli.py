@@ -42,6 +42,7 @@ def cmd_run(args) -> int:
         parse_algos,
         parse_seeds,
         split_overrides,
+        sweep_field,
         sweep_variants,
     )
     from offline_rl_bench.threads import choose_threads
@@ -117,7 +118,7 @@ def cmd_run(args) -> int:
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
                         preset=args.preset, preset_overrides=budget.get(a, {}), label=label,
-                        swept=args.sweep.split("=", 1)[0].strip() if label else None,
+                        swept=sweep_field(args.sweep) if label else None,
                         precision=args.precision, loggers=tuple(loggers), compile=args.compile), prov)
             for s in seeds for a, label, over in variants]
     results = []

@@ -120,6 +120,12 @@ def toml_literal(v) -> str:
     return json.dumps(v)  # numbers, booleans, strings and lists of them read back as TOML literals
 
 
+def sweep_field(sweep: str | None) -> str | None:
+    """The field a ``--sweep FIELD=V1,V2`` sets (None without a sweep): read here only, so the
+    variants, a grid cell's ``--set`` list and a run's recorded source agree on its name."""
+    return sweep.split("=", 1)[0].strip() if sweep else None
+
+
 def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list[tuple[str, str, dict]]:
     """(algo, label, overrides) per run variant. ``--sweep c=0.3,0.5`` makes one variant per value
     for each selected algorithm that has the field (label ``pbrs c=0.3``)."""
@@ -127,8 +133,7 @@ def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list
         return [(a, "", overrides[a]) for a in algos]
     if "=" not in sweep:
         raise ConfigError(f"--sweep {sweep}: expected field=v1,v2,...")
-    key, values = sweep.split("=", 1)
-    key = key.strip()
+    key, values = sweep_field(sweep), sweep.split("=", 1)[1]
     if "." in key:
         raise ConfigError(f"--sweep {sweep}: give the field without an algorithm ('{key.split('.', 1)[1]}=...'); "
                           f"the sweep applies to every selected algorithm that has it")
@@ -340,7 +345,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
         seeds = parse_seeds(g["seeds"])
         overrides = split_overrides(g["set"], algos)
         variants = sweep_variants(g["sweep"], algos, overrides)
-        sweep_key = g["sweep"].split("=", 1)[0] if g["sweep"] else None
+        sweep_key = sweep_field(g["sweep"])
         if dataset:
             if g["task"] and len(csv_list(g["task"])) > 1:
                 raise ConfigError("--dataset: give one task name (the label of the dataset's runs), not several")
