@@ -15,6 +15,7 @@ import time
 import pytest
 import torch
 from torch import nn
+from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from offline_rl_bench.algos import get_algo
@@ -24,6 +25,7 @@ from tests.benchmarks.conftest import record
 from tests.conftest import tiny_buffer
 from tests.reference_brs import RefBRS, RefPBRS
 from tests.reference_cql import RefCQL, polyak, tanh_gaussian_sample
+from tests.reference_iql import RefIQL
 
 OBS, ACT, B, H = 17, 6, 256, 256  # walker2d / halfcheetah sizes, paper nets
 
@@ -169,6 +171,11 @@ def bf16(make):
     return update
 
 
+def ref_iql():
+    torch.manual_seed(0)
+    return RefIQL(OBS, ACT, [H, H])
+
+
 def ref_cql():
     torch.manual_seed(0)
     return RefCQL(OBS, ACT, [256, 256, 256]).update
@@ -197,6 +204,8 @@ CASES = {
     "sac_suite": (lambda: suite_agent("sac").update, 300),
     "sac_reference": (lambda: RefSAC().update, 300),
     "td3bc_suite": (lambda: suite_agent("td3bc").update, 300),
+    "iql_suite": (lambda: suite_agent("iql").update, 300),
+    "iql_reference": (lambda: ref_iql().update, 300),
     "td3bc_reference": (lambda: RefTD3BC().update, 300),
     "cql_suite": (lambda: suite_agent("cql").update, 30),
     "cql_reference": (ref_cql, 30),
@@ -206,6 +215,7 @@ CASES = {
     "cql_suite_compiled": (lambda: compiled("cql"), 30),
     "sac_suite_bf16": (lambda: bf16(lambda: suite_agent("sac").update), 300),
     "td3bc_suite_bf16": (lambda: bf16(lambda: suite_agent("td3bc").update), 300),
+    "iql_suite_bf16": (lambda: bf16(lambda: suite_agent("iql").update), 300),
     "cql_suite_bf16": (lambda: bf16(lambda: suite_agent("cql").update), 30),
     "brs_suite_bf16": (lambda: bf16(lambda: main_phase_agent("brs")), 30),
     "cql_suite_bf16_compiled": (lambda: bf16(lambda: compiled("cql")), 30),
@@ -236,10 +246,12 @@ def test_update_throughput(benchmark, name):
 
 
 PAIRS = {"sac": ("sac_suite", "sac_reference", 400), "td3bc": ("td3bc_suite", "td3bc_reference", 400),
+         "iql": ("iql_suite", "iql_reference", 400),
          "cql": ("cql_suite", "cql_reference", 25),
          "brs": ("algo_brs", "brs_reference", 25), "pbrs": ("algo_pbrs", "pbrs_reference", 25),
          # the suite with --precision bf16 against the fp32 reference (bf16's numerics: README, Precision)
          "sac_bf16": ("sac_suite_bf16", "sac_reference", 400), "td3bc_bf16": ("td3bc_suite_bf16", "td3bc_reference", 400),
+         "iql_bf16": ("iql_suite_bf16", "iql_reference", 400),
          "cql_bf16": ("cql_suite_bf16", "cql_reference", 25),
          "brs_bf16": ("brs_suite_bf16", "brs_reference", 25), "pbrs_bf16": ("pbrs_suite_bf16", "pbrs_reference", 25),
          "cql_bf16_compiled": ("cql_suite_bf16_compiled", "cql_reference", 25),
@@ -272,6 +284,61 @@ def test_paired_ratio(benchmark, pair):
     med = {k: statistics.median(v) for k, v in times.items()}
     RESULTS[f"paired_{pair}"] = {"suite_steps_per_s": 1 / med["suite"], "ref_steps_per_s": 1 / med["ref"],
                                  "ratio": med["ref"] / med["suite"], "rounds": len(times["suite"])}
+
+
+MATMULS = {torch.ops.aten.bmm.default, torch.ops.aten.mm.default, torch.ops.aten.addmm.default,
+           torch.ops.aten.baddbmm.default}
+
+
+class KernelClock(TorchDispatchMode):
+    """Sums the wall time of the aten kernels run under it: ``matmul`` (bmm, mm, addmm,
+    baddbmm) and ``other``. What an update takes beyond both is the interpreter's: Python, the
+    dispatcher and the autograd engine. The mode's own Python between kernels slows the update
+    (so that remainder is read from an update timed without the mode), not the kernels."""
+
+    def __init__(self):
+        super().__init__()
+        self.matmul = self.other = 0.0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        t0 = time.perf_counter()
+        out = func(*args, **(kwargs or {}))
+        dt = time.perf_counter() - t0
+        if func in MATMULS:
+            self.matmul += dt
+        else:
+            self.other += dt
+        return out
+
+
+@pytest.mark.parametrize("pair", ["sac", "td3bc", "iql"])
+def test_matmul_bound(benchmark, pair):
+    """Where a SAC-sized update's time goes, for the suite and its reference: matmul kernels,
+    other kernels, and the rest (Python, dispatcher, autograd engine); and the most the suite
+    could gain on the reference without doing less matmul work: the reference's update time
+    over the suite's matmul-kernel time (everything else of the suite's update counted as
+    free), a ceiling on the ratio of ``test_paired_ratio``."""
+    suite_name, ref_name, _ = PAIRS[pair]
+    suite, ref = CASES[suite_name][0](), CASES[ref_name][0]()
+    b = batch()
+    for _ in range(5):
+        suite(b), ref(b)
+    times = {f"{key}_{part}": [] for key in ("suite", "ref") for part in ("total", "matmul", "other")}
+
+    def one_round():  # two updates at a time: TD3+BC's actor steps every second update
+        for key, fn in (("suite", suite), ("ref", ref)):
+            t0 = time.perf_counter()
+            fn(b), fn(b)
+            times[f"{key}_total"].append((time.perf_counter() - t0) / 2)
+            with KernelClock() as clock:
+                fn(b), fn(b)
+            times[f"{key}_matmul"].append(clock.matmul / 2)
+            times[f"{key}_other"].append(clock.other / 2)
+
+    benchmark.pedantic(one_round, rounds=100, iterations=1, warmup_rounds=2)
+    ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+    RESULTS[f"bound_{pair}"] = {**ms, "ratio": ms["ref_total"] / ms["suite_total"],
+                                "bound": ms["ref_total"] / ms["suite_matmul"]}
 
 
 def test_peak_matmul(benchmark):

@@ -28,7 +28,7 @@ def pytest_terminal_summary(terminalreporter):
     w("")
     w(f"offline-rl-bench update throughput (torch {torch.__version__}, {THREADS} thread(s))")
     for name, r in RESULTS.items():
-        if name == "peak_matmul" or name.startswith("paired_"):
+        if name == "peak_matmul" or name.startswith(("paired_", "bound_")):
             continue
         line = f"  {name:<28} {r['steps_per_s']:8.1f} steps/s (median round)"
         if r.get("flops_per_step"):
@@ -48,6 +48,18 @@ def pytest_terminal_summary(terminalreporter):
         w("|---|---|---|---|---|")
         for name, r in pairs.items():
             w(f"| {name} | {r['suite_steps_per_s']:.1f} | {r['ref_steps_per_s']:.1f} | {r['ratio']:.2f}x | {r['rounds']} |")
+    bounds = {name[6:]: r for name, r in RESULTS.items() if name.startswith("bound_")}
+    if bounds:  # where a SAC-sized update's time goes, and the ratio its matmuls leave at most
+        w("")
+        w("| update | suite ms: total = matmul kernels + other kernels + interpreter | reference ms, the same "
+          "| ratio | ceiling: reference / suite's matmul kernels |")
+        w("|---|---|---|---|---|")
+        for name, r in bounds.items():
+            parts = {}
+            for key in ("suite", "ref"):
+                t, m, o = r[f"{key}_total"], r[f"{key}_matmul"], r[f"{key}_other"]
+                parts[key] = f"{t:.2f} = {m:.2f} + {o:.2f} + {t - m - o:.2f}"
+            w(f"| {name} | {parts['suite']} | {parts['ref']} | {r['ratio']:.2f}x | {r['bound']:.2f}x |")
     out = Path(".benchmarks")
     out.mkdir(exist_ok=True)
     (out / "summary.json").write_text(json.dumps({"threads": THREADS, "torch": torch.__version__, **RESULTS}, indent=2))
