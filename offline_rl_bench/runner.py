@@ -95,7 +95,7 @@ class RunSpec:
     loggers: tuple[str, ...] = ("jsonl",)
     """Extra record sinks besides metrics.jsonl: ``tensorboard``, ``wandb`` (loggers.py)."""
     compile: bool = False
-    """``torch.compile`` the agent's networks (``Agent.compile_networks``); eager where it cannot."""
+    """``torch.compile`` the update's forward pass (``Agent.compile_update``); eager where it cannot."""
 
     @property
     def out(self) -> Path:
@@ -267,7 +267,7 @@ class Run:
         agent = self.agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
         # --precision: the losses under bf16 autocast, their backward pass outside it (Agent.forward)
         agent.autocast_dtype = torch.bfloat16 if self.spec.precision == "bf16" else None
-        self.compiled = spec.compile and agent.compile_networks(self.device)
+        self.compiled = spec.compile and agent.compile_update(self.device)
         agent.horizon = p.steps  # learning-rate schedules run over the main phase
         buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed,
                               next_actions=self.Algo.needs_next_actions)
@@ -543,7 +543,7 @@ def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> 
                 if not run.compiled:
                     raise
                 run.compiled = False
-                run.agent.eager_networks()
+                run.agent.eager_update()
                 print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
                       f"continuing eager", file=sys.stderr)
                 metrics = run.agent.update(batch, **own)

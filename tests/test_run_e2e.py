@@ -364,7 +364,8 @@ def test_more_threads_than_cores_warns(capsys):
 def test_each_compiled_agent_starts_from_a_clean_compiler_cache(monkeypatch):
     """--compile in a multi-algorithm run: every agent's compile drops the code compiled for the
     runs before it (which would otherwise count against dynamo's recompile limit; a 5-algorithm
-    run reached it), and only then compiles its own networks."""
+    run reached it), and only then compiles: the whole agent (its forward pass) for TD3+BC, whose
+    draws come up front, each network for CQL, which draws inside its losses."""
     import torch
 
     from offline_rl_bench.algos import get_algo
@@ -373,13 +374,15 @@ def test_each_compiled_agent_starts_from_a_clean_compiler_cache(monkeypatch):
     calls = []
     monkeypatch.setattr(torch._dynamo, "reset", lambda: calls.append("reset"))
     monkeypatch.setattr(torch.nn.Module, "compile", lambda self, **k: calls.append(type(self).__name__))
-    for name in ("td3bc", "sac"):
+    agents = {}
+    for name in ("td3bc", "cql"):
         cls = get_algo(name)
         cfg, _ = resolve(cls.Config, name, "hopper-medium-v2", {"hidden": [16, 16]})
-        assert cls(cfg, 11, 3).compile_networks(torch.device("cpu"))
-    assert calls[0] == "reset" and calls.count("reset") == 2
-    second = calls.index("reset", 1)
-    assert len(calls[1:second]) >= 2 and len(calls[second + 1:]) >= 2  # each agent's networks after its reset
+        agents[name] = cls(cfg, 11, 3)
+        assert agents[name].compile_update(torch.device("cpu"))
+    assert calls[:3] == ["reset", "TD3BC", "reset"] and agents["td3bc"].compiled_whole
+    assert not agents["cql"].compiled_whole
+    assert sorted(calls[3:]) == sorted(type(m).__name__ for m in agents["cql"].networks()) and len(calls) > 4
 
 
 @pytest.mark.parametrize("cmd", ["run", "sweep"])

@@ -168,7 +168,8 @@ class Agent(nn.Module):
         noise = self.draw_noise(len(batch["obs"]), batch["obs"].device, generator)
         if noise:
             batch = {**batch, "noise": noise}
-        losses, metrics = self(batch)
+        with self._compiled_config():
+            losses, metrics = self(batch)
         opt = self.optimizer
         opt.zero_grad(set_to_none=True)
         sum(losses.values()).backward()
@@ -194,13 +195,28 @@ class Agent(nn.Module):
         """The agent's direct sub-networks (actor, critics, targets, extra models)."""
         return [m for m in self.children() if any(True for _ in m.parameters())]
 
-    def compile_networks(self, device: torch.device) -> bool:
-        """``torch.compile`` every network in place (``nn.Module.compile``: state-dict keys and
-        checkpoints stay as they are; the loss code and its Python control flow stay eager, so
-        update-count branches such as TD3's actor step cause no recompilation). On a CPU without
-        a C++ compiler (inductor needs one) nothing is compiled, with a warning. Returns whether
-        the networks were compiled; a failure at the first call is caught by the runner, which
-        calls :meth:`eager_networks` and goes on."""
+    #: Whether :meth:`compile_update` compiled the whole forward pass (True) or each network.
+    compiled_whole: bool = False
+
+    def compile_update(self, device: torch.device) -> bool:
+        """``torch.compile`` the update's forward pass, in place (``nn.Module.compile``:
+        state-dict keys and checkpoints stay as they are). Returns whether anything was
+        compiled; on a CPU without a C++ compiler (inductor needs one) nothing is, with a
+        warning. A failure at the first call is caught by the runner, which calls
+        :meth:`eager_update` and goes on.
+
+        - Agents whose random draws all come up front (:attr:`vectorizable`: SAC, TD3+BC, IQL,
+          BC): the whole forward pass, every loss and its metrics, as one graph (and its
+          backward as another), so inductor fuses the element-wise work between the matmuls;
+          the draws stay eager's, so the compiled update computes what the eager one does, to
+          float rounding. The update count is read as a dynamic integer
+          (:meth:`_compiled_config`): the update-count branches (TD3's actor step, the BC
+          warm-up) give one graph per branch taken, not one per update.
+        - Agents that draw inside their losses (CQL, BRS, PBRS ...): every network on its own
+          (the loss code stays eager, and its update-count branches with it). Draws inside
+          compiled networks run aten's kernels (``fallback_random``), so they are the numbers
+          an eager run draws from torch's generator.
+        """
         if device.type == "cpu" and not any(shutil.which(c) for c in ("c++", "g++", "clang++")):
             print("--compile: no C++ compiler on this machine (torch.compile's CPU backend needs one); "
                   "running eager", file=sys.stderr)
@@ -211,14 +227,31 @@ class Agent(nn.Module):
         # code is shared by every agent), which a `--algo cql,brs,pbrs,td3bc,sac` run reached
         # within its third algorithm, after which the networks' new shapes ran eager.
         torch._dynamo.reset()
-        for m in self.networks():
+        # Random draws inside compiled code (the actor's samples in CQL's compiled actor) come
+        # from torch's generator through aten's own kernels, the numbers an eager run draws;
+        # inductor's default draws its own (seeded from torch's generator, but other numbers:
+        # a compiled CQL run was another random stream than the eager one of the same seed).
+        import torch._inductor.config as inductor_config
+
+        inductor_config.fallback_random = True
+        self.compiled_whole = is_vectorizable(type(self))
+        for m in [self] if self.compiled_whole else self.networks():
             m.compile()
         return True
 
-    def eager_networks(self) -> None:
-        """Undo :meth:`compile_networks`."""
-        for m in self.networks():
+    def _compiled_config(self):
+        """Dynamo's settings for a call of the compiled forward pass: the agent's integer
+        attributes (``num_updates``) dynamic, not baked into the graph (dynamo's default for
+        module attributes, which recompiled at every update until its limit of 8, then ran eager)."""
+        if not self.compiled_whole:
+            return contextlib.nullcontext()
+        return torch._dynamo.config.patch(allow_unspec_int_on_nn_module=True)
+
+    def eager_update(self) -> None:
+        """Undo :meth:`compile_update`."""
+        for m in [self, *self.networks()]:
             m._compiled_call_impl = None
+        self.compiled_whole = False
 
     def get_extra_state(self):
         return {"num_updates": self.num_updates}

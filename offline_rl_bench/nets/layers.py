@@ -24,6 +24,39 @@ def fp32_head(fn, x: torch.Tensor) -> torch.Tensor:
     return fn(x)
 
 
+class _ReLUSavingOutput(torch.autograd.Function):
+    """ReLU whose backward reads its own float output: grad * sign(out), out >= 0."""
+
+    @staticmethod
+    def forward(x):
+        return x.relu()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (out,) = ctx.saved_tensors
+        return grad * out.sign()
+
+
+def relu(x: torch.Tensor) -> torch.Tensor:
+    """The hidden layers' ReLU. Eager: in place (the matmuls' backward needs their inputs, not
+    these outputs), with autograd's usual backward. Under ``torch.compile`` (``--compile``):
+    a ReLU whose backward multiplies by sign(out), the same gradient (0 where out = 0, the
+    upstream gradient elsewhere), so that the compiled graph keeps the float output for the
+    backward pass and no boolean mask. With the usual ReLU, inductor's partitioner saved
+    ``out <= 0`` as a bool tensor, and its generated kernels store bool (and uint8) tensors
+    about 20x slower than float ones on this CPU (a (2, 256, 256) bool mask: 1.4-1.7 ms, its
+    float multiple 0.04 ms; measured, torch 2.13.0+cpu, AVX-512 and AVX2 code alike): 3.8 ms of a
+    whole compiled SAC update's 10.4. (One difference from autograd's ReLU backward: an
+    inf or NaN upstream gradient where out = 0 gives NaN, not 0.)"""
+    if torch.compiler.is_compiling():
+        return _ReLUSavingOutput.apply(x)
+    return x.relu_()
+
+
 def td_in_fp32(x: torch.Tensor):
     """A region that runs in float32 even under bf16 autocast (``--precision bf16``): the TD term
     of every critic, i.e. its Bellman targets and the Q-values of the dataset's actions. Trained
@@ -66,7 +99,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         *body, head = self.net
         for layer in body:
-            x = layer(x)
+            x = relu(x) if isinstance(layer, nn.ReLU) else layer(x)
         return fp32_head(head, x)
 
 
@@ -158,7 +191,7 @@ class EnsembleMLP(nn.Module):
         """``members`` (a slice) evaluates only those ensemble members, e.g. ``slice(0, 1)``."""
         *body, head = self.layers
         for i, layer in enumerate(body):
-            x = layer(x, detach_params, members).relu_()  # in place: bmm's backward needs inputs, not outputs
+            x = relu(layer(x, detach_params, members))
             if self.norms is not None:
                 x = self.norms[i](x, detach_params, members)
             if self.dropout:

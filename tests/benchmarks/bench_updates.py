@@ -159,7 +159,7 @@ def pretrain_agent(name):
 def compiled(name):
     """The suite's steady update with ``--compile`` (every network through torch.compile)."""
     agent = steady_agent(name)
-    agent.compile_networks(torch.device("cpu"))
+    agent.compile_update(torch.device("cpu"))
     return agent.update
 
 
@@ -212,6 +212,11 @@ CASES = {
     "brs_reference": (lambda: ref_brs(RefBRS), 30),
     "pbrs_reference": (lambda: ref_brs(RefPBRS), 30),
     "td3bc_suite_compiled": (lambda: compiled("td3bc"), 300),
+    "sac_suite_compiled": (lambda: compiled("sac"), 300),
+    "iql_suite_compiled": (lambda: compiled("iql"), 300),
+    "sac_suite_bf16_compiled": (lambda: bf16(lambda: compiled("sac")), 300),
+    "td3bc_suite_bf16_compiled": (lambda: bf16(lambda: compiled("td3bc")), 300),
+    "iql_suite_bf16_compiled": (lambda: bf16(lambda: compiled("iql")), 300),
     "cql_suite_compiled": (lambda: compiled("cql"), 30),
     "sac_suite_bf16": (lambda: bf16(lambda: suite_agent("sac").update), 300),
     "td3bc_suite_bf16": (lambda: bf16(lambda: suite_agent("td3bc").update), 300),
@@ -257,7 +262,12 @@ PAIRS = {"sac": ("sac_suite", "sac_reference", 400), "td3bc": ("td3bc_suite", "t
          "cql_bf16_compiled": ("cql_suite_bf16_compiled", "cql_reference", 25),
          "pbrs_bf16_compiled": ("pbrs_suite_bf16_compiled", "pbrs_reference", 25),
          "brs_bf16_compiled": ("brs_suite_bf16_compiled", "brs_reference", 25),
+         "sac_compiled": ("sac_suite_compiled", "sac_reference", 400),
          "td3bc_compiled": ("td3bc_suite_compiled", "td3bc_reference", 400),
+         "iql_compiled": ("iql_suite_compiled", "iql_reference", 400),
+         "sac_bf16_compiled": ("sac_suite_bf16_compiled", "sac_reference", 400),
+         "td3bc_bf16_compiled": ("td3bc_suite_bf16_compiled", "td3bc_reference", 400),
+         "iql_bf16_compiled": ("iql_suite_bf16_compiled", "iql_reference", 400),
          "cql_compiled": ("cql_suite_compiled", "cql_reference", 25),
          # --vectorize-seeds: 4 seeds as one stack against the same 4 seeds updated one by one
          **{f"{a}_seeds4": (f"{a}_seeds4_stacked", f"{a}_seeds4_alone", 150) for a in ("td3bc", "sac", "iql")}}

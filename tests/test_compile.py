@@ -1,0 +1,94 @@
+"""``--compile``: a compiled update computes what the eager one does, to float rounding, and
+compiles a few graphs, not one per update. Random draws inside compiled networks (CQL's actor
+samples) are eager's numbers (``fallback_random``).
+
+SAC, TD3+BC and IQL draw all their random numbers up front, so their whole forward pass is one
+compiled graph; CQL draws inside its losses, so each of its networks is compiled on its own and
+the draws stay eager's (``Agent.compile_update``). SAC runs with a BC warm-up of 2 updates and
+TD3+BC with its actor step every second update, so both branches of each are compiled."""
+
+import copy
+
+import pytest
+import torch
+from torch._dynamo.utils import counters
+
+from offline_rl_bench.algos import ALGORITHMS
+from offline_rl_bench.core.agent import is_vectorizable
+from offline_rl_bench.core.config import resolve
+from tests.conftest import ACT, OBS
+
+B = 32
+
+
+def _batch(seed):
+    g = torch.Generator().manual_seed(seed)
+    return {"obs": torch.randn(B, OBS, generator=g), "act": torch.rand(B, ACT, generator=g) * 1.8 - 0.9,
+            "rew": torch.randn(B, generator=g), "next_obs": torch.randn(B, OBS, generator=g),
+            "done": (torch.rand(B, generator=g) < 0.1).float()}
+
+
+@pytest.mark.parametrize("name", ["sac", "td3bc", "iql", "cql"])
+def test_compiled_update_matches_eager(name):
+    cls = ALGORITHMS[name]
+    over = {"hidden": [32, 32], "batch_size": B}
+    if name == "sac":
+        over["bc_warmup_steps"] = 2
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", over)
+    torch.manual_seed(0)
+    eager = cls(cfg, OBS, ACT)
+    compiled = copy.deepcopy(eager)
+    assert compiled.compile_update(torch.device("cpu")), "no C++ compiler: torch.compile's CPU backend needs one"
+    assert compiled.compiled_whole == is_vectorizable(cls) == (name != "cql")
+    graphs, before = [], counters["stats"]["unique_graphs"]  # the count is the process's
+    for i in range(8):
+        b = _batch(i)
+        torch.manual_seed(100 + i)
+        m_eager = eager.update(b)
+        torch.manual_seed(100 + i)
+        m_compiled = compiled.update(b)
+        assert m_eager.keys() == m_compiled.keys()
+        for k in m_eager:
+            torch.testing.assert_close(m_compiled[k], m_eager[k], rtol=1e-4, atol=1e-5, msg=f"{name} update {i}: {k}")
+        graphs.append(counters["stats"]["unique_graphs"] - before)
+    for (key, p), q in zip(eager.state_dict().items(), compiled.state_dict().values(), strict=True):
+        if torch.is_tensor(p):
+            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-5, msg=f"{name}: {key}")
+    if compiled.compiled_whole:  # dynamo's own 0 and 1 specialisations, then one graph per branch taken
+        assert graphs[-1] == graphs[4] <= 4, f"{name}: compiled graphs after each update {graphs}"
+
+
+def test_compiled_relu_has_autograds_gradient():
+    """The ReLU that ``--compile`` traces (``nets.layers.relu``: grad * sign(out), so that the
+    compiled graph saves no bool mask) gives autograd's ReLU gradient, zeros included."""
+    from offline_rl_bench.nets.layers import relu
+
+    x = torch.tensor([-2.0, -0.0, 0.0, 1e-30, 3.0], requires_grad=True)
+    g = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])
+    (torch.compile(relu, fullgraph=True)(x * 1.0) * g).sum().backward()
+    compiled = x.grad.clone()
+    x.grad = None
+    (torch.relu(x) * g).sum().backward()
+    assert torch.equal(compiled, x.grad) and torch.equal(compiled, torch.tensor([0.0, 0.0, 0.0, 4.0, 5.0]))
+
+
+@pytest.mark.parametrize("name", ["sac", "td3bc"])
+def test_compiled_bf16_keeps_the_td_term_in_fp32(name):
+    """``--precision bf16 --compile``: inside the compiled forward pass the TD term still runs in
+    float32 (``nets.td_in_fp32``, an autocast-disabled region), in its backward too: the critic's
+    gradient (for SAC and TD3+BC its TD term alone) is fp32's, while the actor's is bf16's."""
+    cls = ALGORITHMS[name]
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", {"hidden": [64, 64], "batch_size": B})
+    grads = {}
+    for bf16, compile_ in ((False, False), (True, True)):
+        torch.manual_seed(0)
+        agent = cls(cfg, OBS, ACT)
+        agent.num_updates = 1  # TD3+BC: an actor step
+        agent.autocast_dtype = torch.bfloat16 if bf16 else None
+        if compile_:
+            assert agent.compile_update(torch.device("cpu")) and agent.compiled_whole
+        torch.manual_seed(3)
+        agent.update(_batch(0))
+        grads[bf16] = {o: torch.cat([p.grad.reshape(-1) for p in ps]) for o, (ps, _) in agent.owners().items()}
+    torch.testing.assert_close(grads[True]["critic"], grads[False]["critic"], rtol=1e-4, atol=1e-6)
+    assert not torch.allclose(grads[True]["actor"], grads[False]["actor"], rtol=1e-3, atol=1e-5)
