@@ -2,8 +2,8 @@
 compiles a few graphs, not one per update. Random draws inside compiled networks (CQL's actor
 samples) are eager's numbers (``fallback_random``).
 
-SAC, TD3+BC and IQL draw all their random numbers up front, so their whole forward pass is one
-compiled graph; CQL draws inside its losses, so each of its networks is compiled on its own and
+SAC, TD3+BC, IQL and BC draw all their random numbers up front, so their whole forward pass is
+one compiled graph; CQL draws inside its losses, so each of its networks is compiled on its own and
 the draws stay eager's (``Agent.compile_update``). SAC runs with a BC warm-up of 2 updates and
 TD3+BC with its actor step every second update, so both branches of each are compiled."""
 
@@ -28,7 +28,11 @@ def _batch(seed):
             "done": (torch.rand(B, generator=g) < 0.1).float()}
 
 
-@pytest.mark.parametrize("name", ["sac", "td3bc", "iql", "cql"])
+# Every algorithm compiled whole, and CQL for the ones compiled network by network.
+WHOLE = [n for n, cls in ALGORITHMS.items() if is_vectorizable(cls)]
+
+
+@pytest.mark.parametrize("name", [*WHOLE, "cql"])
 def test_compiled_update_matches_eager(name):
     cls = ALGORITHMS[name]
     over = {"hidden": [32, 32], "batch_size": B}
@@ -39,7 +43,7 @@ def test_compiled_update_matches_eager(name):
     eager = cls(cfg, OBS, ACT)
     compiled = copy.deepcopy(eager)
     assert compiled.compile_update(torch.device("cpu")), "no C++ compiler: torch.compile's CPU backend needs one"
-    assert compiled.compiled_whole == is_vectorizable(cls) == (name != "cql")
+    assert compiled.compiled_whole == (name in WHOLE) == (name != "cql")
     graphs, before = [], counters["stats"]["unique_graphs"]  # the count is the process's
     for i in range(8):
         b = _batch(i)
