@@ -483,8 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "and the TD term (Bellman targets, Q of dataset actions; its gradient too) in fp32 (see README, "
                         "Precision)")
     r.add_argument("--compile", action="store_true",
-                   help="torch.compile every network of the agent (falls back to eager, with a warning, where it "
-                        "cannot compile); see README, Tests, lint, benchmarks")
+                   help="torch.compile the update's forward pass: whole for SAC, TD3+BC, IQL and BC, each network "
+                        "for the others (falls back to eager, with a warning, where it cannot compile); see README, "
+                        "Tests, lint, benchmarks")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set alpha=2.5 or --set td3bc.actor_lr=1e-4 (repeatable)")
     r.add_argument("--runs-dir", default="runs", help="where run folders go (default: runs)")
@@ -526,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--log-every", type=int, help="write a train record every N steps")
     sw.add_argument("--device", help="cpu or cuda (default: cpu)")
     sw.add_argument("--precision", choices=list(PRECISIONS), help="fp32 (default) or bf16")
-    sw.add_argument("--compile", action="store_true", help="torch.compile the networks of every cell")
+    sw.add_argument("--compile", action="store_true", help="torch.compile every cell's update (as bench run --compile)")
     sw.add_argument("--logger", help="record sinks: jsonl (always), tensorboard, wandb")
     sw.add_argument("--clip-actions", action="store_true", help="clip dataset actions into the env's action space")
     sw.add_argument("--runs-dir", help="where run folders go (default: runs); on a cluster, storage every node sees")

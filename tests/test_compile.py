@@ -58,8 +58,11 @@ def test_compiled_update_matches_eager(name):
     for (key, p), q in zip(eager.state_dict().items(), compiled.state_dict().values(), strict=True):
         if torch.is_tensor(p):
             torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-5, msg=f"{name}: {key}")
+    assert graphs[0] >= 1, f"{name}: nothing was compiled"  # else the comparison above was eager against eager
     if compiled.compiled_whole:  # dynamo's own 0 and 1 specialisations, then one graph per branch taken
         assert graphs[-1] == graphs[4] <= 4, f"{name}: compiled graphs after each update {graphs}"
+    else:  # one graph or more per network, compiled at its first call
+        assert graphs[-1] == graphs[1] >= len(compiled.networks()) - 1, f"{name}: compiled graphs {graphs}"
 
 
 def test_compiled_relu_has_autograds_gradient():
@@ -91,8 +94,10 @@ def test_compiled_bf16_keeps_the_td_term_in_fp32(name):
         agent.autocast_dtype = torch.bfloat16 if bf16 else None
         if compile_:
             assert agent.compile_update(torch.device("cpu")) and agent.compiled_whole
+        before = counters["stats"]["unique_graphs"]
         torch.manual_seed(3)
         agent.update(_batch(0))
+        assert (counters["stats"]["unique_graphs"] > before) == compile_, "the bf16 update was not compiled"
         grads[bf16] = {o: torch.cat([p.grad.reshape(-1) for p in ps]) for o, (ps, _) in agent.owners().items()}
     torch.testing.assert_close(grads[True]["critic"], grads[False]["critic"], rtol=1e-4, atol=1e-6)
     assert not torch.allclose(grads[True]["actor"], grads[False]["actor"], rtol=1e-3, atol=1e-5)

@@ -301,8 +301,12 @@ def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_fil
     without a C++ compiler, or when compiling fails, the run goes on eager and says so."""
     base = ["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--steps", "40", "--eval-every", "20",
             "--eval-episodes", "1", "--log-every", "20", "--no-progress", *TINY]
+    from torch._dynamo.utils import counters
+
     assert main([*base, "--runs-dir", str(tmp_path / "eager")]) == 0
+    before = counters["stats"]["unique_graphs"]
     assert main([*base, "--runs-dir", str(tmp_path / "compiled"), "--compile"]) == 0
+    assert counters["stats"]["unique_graphs"] > before, "--compile compiled nothing"
     folder = "hopper_tiny-v2/td3bc/seed0"
     cfg = json.loads((tmp_path / "compiled" / folder / "config.json").read_text())
     assert cfg["compile"] is True

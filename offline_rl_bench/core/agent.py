@@ -168,8 +168,7 @@ class Agent(nn.Module):
         noise = self.draw_noise(len(batch["obs"]), batch["obs"].device, generator)
         if noise:
             batch = {**batch, "noise": noise}
-        with self._compiled_config():
-            losses, metrics = self(batch)
+        losses, metrics = self(batch)
         opt = self.optimizer
         opt.zero_grad(set_to_none=True)
         sum(losses.values()).backward()
@@ -209,9 +208,9 @@ class Agent(nn.Module):
           BC): the whole forward pass, every loss and its metrics, as one graph (and its
           backward as another), so inductor fuses the element-wise work between the matmuls;
           the draws stay eager's, so the compiled update computes what the eager one does, to
-          float rounding. The update count is read as a dynamic integer
-          (:meth:`_compiled_config`): the update-count branches (TD3's actor step, the BC
-          warm-up) give one graph per branch taken, not one per update.
+          float rounding. The update count is read as a dynamic integer: the update-count
+          branches (TD3's actor step, the BC warm-up) give one graph per branch taken, not one
+          per update.
         - Agents that draw inside their losses (CQL, BRS, PBRS ...): every network on its own
           (the loss code stays eager, and its update-count branches with it). Draws inside
           compiled networks run aten's kernels (``fallback_random``), so they are the numbers
@@ -235,17 +234,16 @@ class Agent(nn.Module):
 
         inductor_config.fallback_random = True
         self.compiled_whole = is_vectorizable(type(self))
+        # Compiled whole, the agent's integer attributes (num_updates) are read as dynamic
+        # integers, not baked into the graph: dynamo's default for module attributes recompiled at
+        # every update until its limit of 8, then ran eager. Set for the process (one compiled
+        # agent at a time, as above), and off for agents compiled network by network, whose
+        # graphs then keep their specialised sizes. (Entering a config patch around each call
+        # instead cost 46 µs an update.)
+        torch._dynamo.config.allow_unspec_int_on_nn_module = self.compiled_whole
         for m in [self] if self.compiled_whole else self.networks():
             m.compile()
         return True
-
-    def _compiled_config(self):
-        """Dynamo's settings for a call of the compiled forward pass: the agent's integer
-        attributes (``num_updates``) dynamic, not baked into the graph (dynamo's default for
-        module attributes, which recompiled at every update until its limit of 8, then ran eager)."""
-        if not self.compiled_whole:
-            return contextlib.nullcontext()
-        return torch._dynamo.config.patch(allow_unspec_int_on_nn_module=True)
 
     def eager_update(self) -> None:
         """Undo :meth:`compile_update`."""

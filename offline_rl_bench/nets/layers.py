@@ -50,8 +50,9 @@ def relu(x: torch.Tensor) -> torch.Tensor:
     ``out <= 0`` as a bool tensor, and its generated kernels store bool (and uint8) tensors
     about 20x slower than float ones on this CPU (a (2, 256, 256) bool mask: 1.4-1.7 ms, its
     float multiple 0.04 ms; measured, torch 2.13.0+cpu, AVX-512 and AVX2 code alike): 3.8 ms of a
-    whole compiled SAC update's 10.4. (One difference from autograd's ReLU backward: an
-    inf or NaN upstream gradient where out = 0 gives NaN, not 0.)"""
+    whole compiled SAC update's 10.4. (Differences from autograd's ReLU backward, where a
+    value is already non-finite: an inf or NaN upstream gradient where out = 0, or a NaN
+    activation, gives a NaN gradient, not 0.)"""
     if torch.compiler.is_compiling():
         return _ReLUSavingOutput.apply(x)
     return x.relu_()

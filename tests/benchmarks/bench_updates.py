@@ -157,7 +157,8 @@ def pretrain_agent(name):
 
 
 def compiled(name):
-    """The suite's steady update with ``--compile`` (every network through torch.compile)."""
+    """The suite's steady update with ``--compile`` (``Agent.compile_update``: the whole forward
+    pass for SAC, TD3+BC, IQL and BC, each network for the others)."""
     agent = steady_agent(name)
     agent.compile_update(torch.device("cpu"))
     return agent.update
@@ -302,15 +303,20 @@ MATMULS = {torch.ops.aten.bmm.default, torch.ops.aten.mm.default, torch.ops.aten
 
 class KernelClock(TorchDispatchMode):
     """Sums the wall time of the aten kernels run under it: ``matmul`` (bmm, mm, addmm,
-    baddbmm) and ``other``. What an update takes beyond both is the interpreter's: Python, the
-    dispatcher and the autograd engine. The mode's own Python between kernels slows the update
-    (so that remainder is read from an update timed without the mode), not the kernels."""
+    baddbmm) and ``other`` (``n_other`` of them). View ops (``view``, ``t``, ``expand``,
+    ``detach`` ...: no kernel, metadata only) are left out of both: their time, like Python's,
+    the dispatcher's and the autograd engine's, is the interpreter's, what an update takes
+    beyond its kernels. The mode's own Python between kernels slows the update (so that
+    remainder is read from an update timed without the mode), not the kernels."""
 
     def __init__(self):
         super().__init__()
         self.matmul = self.other = 0.0
+        self.n_other = 0
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.is_view:
+            return func(*args, **(kwargs or {}))
         t0 = time.perf_counter()
         out = func(*args, **(kwargs or {}))
         dt = time.perf_counter() - t0
@@ -318,6 +324,7 @@ class KernelClock(TorchDispatchMode):
             self.matmul += dt
         else:
             self.other += dt
+            self.n_other += 1
         return out
 
 
@@ -333,7 +340,7 @@ def test_matmul_bound(benchmark, pair):
     b = batch()
     for _ in range(5):
         suite(b), ref(b)
-    times = {f"{key}_{part}": [] for key in ("suite", "ref") for part in ("total", "matmul", "other")}
+    times = {f"{key}_{part}": [] for key in ("suite", "ref") for part in ("total", "matmul", "other", "n_other")}
 
     def one_round():  # two updates at a time: TD3+BC's actor steps every second update
         for key, fn in (("suite", suite), ("ref", ref)):
@@ -344,9 +351,10 @@ def test_matmul_bound(benchmark, pair):
                 fn(b), fn(b)
             times[f"{key}_matmul"].append(clock.matmul / 2)
             times[f"{key}_other"].append(clock.other / 2)
+            times[f"{key}_n_other"].append(clock.n_other / 2)
 
     benchmark.pedantic(one_round, rounds=100, iterations=1, warmup_rounds=2)
-    ms = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+    ms = {k: (1 if k.endswith("n_other") else 1e3) * statistics.median(v) for k, v in times.items()}  # ms; counts
     RESULTS[f"bound_{pair}"] = {**ms, "ratio": ms["ref_total"] / ms["suite_total"],
                                 "bound": ms["ref_total"] / ms["suite_matmul"]}
 

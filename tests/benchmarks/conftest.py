@@ -52,14 +52,15 @@ def pytest_terminal_summary(terminalreporter):
     if bounds:  # where a SAC-sized update's time goes, and the ratio its matmuls leave at most
         w("")
         w("| update | suite ms: total = matmul kernels + other kernels + interpreter | reference ms, the same "
-          "| ratio | ceiling: reference / suite's matmul kernels |")
-        w("|---|---|---|---|---|")
+          "| ratio | ceiling: reference / suite's matmul kernels | other kernels an update, suite / reference |")
+        w("|---|---|---|---|---|---|")
         for name, r in bounds.items():
             parts = {}
             for key in ("suite", "ref"):
                 t, m, o = r[f"{key}_total"], r[f"{key}_matmul"], r[f"{key}_other"]
                 parts[key] = f"{t:.2f} = {m:.2f} + {o:.2f} + {t - m - o:.2f}"
-            w(f"| {name} | {parts['suite']} | {parts['ref']} | {r['ratio']:.2f}x | {r['bound']:.2f}x |")
+            w(f"| {name} | {parts['suite']} | {parts['ref']} | {r['ratio']:.2f}x | {r['bound']:.2f}x | "
+              f"{r['suite_n_other']:.0f} / {r['ref_n_other']:.0f} |")
     out = Path(".benchmarks")
     out.mkdir(exist_ok=True)
     (out / "summary.json").write_text(json.dumps({"threads": THREADS, "torch": torch.__version__, **RESULTS}, indent=2))
