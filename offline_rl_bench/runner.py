@@ -32,6 +32,7 @@ import torch
 
 from offline_rl_bench import __version__
 from offline_rl_bench.algos import get_algo
+from offline_rl_bench.core.agent import compile_mode
 from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.config import preset_layers, resolve
 from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, SeedStack, check_vectorizable
@@ -155,6 +156,8 @@ class Run:
             "precision": spec.precision,
             "precision_detail": PRECISIONS[spec.precision],
             "compile": spec.compile,
+            # what --compile compiles for this algorithm (Agent.compile_update); null without it
+            "compile_detail": compile_mode(self.Algo) if spec.compile else None,
             "run_id": f"{spec.task}/{spec.label.replace(' ', '-').replace('=', '') if spec.label else spec.algo}/seed{spec.seed}",
             "loggers": list(spec.loggers),
             "hparams": dataclasses.asdict(self.cfg),

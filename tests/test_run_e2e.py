@@ -5,7 +5,7 @@ import json
 import pytest
 
 from offline_rl_bench.cli import main
-from offline_rl_bench.core.agent import Agent
+from offline_rl_bench.core.agent import COMPILE_WHOLE, Agent
 from offline_rl_bench.data.d4rl import read_d4rl
 from offline_rl_bench.records import read_records
 from offline_rl_bench.runner import Protocol, Run, RunSpec
@@ -310,6 +310,9 @@ def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_fil
     folder = "hopper_tiny-v2/td3bc/seed0"
     cfg = json.loads((tmp_path / "compiled" / folder / "config.json").read_text())
     assert cfg["compile"] is True
+    assert cfg["compile_detail"] == COMPILE_WHOLE  # TD3+BC: its draws come up front
+    eager_cfg = json.loads((tmp_path / "eager" / folder / "config.json").read_text())
+    assert eager_cfg["compile"] is False and eager_cfg["compile_detail"] is None
     a = [r for r in read_records(tmp_path / "eager" / folder / "metrics.jsonl") if r["type"] == "train"]
     b = [r for r in read_records(tmp_path / "compiled" / folder / "metrics.jsonl") if r["type"] == "train"]
     assert len(a) == len(b) == 2

@@ -233,7 +233,7 @@ class Agent(nn.Module):
         import torch._inductor.config as inductor_config
 
         inductor_config.fallback_random = True
-        self.compiled_whole = is_vectorizable(type(self))
+        self.compiled_whole = compile_mode(type(self)) == COMPILE_WHOLE
         # Compiled whole, the agent's integer attributes (num_updates) are read as dynamic
         # integers, not baked into the graph: dynamo's default for module attributes recompiled at
         # every update until its limit of 8, then ran eager. Set for the process (one compiled
@@ -270,6 +270,17 @@ class Agent(nn.Module):
         self.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self._use_fused_adam()
+
+
+#: What ``--compile`` compiles (:meth:`Agent.compile_update`), as config.json's ``compile_detail`` says.
+COMPILE_WHOLE = "the whole forward pass as one graph (its backward another); random draws up front, eager"
+COMPILE_NETWORKS = "each network on its own; the loss code and its update-count branches eager"
+
+
+def compile_mode(cls: type) -> str:
+    """What ``--compile`` compiles for agents of ``cls``: :data:`COMPILE_WHOLE` for those whose
+    draws all come up front (:attr:`Agent.vectorizable`), else :data:`COMPILE_NETWORKS`."""
+    return COMPILE_WHOLE if is_vectorizable(cls) else COMPILE_NETWORKS
 
 
 def is_vectorizable(cls: type) -> bool:
