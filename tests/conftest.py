@@ -44,6 +44,25 @@ def synthetic_arrays(n: int = 300, episode_len: int = 50, seed: int = 0, obs_dim
     }
 
 
+def random_batch(n: int, seed: int, *, done_p: float = 0.1, rew_scale: float = 1.0, act_bound: float = 1.0,
+                 next_act: bool = False, obs_dim: int = OBS, act_dim: int = ACT) -> dict:
+    """A minibatch of random transitions from its own generator (``seed``): states N(0, 1),
+    actions uniform in [-act_bound, act_bound], rewards N(0, rew_scale^2), terminals with
+    probability ``done_p``; with ``next_act``, the next state's action (ReBRAC), drawn last so
+    the other tensors stay as they are without it."""
+    g = torch.Generator().manual_seed(seed)
+    out = {"obs": torch.randn(n, obs_dim, generator=g), "act": torch.rand(n, act_dim, generator=g) * 2 - 1,
+           "rew": torch.randn(n, generator=g), "next_obs": torch.randn(n, obs_dim, generator=g),
+           "done": (torch.rand(n, generator=g) < done_p).float()}  # drawn in this order
+    if act_bound != 1.0:
+        out["act"] = out["act"] * act_bound
+    if rew_scale != 1.0:
+        out["rew"] = rew_scale * out["rew"]
+    if next_act:
+        out["next_act"] = torch.rand(n, act_dim, generator=g) * 2 - 1
+    return out
+
+
 def tiny_buffer(n: int = 300, seed: int = 0, obs_dim: int = OBS, act_dim: int = ACT):
     """A small dataset on the CPU as the runner hands it to ``Agent.attach_data`` (raw states and
     rewards): for agents that use more of the data than minibatches (MOPO)."""

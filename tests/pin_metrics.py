@@ -12,7 +12,7 @@ import torch
 
 from offline_rl_bench.algos import ALGORITHMS
 from offline_rl_bench.core.config import resolve
-from tests.conftest import tiny_buffer, tiny_extra
+from tests.conftest import random_batch, tiny_buffer, tiny_extra
 
 PINS = Path(__file__).with_name("pinned_metrics.json")
 OBS, ACT = 11, 3
@@ -21,11 +21,7 @@ TINY = {"hidden": [32, 32], "batch_size": 16}
 
 
 def _batch(i: int, n: int = 16) -> dict:
-    g = torch.Generator().manual_seed(1000 + i)
-    return {"obs": torch.randn(n, OBS, generator=g), "act": torch.rand(n, ACT, generator=g) * 2 - 1,
-            "rew": torch.randn(n, generator=g), "next_obs": torch.randn(n, OBS, generator=g),
-            "done": (torch.rand(n, generator=g) < 0.1).float(),
-            "next_act": torch.rand(n, ACT, generator=g) * 2 - 1}  # drawn last: the other tensors are as before
+    return random_batch(n, 1000 + i, next_act=True, obs_dim=OBS, act_dim=ACT)
 
 
 def run(name: str, updates: int = 8) -> list[dict]:

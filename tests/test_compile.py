@@ -16,16 +16,13 @@ from torch._dynamo.utils import counters
 from offline_rl_bench.algos import ALGORITHMS
 from offline_rl_bench.core.agent import is_vectorizable
 from offline_rl_bench.core.config import resolve
-from tests.conftest import ACT, OBS
+from tests.conftest import ACT, OBS, random_batch
 
 B = 32
 
 
 def _batch(seed):
-    g = torch.Generator().manual_seed(seed)
-    return {"obs": torch.randn(B, OBS, generator=g), "act": torch.rand(B, ACT, generator=g) * 1.8 - 0.9,
-            "rew": torch.randn(B, generator=g), "next_obs": torch.randn(B, OBS, generator=g),
-            "done": (torch.rand(B, generator=g) < 0.1).float()}
+    return random_batch(B, seed, act_bound=0.9)
 
 
 # Every algorithm compiled whole, and CQL for the ones compiled network by network.

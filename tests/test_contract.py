@@ -10,7 +10,7 @@ import torch
 
 from offline_rl_bench.algos import ALGORITHMS
 from offline_rl_bench.core.config import resolve
-from tests.conftest import ACT, OBS, tiny_buffer, tiny_extra
+from tests.conftest import ACT, OBS, random_batch, tiny_buffer, tiny_extra
 
 TINY = {"hidden": [32, 32], "batch_size": 16}
 
@@ -28,11 +28,7 @@ def build(name: str, seed: int = 0):
 
 
 def batch(seed: int = 0, n: int = 16):
-    g = torch.Generator().manual_seed(seed)
-    return {"obs": torch.randn(n, OBS, generator=g), "act": torch.rand(n, ACT, generator=g) * 2 - 1,
-            "rew": torch.randn(n, generator=g), "next_obs": torch.randn(n, OBS, generator=g),
-            "done": (torch.rand(n, generator=g) < 0.1).float(),
-            "next_act": torch.rand(n, ACT, generator=g) * 2 - 1}  # drawn last: the other tensors are as before
+    return random_batch(n, seed, next_act=True)
 
 
 def run_updates(agent, k: int = 6, seed: int = 0):

@@ -15,14 +15,11 @@ import torch
 from offline_rl_bench.algos import ALGORITHMS
 from offline_rl_bench.core.config import resolve
 from offline_rl_bench.nets import EnsembleCritic, TanhGaussianActor
-from tests.conftest import ACT, OBS, tiny_buffer
+from tests.conftest import ACT, OBS, random_batch, tiny_buffer
 
 
 def _batch(n=256, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return {"obs": torch.randn(n, OBS, generator=g), "act": torch.rand(n, ACT, generator=g) * 2 - 1,
-            "rew": 3 * torch.randn(n, generator=g), "next_obs": torch.randn(n, OBS, generator=g),
-            "done": (torch.rand(n, generator=g) < 0.05).float(), "next_act": torch.rand(n, ACT, generator=g) * 2 - 1}
+    return random_batch(n, seed, done_p=0.05, rew_scale=3.0, next_act=True)
 
 
 def _one_update(agent, b, bf16: bool):

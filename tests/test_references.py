@@ -7,7 +7,7 @@ import torch
 
 from offline_rl_bench.algos.iql import IQL, IQLConfig
 from offline_rl_bench.core.config import resolve
-from tests.conftest import ACT, OBS
+from tests.conftest import ACT, OBS, random_batch
 from tests.reference_cql import copy_member
 from tests.reference_iql import RefIQL
 
@@ -28,11 +28,7 @@ def _iql_pair():
             mine.load_state_dict(copy_member(agent.critic, theirs, HIDDEN).state_dict())
         for mine, theirs in ((ref.q1_t, 0), (ref.q2_t, 1)):
             mine.load_state_dict(copy_member(agent.critic_targ, theirs, HIDDEN).state_dict())
-    g = torch.Generator().manual_seed(1)
-    batch = {"obs": torch.randn(B, OBS, generator=g), "act": torch.rand(B, ACT, generator=g) * 1.8 - 0.9,
-             "rew": torch.randn(B, generator=g), "next_obs": torch.randn(B, OBS, generator=g),
-             "done": (torch.rand(B, generator=g) < 0.2).float()}
-    return agent, ref, batch
+    return agent, ref, random_batch(B, 1, done_p=0.2, act_bound=0.9)
 
 
 def test_reference_iql_losses_match_the_suite():

@@ -12,6 +12,7 @@ from offline_rl_bench.core.agent import is_vectorizable
 from offline_rl_bench.core.config import resolve
 from offline_rl_bench.core.seedstack import SeedStack, check_vectorizable
 from offline_rl_bench.errors import ConfigError
+from tests.conftest import random_batch
 
 OBS, ACT, B = 11, 3, 16
 TINY = {"hidden": [32, 32], "batch_size": B}
@@ -21,10 +22,7 @@ VECTORIZABLE = sorted(n for n, c in ALGORITHMS.items() if is_vectorizable(c))
 
 
 def _batch(seed: int, i: int) -> dict:
-    g = torch.Generator().manual_seed(100_000 * seed + i)
-    return {"obs": torch.randn(B, OBS, generator=g), "act": torch.rand(B, ACT, generator=g) * 2 - 1,
-            "rew": torch.randn(B, generator=g), "next_obs": torch.randn(B, OBS, generator=g),
-            "done": (torch.rand(B, generator=g) < 0.1).float()}
+    return random_batch(B, 100_000 * seed + i, obs_dim=OBS, act_dim=ACT)
 
 
 def _agent(name: str, seed: int):

@@ -12,6 +12,7 @@ from offline_rl_bench.algos.uwac import mmd
 from offline_rl_bench.core.config import resolve
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.nets import EnsembleCritic
+from tests.conftest import random_batch
 
 OBS, ACT, B = 5, 2, 16
 
@@ -24,10 +25,7 @@ def agent(**over):
 
 
 def batch(seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return {"obs": torch.randn(B, OBS, generator=g), "act": torch.rand(B, ACT, generator=g) * 2 - 1,
-            "rew": torch.randn(B, generator=g), "next_obs": torch.randn(B, OBS, generator=g),
-            "done": (torch.rand(B, generator=g) < 0.2).float()}
+    return random_batch(B, seed, done_p=0.2, obs_dim=OBS, act_dim=ACT)
 
 
 def test_spectral_norm_brings_each_members_largest_singular_value_to_one():
