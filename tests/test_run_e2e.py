@@ -380,7 +380,11 @@ def test_each_compiled_agent_starts_from_a_clean_compiler_cache(monkeypatch):
 
     calls = []
     monkeypatch.setattr(torch._dynamo, "reset", lambda: calls.append("reset"))
-    monkeypatch.setattr(torch.nn.Module, "compile", lambda self, **k: calls.append(type(self).__name__))
+    def compile_(self, **k):  # what nn.Module.compile leaves: a compiled call in the module's place
+        calls.append(type(self).__name__)
+        self._compiled_call_impl = self._call_impl
+
+    monkeypatch.setattr(torch.nn.Module, "compile", compile_)
     agents = {}
     for name in ("td3bc", "cql"):
         cls = get_algo(name)

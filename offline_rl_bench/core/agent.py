@@ -194,8 +194,11 @@ class Agent(nn.Module):
         """The agent's direct sub-networks (actor, critics, targets, extra models)."""
         return [m for m in self.children() if any(True for _ in m.parameters())]
 
-    #: Whether :meth:`compile_update` compiled the whole forward pass (True) or each network.
-    compiled_whole: bool = False
+    @property
+    def compiled_whole(self) -> bool:
+        """Whether the whole forward pass runs compiled (:meth:`compile_update` on an agent of
+        :data:`COMPILE_WHOLE`), as ``nn.Module.compile`` left the agent itself."""
+        return getattr(self, "_compiled_call_impl", None) is not None
 
     def compile_update(self, device: torch.device) -> bool:
         """``torch.compile`` the update's forward pass, in place (``nn.Module.compile``:
@@ -233,15 +236,15 @@ class Agent(nn.Module):
         import torch._inductor.config as inductor_config
 
         inductor_config.fallback_random = True
-        self.compiled_whole = compile_mode(type(self)) == COMPILE_WHOLE
+        whole = compile_mode(type(self)) == COMPILE_WHOLE
         # Compiled whole, the agent's integer attributes (num_updates) are read as dynamic
         # integers, not baked into the graph: dynamo's default for module attributes recompiled at
         # every update until its limit of 8, then ran eager. Set for the process (one compiled
         # agent at a time, as above), and off for agents compiled network by network, whose
         # graphs then keep their specialised sizes. (Entering a config patch around each call
         # instead cost 46 µs an update.)
-        torch._dynamo.config.allow_unspec_int_on_nn_module = self.compiled_whole
-        for m in [self] if self.compiled_whole else self.networks():
+        torch._dynamo.config.allow_unspec_int_on_nn_module = whole
+        for m in [self] if whole else self.networks():
             m.compile()
         return True
 
@@ -249,7 +252,6 @@ class Agent(nn.Module):
         """Undo :meth:`compile_update`."""
         for m in [self, *self.networks()]:
             m._compiled_call_impl = None
-        self.compiled_whole = False
 
     def get_extra_state(self):
         return {"num_updates": self.num_updates}
