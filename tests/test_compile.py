@@ -38,6 +38,7 @@ def test_compiled_update_matches_eager(name):
     cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", over)
     torch.manual_seed(0)
     eager = cls(cfg, OBS, ACT)
+    eager.horizon = 20  # IQL's cosine actor schedule moves its learning rate at every update
     compiled = copy.deepcopy(eager)
     assert compiled.compile_update(torch.device("cpu")), "no C++ compiler: torch.compile's CPU backend needs one"
     assert compiled.compiled_whole == (name in WHOLE) == (name != "cql")
@@ -51,6 +52,10 @@ def test_compiled_update_matches_eager(name):
         assert m_eager.keys() == m_compiled.keys()
         for k in m_eager:
             torch.testing.assert_close(m_compiled[k], m_eager[k], rtol=1e-4, atol=1e-5, msg=f"{name} update {i}: {k}")
+        for (key, p), q in zip(eager.named_parameters(), compiled.parameters(), strict=True):  # .grad as eager leaves it
+            assert (p.grad is None) == (q.grad is None), f"{name} update {i}: {key}.grad"
+            if p.grad is not None:
+                torch.testing.assert_close(q.grad, p.grad, rtol=1e-4, atol=1e-5, msg=f"{name} update {i}: {key}.grad")
         graphs.append(counters["stats"]["unique_graphs"] - before)
     for (key, p), q in zip(eager.state_dict().items(), compiled.state_dict().values(), strict=True):
         if torch.is_tensor(p):
@@ -60,6 +65,70 @@ def test_compiled_update_matches_eager(name):
         assert graphs[-1] == graphs[4] <= 4, f"{name}: compiled graphs after each update {graphs}"
     else:  # one graph or more per network, compiled at its first call
         assert graphs[-1] == graphs[1] >= len(compiled.networks()) - 1, f"{name}: compiled graphs {graphs}"
+
+
+def test_compiled_adam_step_is_torchs_adam():
+    """The compiled update's Adam step (``core.agent.adam_step_``, with the scalars it is given,
+    ``adam_scalars``, as float32 tensors) takes ``torch.optim.Adam(fused=True)``'s steps to float
+    rounding: 30 steps, gradients from 1e-3 to 10, the learning rate changed midway."""
+    from offline_rl_bench.core.agent import AdamGroup, adam_scalars, adam_step_
+
+    g = torch.Generator().manual_seed(0)
+    shapes = [(5, 7), (3,), ()]
+    ref = [torch.nn.Parameter(torch.randn(s, generator=g)) for s in shapes]
+    ours = [p.detach().clone() for p in ref]
+    opt = torch.optim.Adam(ref, lr=3e-4, fused=True)
+    group = AdamGroup("x", tuple("abc"), tuple(ours), tuple(torch.zeros_like(p) for p in ours),
+                      tuple(torch.zeros_like(p) for p in ours), tuple(torch.zeros(()) for _ in ours), 0.9, 0.999, 1e-8)
+    for t in range(1, 31):
+        grads = [torch.randn(s, generator=g) * 10.0 ** (t % 5 - 3) for s in shapes]
+        lr = 3e-4 if t <= 15 else 1e-3
+        opt.param_groups[0]["lr"] = lr
+        for p, gr in zip(ref, grads, strict=True):
+            p.grad = gr.clone()
+        opt.step()
+        step_size, bc2_sqrt = (torch.tensor(x, dtype=torch.float32) for x in adam_scalars(group, t, lr))
+        adam_step_(group, grads, step_size, bc2_sqrt)
+        for i, p in enumerate(ref):
+            st = opt.state[p]
+            torch.testing.assert_close(ours[i], p.detach(), rtol=1e-6, atol=1e-7, msg=f"step {t}: parameter {i}")
+            torch.testing.assert_close(group.exp_avgs[i], st["exp_avg"], rtol=1e-6, atol=1e-9)
+            torch.testing.assert_close(group.exp_avg_sqs[i], st["exp_avg_sq"], rtol=1e-6, atol=1e-12)
+            assert float(group.steps[i]) == float(st["step"]) == t
+
+
+@pytest.mark.parametrize("name", ["td3bc", "iql"])
+def test_compiled_update_resumes_from_a_checkpoint(name):
+    """A compiled agent that loads a checkpoint (written by an eager run, whose TD3+BC actor and
+    critic have taken different numbers of Adam steps) goes on as the eager run does: the
+    compiled step reads the loaded optimiser state and its step counts, not those it read
+    before the load."""
+    cls = ALGORITHMS[name]
+    cfg, _ = resolve(cls.Config, name, "hopper-medium-replay-v2", {"hidden": [32, 32], "batch_size": B})
+    torch.manual_seed(0)
+    eager = cls(cfg, OBS, ACT)
+    eager.horizon = 20
+    compiled = copy.deepcopy(eager)
+    assert compiled.compile_update(torch.device("cpu")) and compiled.compiled_whole
+    for i in range(2):  # the compiled agent's own first updates, on other batches: state the load replaces
+        compiled.update(_batch(50 + i))
+    for i in range(3):
+        torch.manual_seed(100 + i)
+        eager.update(_batch(i))
+    compiled.load_full_state(copy.deepcopy(eager.full_state()))
+    for i in range(3, 8):
+        b = _batch(i)
+        torch.manual_seed(100 + i)
+        m_eager = eager.update(b)
+        torch.manual_seed(100 + i)
+        m_compiled = compiled.update(b)
+        for k in m_eager:
+            torch.testing.assert_close(m_compiled[k], m_eager[k], rtol=1e-4, atol=1e-5, msg=f"{name} update {i}: {k}")
+    for (key, p), q in zip(eager.state_dict().items(), compiled.state_dict().values(), strict=True):
+        if torch.is_tensor(p):
+            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-5, msg=f"{name}: {key}")
+    steps = [[float(st["step"]) for st in o.state.values()] for o in (eager.optimizer, compiled.optimizer)]
+    assert steps[0] == steps[1]
 
 
 def test_compiled_relu_has_autograds_gradient():

@@ -297,7 +297,7 @@ def test_bench_list_gives_whole_summaries_and_fits_columns(capsys, monkeypatch):
 
 
 def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_file, capsys, monkeypatch):
-    """--compile: the networks run through torch.compile, records as eager's to float tolerance;
+    """--compile: the update runs through torch.compile, records as eager's to float tolerance;
     without a C++ compiler, or when compiling fails, the run goes on eager and says so."""
     base = ["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--steps", "40", "--eval-every", "20",
             "--eval-episodes", "1", "--log-every", "20", "--no-progress", *TINY]
@@ -327,11 +327,10 @@ def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_fil
     assert "no C++ compiler" in capsys.readouterr().err
     monkeypatch.undo()
 
-    def broken(self, *a, **k):
+    def broken(*a, **k):
         raise RuntimeError("backend exploded")
 
-    monkeypatch.setattr(torch.nn.Module, "compile", lambda self, **k: setattr(self, "_compiled_call_impl",
-                                                                                broken.__get__(self)))
+    monkeypatch.setattr(torch, "compile", lambda fn, **k: broken)  # what the agent compiles fails at its first call
     assert main([*base, "--runs-dir", str(tmp_path / "broken"), "--compile"]) == 0
     assert "compiling failed (RuntimeError: backend exploded); continuing eager" in capsys.readouterr().err
 
@@ -371,8 +370,8 @@ def test_more_threads_than_cores_warns(capsys):
 def test_each_compiled_agent_starts_from_a_clean_compiler_cache(monkeypatch):
     """--compile in a multi-algorithm run: every agent's compile drops the code compiled for the
     runs before it (which would otherwise count against dynamo's recompile limit; a 5-algorithm
-    run reached it), and only then compiles: the whole agent (its forward pass) for TD3+BC, whose
-    draws come up front, each network for CQL, which draws inside its losses."""
+    run reached it), and only then compiles: the whole update for TD3+BC, whose draws come up
+    front, each network for CQL, which draws inside its losses."""
     import torch
 
     from offline_rl_bench.algos import get_algo
@@ -380,20 +379,22 @@ def test_each_compiled_agent_starts_from_a_clean_compiler_cache(monkeypatch):
 
     calls = []
     monkeypatch.setattr(torch._dynamo, "reset", lambda: calls.append("reset"))
-    def compile_(self, **k):  # what nn.Module.compile leaves: a compiled call in the module's place
-        calls.append(type(self).__name__)
-        self._compiled_call_impl = self._call_impl
 
-    monkeypatch.setattr(torch.nn.Module, "compile", compile_)
+    def compile_(fn, **k):  # torch.compile (nn.Module.compile calls it too): record what, leave it eager
+        calls.append(f"{type(fn.__self__).__name__}.{fn.__name__}")
+        return fn
+
+    monkeypatch.setattr(torch, "compile", compile_)
     agents = {}
     for name in ("td3bc", "cql"):
         cls = get_algo(name)
         cfg, _ = resolve(cls.Config, name, "hopper-medium-v2", {"hidden": [16, 16]})
         agents[name] = cls(cfg, 11, 3)
         assert agents[name].compile_update(torch.device("cpu"))
-    assert calls[:3] == ["reset", "TD3BC", "reset"] and agents["td3bc"].compiled_whole
+    assert calls[:3] == ["reset", "TD3BC._step_graph", "reset"] and agents["td3bc"].compiled_whole
     assert not agents["cql"].compiled_whole
-    assert sorted(calls[3:]) == sorted(type(m).__name__ for m in agents["cql"].networks()) and len(calls) > 4
+    assert sorted(calls[3:]) == sorted(f"{type(m).__name__}._call_impl" for m in agents["cql"].networks())
+    assert len(calls) > 4
 
 
 @pytest.mark.parametrize("cmd", ["run", "sweep"])

@@ -17,12 +17,15 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 import shutil
 import sys
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
+from torch.func import functional_call
 
 
 class Agent(nn.Module):
@@ -49,6 +52,12 @@ class Agent(nn.Module):
         #: set by the runner); None: no autocast of the agent's own (float32, or whatever autocast
         #: the caller has entered). See :meth:`forward`.
         self.autocast_dtype: torch.dtype | None = None
+        #: ``--compile`` of an agent compiled whole (:meth:`compile_update`): the compiled update step.
+        self._whole_step = None
+        #: The optimiser's groups as the compiled step reads them (:meth:`_adam_view`) and each
+        #: group's Adam step count, kept on the host; None until its first compiled update.
+        self._adam_groups: tuple[AdamGroup, ...] | None = None
+        self._adam_counts: list[int] = []
 
     # -- what subclasses provide -------------------------------------------------------------
     def owners(self) -> dict[str, tuple[list[nn.Parameter], float]]:
@@ -168,6 +177,8 @@ class Agent(nn.Module):
         noise = self.draw_noise(len(batch["obs"]), batch["obs"].device, generator)
         if noise:
             batch = {**batch, "noise": noise}
+        if self._whole_step is not None:
+            return self._compiled_update(batch)
         losses, metrics = self(batch)
         opt = self.optimizer
         opt.zero_grad(set_to_none=True)
@@ -179,16 +190,100 @@ class Agent(nn.Module):
         """The optimiser step on the gradients in ``.grad`` (learning-rate factors first), the
         after-step hook (targets) and the update count."""
         pre = self.in_pretraining
-        opt = self.optimizer
-        factors = {} if pre else self.lr_factors()
-        if factors:
-            for g in opt.param_groups:
-                if g["name"] in factors:
-                    g["lr"] = g["base_lr"] * factors[g["name"]]
-        opt.step()
+        self._set_learning_rates()
+        self.optimizer.step()
         if not pre:
             self.after_step()
         self.num_updates += 1
+
+    def _set_learning_rates(self) -> None:
+        """Each group's learning rate for this update: its base rate times :meth:`lr_factors`."""
+        factors = {} if self.in_pretraining else self.lr_factors()
+        if factors:
+            for g in self.optimizer.param_groups:
+                if g["name"] in factors:
+                    g["lr"] = g["base_lr"] * factors[g["name"]]
+
+    # -- --compile of a whole update ---------------------------------------------------------
+    def _adam_view(self) -> tuple[AdamGroup, ...]:
+        """The optimiser's groups as the compiled step reads them: each group's parameters with
+        their Adam state, built at the first compiled update (and again after a checkpoint is
+        loaded, which replaces the state's tensors). State that Adam has not made yet (an owner
+        that has not stepped) is made here as Adam makes it: zeros, at step 0. The step counts
+        are read once, here, and then kept on the host."""
+        if self._adam_groups is None:
+            opt = self.optimizer
+            names = {id(p): n for n, p in self.named_parameters()}
+            groups, counts = [], []
+            for g in opt.param_groups:
+                if g["weight_decay"] or g["amsgrad"] or g["maximize"]:
+                    raise NotImplementedError(f"the compiled update's Adam has no weight decay, amsgrad or maximize "
+                                              f"(group {g['name']!r})")
+                ps = tuple(g["params"])
+                for q in ps:
+                    st = opt.state[q]
+                    if not st:
+                        st["step"] = torch.zeros((), dtype=torch.float32, device=q.device)
+                        st["exp_avg"] = torch.zeros_like(q, memory_format=torch.preserve_format)
+                        st["exp_avg_sq"] = torch.zeros_like(q, memory_format=torch.preserve_format)
+                steps = {int(opt.state[q]["step"]) for q in ps}
+                if len(steps) != 1:
+                    raise RuntimeError(f"Adam group {g['name']!r}: its parameters are at different steps {sorted(steps)}")
+                groups.append(AdamGroup(g["name"], tuple(names[id(q)] for q in ps), ps,
+                                        tuple(opt.state[q]["exp_avg"] for q in ps),
+                                        tuple(opt.state[q]["exp_avg_sq"] for q in ps),
+                                        tuple(opt.state[q]["step"] for q in ps), *g["betas"], g["eps"]))
+                counts.append(steps.pop())
+            self._adam_groups, self._adam_counts = tuple(groups), counts
+        return self._adam_groups
+
+    def _compiled_update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One update through the compiled whole step (:meth:`_step_graph`). Adam's scalars for
+        the coming step, lr / (1 - beta1^t) and sqrt(1 - beta2^t), are computed here on the host in
+        double precision (as torch's fused Adam computes them) from the host's step counts, and
+        passed in as one small tensor: inside the graph, inductor would recompute the powers once
+        per vector of every parameter (1 ms of a 5 ms TD3+BC update, measured)."""
+        groups = self._adam_view()
+        self._set_learning_rates()
+        lrs = [g["lr"] for g in self.optimizer.param_groups]
+        vals = [x for g, n, lr in zip(groups, self._adam_counts, lrs, strict=True) for x in adam_scalars(g, n + 1, lr)]
+        device = groups[0].params[0].device
+        scalars = torch.tensor(vals, dtype=torch.float32).view(len(groups), 2)
+        if device.type != "cpu":  # pinned, so that the copy does not wait for the device
+            scalars = scalars.pin_memory().to(device, non_blocking=True)
+        with torch.no_grad():  # the graph takes its own gradients (torch.func.grad)
+            metrics, grads, stepped = self._whole_step(batch, scalars)
+        for i, g in enumerate(groups):
+            if g.name in stepped:
+                self._adam_counts[i] += 1
+            for q, gr in zip(g.params, grads[i] if g.name in stepped else [None] * len(g.params), strict=True):
+                q.grad = gr  # as an eager update leaves them (None: the owner did not step)
+        self.num_updates += 1
+        return metrics
+
+    def _step_graph(self, batch: dict[str, torch.Tensor], scalars: torch.Tensor):
+        """The whole update as one function for ``torch.compile``: the losses (:meth:`forward`,
+        through ``torch.func.functional_call``), their gradients (``torch.func.grad`` of their sum),
+        Adam's step on the owners whose losses are present (:func:`adam_step_`) and
+        :meth:`after_step` (targets). Returns the metrics, each group's gradients and the names
+        of the groups that stepped."""
+        groups = self._adam_groups
+        train = {n: q for g in groups for n, q in zip(g.names, g.params, strict=True)}
+
+        def total(params, batch):
+            losses, metrics = functional_call(self, params, (batch,), strict=False)
+            return sum(losses.values()), (metrics, losses)
+
+        grads, (metrics, losses) = torch.func.grad(total, has_aux=True)(train, batch)
+        out = []
+        for i, g in enumerate(groups):
+            gs = [grads[n] for n in g.names]
+            if g.name in losses:
+                adam_step_(g, gs, scalars[i, 0], scalars[i, 1])
+            out.append(gs)
+        if not self.in_pretraining:
+            self.after_step()
+        return metrics, out, tuple(g.name for g in groups if g.name in losses)
 
     def networks(self) -> list[nn.Module]:
         """The agent's direct sub-networks (actor, critics, targets, extra models)."""
@@ -196,24 +291,26 @@ class Agent(nn.Module):
 
     @property
     def compiled_whole(self) -> bool:
-        """Whether the whole forward pass runs compiled (:meth:`compile_update` on an agent of
-        :data:`COMPILE_WHOLE`), as ``nn.Module.compile`` left the agent itself."""
-        return getattr(self, "_compiled_call_impl", None) is not None
+        """Whether the whole update runs compiled (:meth:`compile_update` on an agent of
+        :data:`COMPILE_WHOLE`)."""
+        return self._whole_step is not None
 
     def compile_update(self, device: torch.device) -> bool:
-        """``torch.compile`` the update's forward pass, in place (``nn.Module.compile``:
-        state-dict keys and checkpoints stay as they are). Returns whether anything was
-        compiled; on a CPU without a C++ compiler (inductor needs one) nothing is, with a
+        """``torch.compile`` the update, in place (parameters, state-dict keys and checkpoints
+        stay as they are). Returns whether anything was compiled; on a CPU without a C++ compiler (inductor needs one) nothing is, with a
         warning. A failure at the first call is caught by the runner, which calls
         :meth:`eager_update` and goes on.
 
         - Agents whose random draws all come up front (:attr:`vectorizable`: SAC, TD3+BC, IQL,
-          BC): the whole forward pass, every loss and its metrics, as one graph (and its
-          backward as another), so inductor fuses the element-wise work between the matmuls;
-          the draws stay eager's, so the compiled update computes what the eager one does, to
-          float rounding. The update count is read as a dynamic integer: the update-count
-          branches (TD3's actor step, the BC warm-up) give one graph per branch taken, not one
-          per update.
+          BC): the whole update as one graph (:meth:`_step_graph`): every loss and its
+          metrics, their gradients (``torch.func.grad``), Adam's step (:func:`adam_step_`) and
+          the target updates, so that inductor fuses the element-wise work between the matmuls,
+          each parameter's Adam step into the kernel that makes its gradient, and no Python,
+          autograd engine or optimiser code runs between kernels. The draws stay eager's, so
+          the compiled update computes what the eager one does, to float rounding, and leaves
+          the gradients in ``.grad`` as it does. The update count is read as a dynamic
+          integer: the update-count branches (TD3's actor step, the BC warm-up) give one graph
+          per branch taken, not one per update.
         - Agents that draw inside their losses (CQL, BRS, PBRS ...): every network on its own
           (the loss code stays eager, and its update-count branches with it). Draws inside
           compiled networks run aten's kernels (``fallback_random``), so they are the numbers
@@ -237,20 +334,26 @@ class Agent(nn.Module):
 
         inductor_config.fallback_random = True
         whole = compile_mode(type(self)) == COMPILE_WHOLE
-        # Compiled whole, the agent's integer attributes (num_updates) are read as dynamic
-        # integers, not baked into the graph: dynamo's default for module attributes recompiled at
-        # every update until its limit of 8, then ran eager. Set for the process (one compiled
-        # agent at a time, as above), and off for agents compiled network by network, whose
-        # graphs then keep their specialised sizes. (Entering a config patch around each call
-        # instead cost 46 µs an update.)
+        # The agent's integer attributes (num_updates) are read as dynamic integers, not baked into
+        # the graph: dynamo's default for module attributes recompiled at every update until its
+        # limit of 8, then ran eager; and from the first compile, not after one specialised graph
+        # (dynamo's automatic dynamic). Set for the process (one compiled agent at a time, as
+        # above), and off for agents compiled network by network, whose graphs then keep their
+        # specialised sizes. (Entering a config patch around each call instead cost 46 µs an update.)
         torch._dynamo.config.allow_unspec_int_on_nn_module = whole
-        for m in [self] if whole else self.networks():
-            m.compile()
+        torch.compiler.config.dynamic_sources = "L['self'].num_updates" if whole else ""
+        if whole:
+            self._adam_groups = None
+            self._whole_step = torch.compile(self._step_graph)
+        else:
+            for m in self.networks():
+                m.compile()
         return True
 
     def eager_update(self) -> None:
         """Undo :meth:`compile_update`."""
-        for m in [self, *self.networks()]:
+        self._whole_step = None
+        for m in self.networks():
             m._compiled_call_impl = None
 
     def get_extra_state(self):
@@ -272,10 +375,52 @@ class Agent(nn.Module):
         self.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self._use_fused_adam()
+        self._adam_groups = None  # the loaded state's tensors replace those the compiled step read
+
+
+class AdamGroup(NamedTuple):
+    """One optimiser group as the compiled update steps it (:meth:`Agent._adam_view`): the
+    parameters (and their names in the agent), Adam's state tensors for each, and its settings."""
+
+    name: str
+    names: tuple[str, ...]
+    params: tuple[nn.Parameter, ...]
+    exp_avgs: tuple[torch.Tensor, ...]
+    exp_avg_sqs: tuple[torch.Tensor, ...]
+    steps: tuple[torch.Tensor, ...]
+    beta1: float
+    beta2: float
+    eps: float
+
+
+def adam_scalars(group: AdamGroup, step: int, lr: float) -> tuple[float, float]:
+    """Adam's scalars at step ``step`` (counted from 1), in double precision on the host as
+    torch's fused Adam computes them: the step size lr / (1 - beta1^t) and sqrt(1 - beta2^t)."""
+    return lr / (1 - group.beta1 ** step), math.sqrt(1 - group.beta2 ** step)
+
+
+def adam_step_(group: AdamGroup, grads: list[torch.Tensor], step_size: torch.Tensor, bias_correction2_sqrt: torch.Tensor) -> None:
+    """Adam's step on one group, in place, as ``torch.optim.Adam`` takes it (no weight decay,
+    amsgrad or maximize): m <- beta1 m + (1 - beta1) g, v <- beta2 v + (1 - beta2) g^2,
+    p <- p - step_size m / (sqrt(v) / sqrt(1 - beta2^t) + eps), step_size = lr / (1 - beta1^t), and
+    the step count + 1. Written in foreach ops for the compiled update (:meth:`Agent._step_graph`),
+    where inductor fuses each parameter's step into the kernel that computes its gradient;
+    ``tests/test_compile.py`` checks it against ``torch.optim.Adam(fused=True)``."""
+    torch._foreach_add_(group.steps, 1)
+    torch._foreach_lerp_(group.exp_avgs, grads, 1 - group.beta1)
+    torch._foreach_mul_(group.exp_avg_sqs, group.beta2)
+    torch._foreach_addcmul_(group.exp_avg_sqs, grads, grads, 1 - group.beta2)
+    denom = torch._foreach_sqrt(group.exp_avg_sqs)
+    torch._foreach_div_(denom, bias_correction2_sqrt)
+    torch._foreach_add_(denom, group.eps)
+    update = torch._foreach_div(group.exp_avgs, denom)
+    torch._foreach_mul_(update, step_size)
+    torch._foreach_sub_(group.params, update)
 
 
 #: What ``--compile`` compiles (:meth:`Agent.compile_update`), as config.json's ``compile_detail`` says.
-COMPILE_WHOLE = "the whole forward pass as one graph (its backward another); random draws up front, eager"
+COMPILE_WHOLE = ("the whole update as one graph: losses, their gradients (torch.func.grad), Adam's step and the "
+                 "targets; random draws up front, eager")
 COMPILE_NETWORKS = "each network on its own; the loss code and its update-count branches eager"
 
 

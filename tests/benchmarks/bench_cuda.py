@@ -126,6 +126,6 @@ def test_cuda_seed_stack_rate(name, k):
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("name", ["cql", "pbrs", "td3bc", "sac"])
 def test_cuda_compiled_update_rate(name, precision):
-    """``--compile``: TD3+BC and SAC compile their whole forward pass, CQL and PBRS each network
+    """``--compile``: TD3+BC and SAC compile their whole update, CQL and PBRS each network
     (``Agent.compile_update``)."""
     _rate(name, precision, compiled=True)
