@@ -88,7 +88,7 @@ def test_compiled_adam_step_is_torchs_adam():
             p.grad = gr.clone()
         opt.step()
         step_size, bc2_sqrt = (torch.tensor(x, dtype=torch.float32) for x in adam_scalars(group, t, lr))
-        adam_step_(group, grads, step_size, bc2_sqrt)
+        adam_step_(ours, grads, group, step_size, bc2_sqrt)
         for i, p in enumerate(ref):
             st = opt.state[p]
             torch.testing.assert_close(ours[i], p.detach(), rtol=1e-6, atol=1e-7, msg=f"step {t}: parameter {i}")

@@ -268,7 +268,10 @@ class Agent(nn.Module):
         :meth:`after_step` (targets). Returns the metrics, each group's gradients and the names
         of the groups that stepped."""
         groups = self._adam_groups
-        train = {n: q for g in groups for n, q in zip(g.names, g.params, strict=True)}
+        # the parameters from the modules, not from the groups (which hold the same tensors): read
+        # through two paths, dynamo would check at every call that both are still one tensor
+        named = dict(self.named_parameters())
+        train = {n: named[n] for g in groups for n in g.names}
 
         def total(params, batch):
             losses, metrics = functional_call(self, params, (batch,), strict=False)
@@ -279,7 +282,7 @@ class Agent(nn.Module):
         for i, g in enumerate(groups):
             gs = [grads[n] for n in g.names]
             if g.name in losses:
-                adam_step_(g, gs, scalars[i, 0], scalars[i, 1])
+                adam_step_([train[n] for n in g.names], gs, g, scalars[i, 0], scalars[i, 1])
             out.append(gs)
         if not self.in_pretraining:
             self.after_step()
@@ -399,8 +402,9 @@ def adam_scalars(group: AdamGroup, step: int, lr: float) -> tuple[float, float]:
     return lr / (1 - group.beta1 ** step), math.sqrt(1 - group.beta2 ** step)
 
 
-def adam_step_(group: AdamGroup, grads: list[torch.Tensor], step_size: torch.Tensor, bias_correction2_sqrt: torch.Tensor) -> None:
-    """Adam's step on one group, in place, as ``torch.optim.Adam`` takes it (no weight decay,
+def adam_step_(params: list[torch.Tensor], grads: list[torch.Tensor], group: AdamGroup, step_size: torch.Tensor,
+               bias_correction2_sqrt: torch.Tensor) -> None:
+    """Adam's step on one group's ``params`` (``group.params``), in place, as ``torch.optim.Adam`` takes it (no weight decay,
     amsgrad or maximize): m <- beta1 m + (1 - beta1) g, v <- beta2 v + (1 - beta2) g^2,
     p <- p - step_size m / (sqrt(v) / sqrt(1 - beta2^t) + eps), step_size = lr / (1 - beta1^t), and
     the step count + 1. Written in foreach ops for the compiled update (:meth:`Agent._step_graph`),
@@ -415,7 +419,7 @@ def adam_step_(group: AdamGroup, grads: list[torch.Tensor], step_size: torch.Ten
     torch._foreach_add_(denom, group.eps)
     update = torch._foreach_div(group.exp_avgs, denom)
     torch._foreach_mul_(update, step_size)
-    torch._foreach_sub_(group.params, update)
+    torch._foreach_sub_(params, update)
 
 
 #: What ``--compile`` compiles (:meth:`Agent.compile_update`), as config.json's ``compile_detail`` says.
