@@ -251,34 +251,43 @@ def test_update_throughput(benchmark, name):
     record(name, benchmark, flops)
 
 
+#: pair -> (suite case, reference case, updates of each timed: rounds of PAIR_UPDATES)
 PAIRS = {"sac": ("sac_suite", "sac_reference", 400), "td3bc": ("td3bc_suite", "td3bc_reference", 400),
          "iql": ("iql_suite", "iql_reference", 400),
-         "cql": ("cql_suite", "cql_reference", 25),
-         "brs": ("algo_brs", "brs_reference", 25), "pbrs": ("algo_pbrs", "pbrs_reference", 25),
+         "cql": ("cql_suite", "cql_reference", 40),
+         "brs": ("algo_brs", "brs_reference", 40), "pbrs": ("algo_pbrs", "pbrs_reference", 40),
          # the suite with --precision bf16 against the fp32 reference (bf16's numerics: README, Precision)
          "sac_bf16": ("sac_suite_bf16", "sac_reference", 400), "td3bc_bf16": ("td3bc_suite_bf16", "td3bc_reference", 400),
          "iql_bf16": ("iql_suite_bf16", "iql_reference", 400),
-         "cql_bf16": ("cql_suite_bf16", "cql_reference", 25),
-         "brs_bf16": ("brs_suite_bf16", "brs_reference", 25), "pbrs_bf16": ("pbrs_suite_bf16", "pbrs_reference", 25),
-         "cql_bf16_compiled": ("cql_suite_bf16_compiled", "cql_reference", 25),
-         "pbrs_bf16_compiled": ("pbrs_suite_bf16_compiled", "pbrs_reference", 25),
-         "brs_bf16_compiled": ("brs_suite_bf16_compiled", "brs_reference", 25),
+         "cql_bf16": ("cql_suite_bf16", "cql_reference", 40),
+         "brs_bf16": ("brs_suite_bf16", "brs_reference", 40), "pbrs_bf16": ("pbrs_suite_bf16", "pbrs_reference", 40),
+         "cql_bf16_compiled": ("cql_suite_bf16_compiled", "cql_reference", 40),
+         "pbrs_bf16_compiled": ("pbrs_suite_bf16_compiled", "pbrs_reference", 40),
+         "brs_bf16_compiled": ("brs_suite_bf16_compiled", "brs_reference", 40),
          "sac_compiled": ("sac_suite_compiled", "sac_reference", 400),
          "td3bc_compiled": ("td3bc_suite_compiled", "td3bc_reference", 400),
          "iql_compiled": ("iql_suite_compiled", "iql_reference", 400),
          "sac_bf16_compiled": ("sac_suite_bf16_compiled", "sac_reference", 400),
          "td3bc_bf16_compiled": ("td3bc_suite_bf16_compiled", "td3bc_reference", 400),
          "iql_bf16_compiled": ("iql_suite_bf16_compiled", "iql_reference", 400),
-         "cql_compiled": ("cql_suite_compiled", "cql_reference", 25),
+         "cql_compiled": ("cql_suite_compiled", "cql_reference", 40),
          # --vectorize-seeds: 4 seeds as one stack against the same 4 seeds updated one by one
          **{f"{a}_seeds4": (f"{a}_seeds4_stacked", f"{a}_seeds4_alone", 150) for a in ("td3bc", "sac", "iql")}}
+
+
+#: Updates timed together in each round of a pair: two, so that every timing holds one of
+#: TD3+BC's actor steps (every second update) and one update without. Timed one by one, each
+#: side's timings fall into two clusters, and the median of such a 50/50 mixture lies anywhere
+#: between them (a compiled TD3+BC update: 3.3 ms without its actor step, 5.3 ms with).
+PAIR_UPDATES = 2
 
 
 @pytest.mark.parametrize("pair", list(PAIRS))
 def test_paired_ratio(benchmark, pair):
     """Suite and reference updates alternate within each round, so drifts in machine speed (a
-    shared VM) hit both alike; the ratio is of the medians of the interleaved timings."""
-    suite_name, ref_name, rounds = PAIRS[pair]
+    shared VM) hit both alike; the ratio is of the medians of the interleaved timings, each of
+    :data:`PAIR_UPDATES` consecutive updates."""
+    suite_name, ref_name, updates = PAIRS[pair]
     suite, ref = CASES[suite_name][0](), CASES[ref_name][0]()
     b = batch()
     for _ in range(5):
@@ -288,13 +297,15 @@ def test_paired_ratio(benchmark, pair):
     def one_round():
         for key, fn in (("suite", suite), ("ref", ref)):
             t0 = time.perf_counter()
-            fn(b)
-            times[key].append(time.perf_counter() - t0)
+            for _ in range(PAIR_UPDATES):
+                fn(b)
+            times[key].append((time.perf_counter() - t0) / PAIR_UPDATES)
 
-    benchmark.pedantic(one_round, rounds=rounds, iterations=1, warmup_rounds=2)
+    benchmark.pedantic(one_round, rounds=max(updates // PAIR_UPDATES, 1), iterations=1, warmup_rounds=2)
     med = {k: statistics.median(v) for k, v in times.items()}
     RESULTS[f"paired_{pair}"] = {"suite_steps_per_s": 1 / med["suite"], "ref_steps_per_s": 1 / med["ref"],
-                                 "ratio": med["ref"] / med["suite"], "rounds": len(times["suite"])}
+                                 "ratio": med["ref"] / med["suite"], "rounds": len(times["suite"]),
+                                 "updates_per_round": PAIR_UPDATES}
 
 
 MATMULS = {torch.ops.aten.bmm.default, torch.ops.aten.mm.default, torch.ops.aten.addmm.default,

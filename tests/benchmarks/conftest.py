@@ -44,10 +44,10 @@ def pytest_terminal_summary(terminalreporter):
     if pairs:  # the README's ratio table (Speed), as markdown
         w("")
         w("| pair (suite against the straightforward reference, interleaved) | suite steps/s | reference steps/s "
-          "| ratio | rounds |")
+          "| ratio | rounds x updates timed together |")
         w("|---|---|---|---|---|")
         for name, r in pairs.items():
-            w(f"| {name} | {r['suite_steps_per_s']:.1f} | {r['ref_steps_per_s']:.1f} | {r['ratio']:.2f}x | {r['rounds']} |")
+            w(f"| {name} | {r['suite_steps_per_s']:.1f} | {r['ref_steps_per_s']:.1f} | {r['ratio']:.2f}x | {r['rounds']} x {r['updates_per_round']} |")
     bounds = {name[6:]: r for name, r in RESULTS.items() if name.startswith("bound_")}
     if bounds:  # where a SAC-sized update's time goes, and the ratio its matmuls leave at most
         w("")
