@@ -23,7 +23,7 @@ import os
 import platform
 import sys
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -158,6 +158,8 @@ class Run:
             "compile": spec.compile,
             # what --compile compiles for this algorithm (Agent.compile_update); null without it
             "compile_detail": compile_mode(self.Algo) if spec.compile else None,
+            # float32 denormals read and written as zero during the gradient updates (updates_flushing_denormals)
+            "flush_denormals": self.device.type == "cpu",
             "run_id": f"{spec.task}/{spec.label.replace(' ', '-').replace('=', '') if spec.label else spec.algo}/seed{spec.seed}",
             "loggers": list(spec.loggers),
             "hparams": dataclasses.asdict(self.cfg),
@@ -516,7 +518,8 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
             while live:
                 stack = SeedStack([r.agent for _, r, *_ in live], [x[4] for x in live])
                 while live:
-                    metrics = stack.update([x[3] for x in live])
+                    with updates_flushing_denormals(live[0][1].device):
+                        metrics = stack.update([x[3] for x in live])
                     ended = False
                     for x, m in zip(list(live), metrics, strict=True):
                         try:
@@ -533,6 +536,29 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
     return [results[i] for i in range(len(runs))]
 
 
+@contextmanager
+def updates_flushing_denormals(device: torch.device):
+    """On the CPU, float32 denormals (magnitudes below 1.2e-38) are read and written as zero
+    inside (``torch.set_flush_denormal``: the CPU's flush-to-zero and denormals-are-zero modes, for
+    the thread that runs the update: all of it at ``--threads 1``); the runner wraps each gradient
+    update in it, and nothing else (evaluation, the simulator, data generation run as before).
+
+    Why: Adam's first moments of units whose gradients have died out decay by beta1 = 0.9 at
+    every update, through the denormal range, where this CPU's float arithmetic is many times
+    slower. A TD3+BC run on hopper-medium-replica held 20,400 denormal first moments of its
+    209,413 after 5,000 updates, and its update took 5.96 ms eager and 4.87 ms compiled, against
+    5.19 and 3.94 ms with denormals flushed (the same checkpoint and batch). What flushing
+    changes: values below 1.2e-38 become 0, which moves a parameter by at most lr times such a
+    value over sqrt(v) + eps, below float32's resolution of any weight."""
+    if device.type != "cpu" or not torch.set_flush_denormal(True):
+        yield
+        return
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> dict:
     """Drive :meth:`Run.steps` from its first ``batch`` with the agent's own update, to the run's
     result: a run alone (update noise from the global generator), or one seed of a stack going on
@@ -541,7 +567,8 @@ def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> 
     try:
         while True:
             try:
-                metrics = run.agent.update(batch, **own)
+                with updates_flushing_denormals(run.device):
+                    metrics = run.agent.update(batch, **own)
             except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
                 if not run.compiled:
                     raise
@@ -549,7 +576,8 @@ def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> 
                 run.agent.eager_update()
                 print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
                       f"continuing eager", file=sys.stderr)
-                metrics = run.agent.update(batch, **own)
+                with updates_flushing_denormals(run.device):
+                    metrics = run.agent.update(batch, **own)
             batch = steps.send(metrics)
     except StopIteration as done:
         return done.value

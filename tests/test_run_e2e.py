@@ -311,6 +311,7 @@ def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_fil
     cfg = json.loads((tmp_path / "compiled" / folder / "config.json").read_text())
     assert cfg["compile"] is True
     assert cfg["compile_detail"] == COMPILE_WHOLE  # TD3+BC: its draws come up front
+    assert cfg["flush_denormals"] is True  # a CPU run's updates (runner.updates_flushing_denormals)
     eager_cfg = json.loads((tmp_path / "eager" / folder / "config.json").read_text())
     assert eager_cfg["compile"] is False and eager_cfg["compile_detail"] is None
     a = [r for r in read_records(tmp_path / "eager" / folder / "metrics.jsonl") if r["type"] == "train"]
@@ -403,3 +404,26 @@ def test_a_second_sweep_option_is_refused(cmd, capsys):
         main([cmd, "--algo", "pbrs", "--sweep", "c=0.3", "--sweep", "c=0.5"])
     assert e.value.code == 2
     assert "--sweep given twice ('c=0.3' and 'c=0.5')" in capsys.readouterr().err
+
+
+def test_updates_flush_denormals_on_the_cpu_and_nothing_else():
+    """Inside ``updates_flushing_denormals`` (each gradient update of a CPU run) a float32
+    denormal reads and computes as zero; outside it, before and after, it is kept."""
+    import torch
+
+    from offline_rl_bench.runner import updates_flushing_denormals
+
+    tiny = torch.tensor([1e-39, -3e-40, 1e-30])  # two denormals and a normal number
+    def kept():
+        return (tiny * 1.0 != 0).tolist()
+
+    assert kept() == [True, True, True]
+    with updates_flushing_denormals(torch.device("cpu")):
+        assert kept() == [False, False, True]
+        assert (torch.tensor([1e-30]) * 1e-9).item() == 0.0  # a denormal result is written as zero
+    assert kept() == [True, True, True]
+    with pytest.raises(RuntimeError), updates_flushing_denormals(torch.device("cpu")):
+        raise RuntimeError("an update that fails")
+    assert kept() == [True, True, True]  # restored after a failed update too
+    with updates_flushing_denormals(torch.device("meta")):  # not the CPU: nothing changes
+        assert kept() == [True, True, True]
