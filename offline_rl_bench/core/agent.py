@@ -336,6 +336,11 @@ class Agent(nn.Module):
         import torch._inductor.config as inductor_config
 
         inductor_config.fallback_random = True
+        # On the CPU, the compiled graphs' wrapper (the code that allocates buffers and calls each
+        # kernel) is C++ rather than Python: 4-5% of a compiled TD3+BC or IQL update (4.31 against
+        # 4.05 ms, 5.92 against 5.61), for a slower first compile (about 10 s more with an empty
+        # inductor cache). Left as inductor's default on other devices.
+        inductor_config.cpp_wrapper = device.type == "cpu"
         whole = compile_mode(type(self)) == COMPILE_WHOLE
         # The agent's integer attributes (num_updates) are read as dynamic integers, not baked into
         # the graph: dynamo's default for module attributes recompiled at every update until its
