@@ -167,3 +167,26 @@ def test_compiled_bf16_keeps_the_td_term_in_fp32(name):
         grads[bf16] = {o: torch.cat([p.grad.reshape(-1) for p in ps]) for o, (ps, _) in agent.owners().items()}
     torch.testing.assert_close(grads[True]["critic"], grads[False]["critic"], rtol=1e-4, atol=1e-6)
     assert not torch.allclose(grads[True]["actor"], grads[False]["actor"], rtol=1e-3, atol=1e-5)
+
+
+def test_compiled_update_refuses_a_parameter_its_owners_loss_does_not_reach():
+    """Eager Adam skips a parameter whose gradient is None; the compiled step would not, so an
+    owner with a parameter its loss never reaches fails to compile (the runner then goes on
+    eager, as after any compile failure) instead of stepping it with a made-up gradient."""
+    from offline_rl_bench.algos.bc import BC as BCAgent
+
+    class Unreached(BCAgent):
+        vectorizable = True
+
+        def __init__(self, *a):
+            super().__init__(*a)
+            self.spare = torch.nn.Parameter(torch.zeros(3))
+
+        def owners(self):
+            return {"actor": ([*self.actor.parameters(), self.spare], self.cfg.actor_lr)}
+
+    cfg, _ = resolve(BCAgent.Config, "bc", "hopper-medium-replay-v2", {"hidden": [16, 16], "batch_size": B})
+    agent = Unreached(cfg, OBS, ACT)
+    assert agent.compile_update(torch.device("cpu")) and agent.compiled_whole
+    with pytest.raises(Exception, match="parameter spare gets no gradient"):
+        agent.update(_batch(0))

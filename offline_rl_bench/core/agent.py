@@ -25,7 +25,6 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from torch import nn
-from torch.func import functional_call
 
 
 class Agent(nn.Module):
@@ -251,42 +250,48 @@ class Agent(nn.Module):
         scalars = torch.tensor(vals, dtype=torch.float32).view(len(groups), 2)
         if device.type != "cpu":  # pinned, so that the copy does not wait for the device
             scalars = scalars.pin_memory().to(device, non_blocking=True)
-        with torch.no_grad():  # the graph takes its own gradients (torch.func.grad)
+        with torch.no_grad():  # the graph takes its own gradients (torch.autograd.grad), under enable_grad
             metrics, grads, stepped = self._whole_step(batch, scalars)
         for i, g in enumerate(groups):
             if g.name in stepped:
                 self._adam_counts[i] += 1
-            for q, gr in zip(g.params, grads[i] if g.name in stepped else [None] * len(g.params), strict=True):
+            for q, gr in zip(g.params, grads[i] or [None] * len(g.params), strict=True):
                 q.grad = gr  # as an eager update leaves them (None: the owner did not step)
         self.num_updates += 1
         return metrics
 
     def _step_graph(self, batch: dict[str, torch.Tensor], scalars: torch.Tensor):
-        """The whole update as one function for ``torch.compile``: the losses (:meth:`forward`,
-        through ``torch.func.functional_call``), their gradients (``torch.func.grad`` of their sum),
-        Adam's step on the owners whose losses are present (:func:`adam_step_`) and
-        :meth:`after_step` (targets). Returns the metrics, each group's gradients and the names
-        of the groups that stepped."""
+        """The whole update as one function for ``torch.compile``, written as the eager update
+        is: the losses (:meth:`forward`), the gradients of their sum with respect to the
+        parameters of the owners whose losses are present (``torch.autograd.grad``, which dynamo
+        traces into the graph: ``trace_autograd_ops``), Adam's step on those owners
+        (:func:`adam_step_`) and :meth:`after_step` (targets). Returns the metrics, each group's
+        gradients (None for a group that did not step) and the names of the groups that stepped."""
         groups = self._adam_groups
         # the parameters from the modules, not from the groups (which hold the same tensors): read
         # through two paths, dynamo would check at every call that both are still one tensor
         named = dict(self.named_parameters())
-        train = {n: named[n] for g in groups for n in g.names}
-
-        def total(params, batch):
-            losses, metrics = functional_call(self, params, (batch,), strict=False)
-            return sum(losses.values()), (metrics, losses)
-
-        grads, (metrics, losses) = torch.func.grad(total, has_aux=True)(train, batch)
-        out = []
+        with torch.enable_grad():
+            losses, metrics = self(batch)
+            stepped = [g for g in groups if g.name in losses]
+            params = [named[n] for g in stepped for n in g.names]
+            grads = torch.autograd.grad(sum(losses.values()), params, allow_unused=True)
+        if any(gr is None for gr in grads):  # known when tracing: compiling fails, the run goes on eager
+            unused = [n for g in stepped for n in g.names][[gr is None for gr in grads].index(True)]
+            raise NotImplementedError(f"the compiled update: parameter {unused} gets no gradient from its owner's "
+                                      f"loss (eager Adam skips it; the compiled step does not)")
+        out, at = [], 0
         for i, g in enumerate(groups):
-            gs = [grads[n] for n in g.names]
             if g.name in losses:
-                adam_step_([train[n] for n in g.names], gs, g, scalars[i, 0], scalars[i, 1])
-            out.append(gs)
+                gs = list(grads[at:at + len(g.names)])
+                at += len(g.names)
+                adam_step_(params[at - len(g.names):at], gs, g, scalars[i, 0], scalars[i, 1])
+                out.append(gs)
+            else:
+                out.append(None)
         if not self.in_pretraining:
             self.after_step()
-        return metrics, out, tuple(g.name for g in groups if g.name in losses)
+        return {k: v.detach() for k, v in metrics.items()}, out, tuple(g.name for g in stepped)
 
     def networks(self) -> list[nn.Module]:
         """The agent's direct sub-networks (actor, critics, targets, extra models)."""
@@ -306,7 +311,7 @@ class Agent(nn.Module):
 
         - Agents whose random draws all come up front (:attr:`vectorizable`: SAC, TD3+BC, IQL,
           BC): the whole update as one graph (:meth:`_step_graph`): every loss and its
-          metrics, their gradients (``torch.func.grad``), Adam's step (:func:`adam_step_`) and
+          metrics, their gradients (``torch.autograd.grad``), Adam's step (:func:`adam_step_`) and
           the target updates, so that inductor fuses the element-wise work between the matmuls,
           each parameter's Adam step into the kernel that makes its gradient, and no Python,
           autograd engine or optimiser code runs between kernels. The draws stay eager's, so
@@ -349,6 +354,10 @@ class Agent(nn.Module):
         # above), and off for agents compiled network by network, whose graphs then keep their
         # specialised sizes. (Entering a config patch around each call instead cost 46 µs an update.)
         torch._dynamo.config.allow_unspec_int_on_nn_module = whole
+        # torch.autograd.grad inside the compiled update (_step_graph) traced into its graph, not a
+        # graph break: 5% of a TD3+BC update against torch.func.grad over functional_call (4.67
+        # against 4.92 ms, one process), whose guards on the functional machinery cost the rest
+        torch._dynamo.config.trace_autograd_ops = whole
         torch.compiler.config.dynamic_sources = "L['self'].num_updates" if whole else ""
         if whole:
             self._adam_groups = None
@@ -428,7 +437,7 @@ def adam_step_(params: list[torch.Tensor], grads: list[torch.Tensor], group: Ada
 
 
 #: What ``--compile`` compiles (:meth:`Agent.compile_update`), as config.json's ``compile_detail`` says.
-COMPILE_WHOLE = ("the whole update as one graph: losses, their gradients (torch.func.grad), Adam's step and the "
+COMPILE_WHOLE = ("the whole update as one graph: losses, their gradients, Adam's step and the "
                  "targets; random draws up front, eager")
 COMPILE_NETWORKS = "each network on its own; the loss code and its update-count branches eager"
 
