@@ -483,8 +483,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "and the TD term (Bellman targets, Q of dataset actions; its gradient too) in fp32 (see README, "
                         "Precision)")
     r.add_argument("--compile", action="store_true",
-                   help="torch.compile the update's forward pass: whole for SAC, TD3+BC, IQL and BC, each network "
-                        "for the others (falls back to eager, with a warning, where it cannot compile); see README, "
+                   help="torch.compile the update: the whole update (losses, gradients, Adam, targets) as one graph "
+                        "for SAC, TD3+BC, IQL and BC, each network for the others (falls back to eager, with a warning, where it cannot compile); see README, "
                         "Tests, lint, benchmarks")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a hyperparameter, e.g. --set alpha=2.5 or --set td3bc.actor_lr=1e-4 (repeatable)")

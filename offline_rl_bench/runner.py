@@ -32,7 +32,7 @@ import torch
 
 from offline_rl_bench import __version__
 from offline_rl_bench.algos import get_algo
-from offline_rl_bench.core.agent import compile_mode
+from offline_rl_bench.core.agent import CompileUnsupported, compile_mode
 from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.config import preset_layers, resolve
 from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, SeedStack, check_vectorizable
@@ -96,7 +96,7 @@ class RunSpec:
     loggers: tuple[str, ...] = ("jsonl",)
     """Extra record sinks besides metrics.jsonl: ``tensorboard``, ``wandb`` (loggers.py)."""
     compile: bool = False
-    """``torch.compile`` the update's forward pass (``Agent.compile_update``); eager where it cannot."""
+    """``torch.compile`` the update (``Agent.compile_update``); eager where it cannot."""
 
     @property
     def out(self) -> Path:
@@ -159,7 +159,7 @@ class Run:
             # what --compile compiles for this algorithm (Agent.compile_update); null without it
             "compile_detail": compile_mode(self.Algo) if spec.compile else None,
             # float32 denormals read and written as zero during the gradient updates (updates_flushing_denormals)
-            "flush_denormals": self.device.type == "cpu",
+            "flush_denormals": flushes_denormals(self.device),
             "run_id": f"{spec.task}/{spec.label.replace(' ', '-').replace('=', '') if spec.label else spec.algo}/seed{spec.seed}",
             "loggers": list(spec.loggers),
             "hparams": dataclasses.asdict(self.cfg),
@@ -550,30 +550,58 @@ def updates_flushing_denormals(device: torch.device):
     5.19 and 3.94 ms with denormals flushed (the same checkpoint and batch). What flushing
     changes: values below 1.2e-38 become 0, which moves a parameter by at most lr times such a
     value over sqrt(v) + eps, below float32's resolution of any weight."""
-    if device.type != "cpu" or not torch.set_flush_denormal(True):
+    if not flushes_denormals(device) or _CPU_FLUSH["already"]:
         yield
         return
+    torch.set_flush_denormal(True)
     try:
         yield
     finally:
         torch.set_flush_denormal(False)
 
 
+#: This process's CPU: whether it can flush denormals (``supported``), and whether it did before
+#: the runner asked (``already``: then the runner leaves the mode as it found it). Read once.
+_CPU_FLUSH: dict[str, bool] = {}
+
+
+def flushes_denormals(device: torch.device) -> bool:
+    """Whether a run on ``device`` has its updates' denormals flushed to zero
+    (:func:`updates_flushing_denormals`; config.json's ``flush_denormals``)."""
+    if device.type != "cpu":
+        return False
+    if not _CPU_FLUSH:
+        already = bool((torch.tensor([1e-39]) * 1.0).item() == 0.0)
+        supported = torch.set_flush_denormal(True)
+        torch.set_flush_denormal(already)
+        _CPU_FLUSH.update(supported=bool(supported or already), already=already)
+    return _CPU_FLUSH["supported"]
+
+
 def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> dict:
     """Drive :meth:`Run.steps` from its first ``batch`` with the agent's own update, to the run's
     result: a run alone (update noise from the global generator), or one seed of a stack going on
-    by itself (from its own ``generator``). A compiled agent that fails to compile goes on eager."""
+    by itself (from its own ``generator``). A compiled agent that fails to compile, at whichever
+    update a graph is first compiled (dynamo's or inductor's errors, or what the agent cannot
+    compile: ``CompileUnsupported``; all raised before the update changed anything), goes on
+    eager: that update again, from the random state it started from, so the run continues as an
+    eager run of the seed would. Other errors (one raised while a compiled update runs) end the
+    run as they would end an eager one."""
     own = {} if generator is None else {"generator": generator}
+    rng = generator or (torch.cuda.default_generators[run.device.index or torch.cuda.current_device()]
+                        if run.device.type == "cuda" else torch.default_generator)
     try:
         while True:
+            state = rng.get_state() if run.compiled else None
             try:
                 with updates_flushing_denormals(run.device):
                     metrics = run.agent.update(batch, **own)
-            except Exception as e:  # noqa: BLE001 - any compiler failure: the eager fallback
+            except (torch._dynamo.exc.TorchDynamoException, CompileUnsupported) as e:
                 if not run.compiled:
                     raise
                 run.compiled = False
                 run.agent.eager_update()
+                rng.set_state(state)
                 print(f"--compile: compiling failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
                       f"continuing eager", file=sys.stderr)
                 with updates_flushing_denormals(run.device):

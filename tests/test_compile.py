@@ -2,8 +2,8 @@
 compiles a few graphs, not one per update. Random draws inside compiled networks (CQL's actor
 samples) are eager's numbers (``fallback_random``).
 
-SAC, TD3+BC, IQL and BC draw all their random numbers up front, so their whole forward pass is
-one compiled graph; CQL draws inside its losses, so each of its networks is compiled on its own and
+SAC, TD3+BC, IQL and BC draw all their random numbers up front, so their whole update (losses,
+gradients, Adam's step, targets) is one compiled graph; CQL draws inside its losses, so each of its networks is compiled on its own and
 the draws stay eager's (``Agent.compile_update``). SAC runs with a BC warm-up of 2 updates and
 TD3+BC with its actor step every second update, so both branches of each are compiled."""
 
@@ -147,7 +147,7 @@ def test_compiled_relu_has_autograds_gradient():
 
 @pytest.mark.parametrize("name", ["sac", "td3bc"])
 def test_compiled_bf16_keeps_the_td_term_in_fp32(name):
-    """``--precision bf16 --compile``: inside the compiled forward pass the TD term still runs in
+    """``--precision bf16 --compile``: inside the compiled update the TD term still runs in
     float32 (``nets.td_in_fp32``, an autocast-disabled region), in its backward too: the critic's
     gradient (for SAC and TD3+BC its TD term alone) is fp32's, while the actor's is bf16's."""
     cls = ALGORITHMS[name]
@@ -190,3 +190,26 @@ def test_compiled_update_refuses_a_parameter_its_owners_loss_does_not_reach():
     assert agent.compile_update(torch.device("cpu")) and agent.compiled_whole
     with pytest.raises(Exception, match="parameter spare gets no gradient"):
         agent.update(_batch(0))
+
+
+def test_a_copy_of_a_compiled_agent_steps_itself_and_rereads_a_replaced_optimiser_state():
+    """``copy.deepcopy`` of a compiled agent updates the copy, not the original; and an optimiser
+    state loaded behind the compiled step's back (``optimizer.load_state_dict``) is what it steps."""
+    cls = ALGORITHMS["td3bc"]
+    cfg, _ = resolve(cls.Config, "td3bc", "hopper-medium-replay-v2", {"hidden": [16, 16], "batch_size": B})
+    torch.manual_seed(0)
+    agent = cls(cfg, OBS, ACT)
+    assert agent.compile_update(torch.device("cpu"))
+    agent.update(_batch(0))
+    twin = copy.deepcopy(agent)
+    before = {k: v.clone() for k, v in agent.state_dict().items() if torch.is_tensor(v)}
+    twin.update(_batch(1))
+    assert all(torch.equal(agent.state_dict()[k], v) for k, v in before.items())  # the original did not move
+    assert not all(torch.equal(twin.state_dict()[k], v) for k, v in before.items())
+    saved = copy.deepcopy(agent.optimizer.state_dict())  # after update 0: critic at step 1, actor at 0
+    agent.update(_batch(1))  # an actor step: critic 2, actor 1
+    agent.optimizer.load_state_dict(saved)  # new state tensors, back at critic 1, actor 0
+    agent.update(_batch(2))  # a critic-only update, on the loaded tensors
+    steps = sorted(float(agent.optimizer.state[p]["step"]) for p in (*agent.actor.parameters(),
+                                                                      *agent.critic.parameters()))
+    assert steps == [0.0] * 6 + [2.0] * 6

@@ -328,12 +328,30 @@ def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_fil
     assert "no C++ compiler" in capsys.readouterr().err
     monkeypatch.undo()
 
-    def broken(*a, **k):
-        raise RuntimeError("backend exploded")
+    from offline_rl_bench.core.agent import CompileUnsupported
 
-    monkeypatch.setattr(torch, "compile", lambda fn, **k: broken)  # what the agent compiles fails at its first call
+    calls = []
+
+    def broken(*a, **k):  # what the agent compiles fails to compile at its first call, after drawing noise
+        calls.append(torch.randn(3))
+        raise CompileUnsupported("backend exploded")
+
+    monkeypatch.setattr(torch, "compile", lambda fn, **k: broken)
     assert main([*base, "--runs-dir", str(tmp_path / "broken"), "--compile"]) == 0
-    assert "compiling failed (RuntimeError: backend exploded); continuing eager" in capsys.readouterr().err
+    assert "compiling failed (CompileUnsupported: backend exploded); continuing eager" in capsys.readouterr().err
+    assert len(calls) == 1
+    # the failed update is repeated from the random state it started from: the eager run's records, exactly
+    c = [r for r in read_records(tmp_path / "broken" / folder / "metrics.jsonl") if r["type"] == "train"]
+    assert [{k: v for k, v in r.items() if "steps_per_s" not in k} for r in c] == \
+        [{k: v for k, v in r.items() if "steps_per_s" not in k} for r in a]
+
+    def failing(*a, **k):  # an error while a compiled update runs is not a compile failure: the run fails
+        raise RuntimeError("out of memory")
+
+    monkeypatch.setattr(torch, "compile", lambda fn, **k: failing)
+    with pytest.raises(RuntimeError, match="out of memory"):  # as the same error in an eager update would
+        main([*base, "--runs-dir", str(tmp_path / "failing"), "--compile"])
+    assert "continuing eager" not in capsys.readouterr().err
 
 
 def test_rerunning_a_finished_run_leaves_its_records_and_resuming_says_so(tmp_path, tiny_file, capsys):
@@ -382,7 +400,7 @@ def test_each_compiled_agent_starts_from_a_clean_compiler_cache(monkeypatch):
     monkeypatch.setattr(torch._dynamo, "reset", lambda: calls.append("reset"))
 
     def compile_(fn, **k):  # torch.compile (nn.Module.compile calls it too): record what, leave it eager
-        calls.append(f"{type(fn.__self__).__name__}.{fn.__name__}")
+        calls.append(f"{type(fn.__self__).__name__}.{fn.__name__}" if hasattr(fn, "__self__") else fn.__qualname__)
         return fn
 
     monkeypatch.setattr(torch, "compile", compile_)
@@ -392,7 +410,7 @@ def test_each_compiled_agent_starts_from_a_clean_compiler_cache(monkeypatch):
         cfg, _ = resolve(cls.Config, name, "hopper-medium-v2", {"hidden": [16, 16]})
         agents[name] = cls(cfg, 11, 3)
         assert agents[name].compile_update(torch.device("cpu"))
-    assert calls[:3] == ["reset", "TD3BC._step_graph", "reset"] and agents["td3bc"].compiled_whole
+    assert calls[:3] == ["reset", "Agent._step_graph", "reset"] and agents["td3bc"].compiled_whole
     assert not agents["cql"].compiled_whole
     assert sorted(calls[3:]) == sorted(f"{type(m).__name__}._call_impl" for m in agents["cql"].networks())
     assert len(calls) > 4

@@ -27,6 +27,11 @@ import torch
 from torch import nn
 
 
+class CompileUnsupported(RuntimeError):
+    """What ``--compile`` cannot compile for this agent, found before the compiled update changed
+    anything (when tracing it, or in :meth:`Agent._adam_view`): the runner goes on eager."""
+
+
 class Agent(nn.Module):
     #: Filled by subclasses; used by the registry and the CLI.
     name: str = ""
@@ -210,14 +215,17 @@ class Agent(nn.Module):
         loaded, which replaces the state's tensors). State that Adam has not made yet (an owner
         that has not stepped) is made here as Adam makes it: zeros, at step 0. The step counts
         are read once, here, and then kept on the host."""
+        opt = self.optimizer
+        if self._adam_groups is not None and not all(
+                opt.state[g.params[0]].get("exp_avg") is g.exp_avgs[0] for g in self._adam_groups):
+            self._adam_groups = None  # the optimiser's state was replaced (a load_state_dict, a new optimiser)
         if self._adam_groups is None:
-            opt = self.optimizer
             names = {id(p): n for n, p in self.named_parameters()}
             groups, counts = [], []
             for g in opt.param_groups:
                 if g["weight_decay"] or g["amsgrad"] or g["maximize"]:
-                    raise NotImplementedError(f"the compiled update's Adam has no weight decay, amsgrad or maximize "
-                                              f"(group {g['name']!r})")
+                    raise CompileUnsupported(f"the compiled update's Adam has no weight decay, amsgrad or maximize "
+                                             f"(group {g['name']!r})")
                 ps = tuple(g["params"])
                 for q in ps:
                     st = opt.state[q]
@@ -227,7 +235,8 @@ class Agent(nn.Module):
                         st["exp_avg_sq"] = torch.zeros_like(q, memory_format=torch.preserve_format)
                 steps = {int(opt.state[q]["step"]) for q in ps}
                 if len(steps) != 1:
-                    raise RuntimeError(f"Adam group {g['name']!r}: its parameters are at different steps {sorted(steps)}")
+                    raise CompileUnsupported(f"Adam group {g['name']!r}: its parameters are at different steps "
+                                             f"{sorted(steps)}")
                 groups.append(AdamGroup(g["name"], tuple(names[id(q)] for q in ps), ps,
                                         tuple(opt.state[q]["exp_avg"] for q in ps),
                                         tuple(opt.state[q]["exp_avg_sq"] for q in ps),
@@ -251,7 +260,7 @@ class Agent(nn.Module):
         if device.type != "cpu":  # pinned, so that the copy does not wait for the device
             scalars = scalars.pin_memory().to(device, non_blocking=True)
         with torch.no_grad():  # the graph takes its own gradients (torch.autograd.grad), under enable_grad
-            metrics, grads, stepped = self._whole_step(batch, scalars)
+            metrics, grads, stepped = self._whole_step(self, batch, scalars)
         for i, g in enumerate(groups):
             if g.name in stepped:
                 self._adam_counts[i] += 1
@@ -278,8 +287,8 @@ class Agent(nn.Module):
             grads = torch.autograd.grad(sum(losses.values()), params, allow_unused=True)
         if any(gr is None for gr in grads):  # known when tracing: compiling fails, the run goes on eager
             unused = [n for g in stepped for n in g.names][[gr is None for gr in grads].index(True)]
-            raise NotImplementedError(f"the compiled update: parameter {unused} gets no gradient from its owner's "
-                                      f"loss (eager Adam skips it; the compiled step does not)")
+            raise CompileUnsupported(f"the compiled update: parameter {unused} gets no gradient from its owner's "
+                                     f"loss (eager Adam skips it; the compiled step does not)")
         out, at = [], 0
         for i, g in enumerate(groups):
             if g.name in losses:
@@ -306,8 +315,9 @@ class Agent(nn.Module):
     def compile_update(self, device: torch.device) -> bool:
         """``torch.compile`` the update, in place (parameters, state-dict keys and checkpoints
         stay as they are). Returns whether anything was compiled; on a CPU without a C++ compiler (inductor needs one) nothing is, with a
-        warning. A failure at the first call is caught by the runner, which calls
-        :meth:`eager_update` and goes on.
+        warning. A failure to compile (dynamo's and inductor's errors, :class:`CompileUnsupported`),
+        at whichever update a new graph is compiled, is caught by the runner, which calls
+        :meth:`eager_update` and repeats that update eager, from the same random state.
 
         - Agents whose random draws all come up front (:attr:`vectorizable`: SAC, TD3+BC, IQL,
           BC): the whole update as one graph (:meth:`_step_graph`): every loss and its
@@ -344,7 +354,7 @@ class Agent(nn.Module):
         # On the CPU, the compiled graphs' wrapper (the code that allocates buffers and calls each
         # kernel) is C++ rather than Python: 4-5% of a compiled TD3+BC or IQL update (4.31 against
         # 4.05 ms, 5.92 against 5.61), for a slower first compile (about 10 s more with an empty
-        # inductor cache). Left as inductor's default on other devices.
+        # inductor cache). Off on other devices. Set for the process, over TORCHINDUCTOR_CPP_WRAPPER.
         inductor_config.cpp_wrapper = device.type == "cpu"
         whole = compile_mode(type(self)) == COMPILE_WHOLE
         # The agent's integer attributes (num_updates) are read as dynamic integers, not baked into
@@ -361,7 +371,8 @@ class Agent(nn.Module):
         torch.compiler.config.dynamic_sources = "L['self'].num_updates" if whole else ""
         if whole:
             self._adam_groups = None
-            self._whole_step = torch.compile(self._step_graph)
+            # the function, not the bound method: a copy of the agent (copy.deepcopy) then steps itself
+            self._whole_step = torch.compile(type(self)._step_graph)
         else:
             for m in self.networks():
                 m.compile()

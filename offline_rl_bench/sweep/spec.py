@@ -214,7 +214,7 @@ class GridSpec:
     precision: str = "fp32"
     logger: str = "jsonl"
     clip_actions: bool = False
-    compile: bool = False  # torch.compile the update's forward pass (bench run --compile)
+    compile: bool = False  # torch.compile the update (bench run --compile)
     dataset: str | None = None  # one dataset file instead of registry tasks (its label is the task)
     env: str | None = None
     report_out: str | None = None  # where bench report of the grid goes (default: reports/<runs-dir name>)
