@@ -611,6 +611,30 @@ def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> 
         return done.value
 
 
+def load_trained(run: Path):
+    """A run folder's agent as its checkpoint left it, for scripts that study trained agents
+    (``tests/benchmarks/precision_grads.py``, ``tests/benchmarks/denormals.py``): (config.json's
+    dict, the agent's class, its config, the run's dataset as a ``TensorBuffer`` normalised as the
+    run trains, seeded 0, and the agent)."""
+    from offline_rl_bench.data.registry import get_task, load_path, load_task
+
+    if not (run / "checkpoint.pt").exists() or not (run / "config.json").exists():
+        raise ConfigError(f"{run}: no checkpoint.pt and config.json (a run folder of `bench run`, finished or partial)")
+    config = json.loads((run / "config.json").read_text())
+    cls = get_algo(config["algo"])
+    cfg = cls.Config(**config["hparams"])
+    try:
+        ds = load_task(get_task(config["task"]), progress=False)
+    except ConfigError:  # a --dataset run: the file it recorded
+        ds = load_path(config["dataset"]["path"], clip_actions=config["dataset"].get("clipped_actions", 0) > 0)[0]
+    buf = TensorBuffer(ds, StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states),
+                       RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift),
+                       torch.device("cpu"), seed=0)
+    agent = cls(cfg, ds.obs_dim, ds.act_dim)
+    agent.load_full_state(safe_load(run / "checkpoint.pt")["agent"])
+    return config, cls, cfg, buf, agent
+
+
 def _move_aside(out: Path) -> None:
     """--restart: the run folder renamed ``<name>.old-<time>`` (never deleted); its lock is the caller's."""
     aside = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")

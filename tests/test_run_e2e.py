@@ -445,3 +445,24 @@ def test_updates_flush_denormals_on_the_cpu_and_nothing_else():
     assert kept() == [True, True, True]  # restored after a failed update too
     with updates_flushing_denormals(torch.device("meta")):  # not the CPU: nothing changes
         assert kept() == [True, True, True]
+
+
+def test_load_trained_rebuilds_a_run_folders_agent(tmp_path, tiny_file):
+    """``runner.load_trained`` (the benchmark scripts that study trained agents): the agent as the
+    run's checkpoint left it, on the run's own dataset; a folder without a checkpoint is refused."""
+    import torch
+
+    from offline_rl_bench.errors import ConfigError
+    from offline_rl_bench.fsutil import safe_load
+    from offline_rl_bench.runner import load_trained
+
+    assert main(["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--steps", "40", "--eval-every", "20",
+                 "--eval-episodes", "1", "--log-every", "20", "--no-progress", "--runs-dir", str(tmp_path), *TINY]) == 0
+    run = tmp_path / "hopper_tiny-v2/td3bc/seed0"
+    config, cls, cfg, buf, agent = load_trained(run)
+    assert config["algo"] == "td3bc" and agent.num_updates == 40 and buf.size == 400
+    saved = safe_load(run / "checkpoint.pt")["agent"]["model"]
+    assert all(torch.equal(v, saved[k]) for k, v in agent.state_dict().items() if torch.is_tensor(v))
+    (run / "checkpoint.pt").unlink()
+    with pytest.raises(ConfigError, match="no checkpoint.pt"):
+        load_trained(run)

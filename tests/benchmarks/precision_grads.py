@@ -19,19 +19,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import sys
 from pathlib import Path
 from unittest import mock
 
 import torch
 
-from offline_rl_bench.algos import get_algo
-from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.sac import SACAgent
-from offline_rl_bench.data.registry import get_task, load_task
-from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
-from offline_rl_bench.fsutil import safe_load
+from offline_rl_bench.runner import load_trained
 
 MODES = ("fp32", "bf16", "bf16_everywhere")
 
@@ -67,20 +62,12 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     for run in args.runs:
-        config = json.loads((run / "config.json").read_text())
-        cls = get_algo(config["algo"])
+        config, cls, cfg, buf, trained = load_trained(run)
         if not issubclass(cls, SACAgent):
             raise SystemExit(f"{run}: {config['algo']} is not on the SAC backbone, whose metrics split the critic loss "
                              f"into its TD term (critic/td_loss) and the rest; this script reads that split")
-        cfg = cls.Config(**config["hparams"])
-        ds = load_task(get_task(config["task"]), progress=False)
-        buf = TensorBuffer(ds, StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states),
-                           RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift),
-                           torch.device("cpu"), seed=0)
-        trained = cls(cfg, ds.obs_dim, ds.act_dim)
-        trained.load_full_state(safe_load(run / "checkpoint.pt")["agent"])
         torch.manual_seed(0)
-        fresh = cls(cfg, ds.obs_dim, ds.act_dim)
+        fresh = cls(cfg, trained.obs_dim, trained.act_dim)
         fresh.num_updates = trained.num_updates  # the same phase (past any BC warm-up)
         print(f"{run} ({config['algo']}, {trained.num_updates:,} updates)")
         for label, agent in (("trained", trained), ("fresh", fresh)):
