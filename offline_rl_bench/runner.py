@@ -21,7 +21,9 @@ import json
 import math
 import os
 import platform
+import signal
 import sys
+import threading
 import time
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
@@ -37,6 +39,7 @@ from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.config import preset_layers, resolve
 from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, SeedStack, check_vectorizable
 from offline_rl_bench.data.dataset import Dataset, file_sha256
+from offline_rl_bench.data.registry import get_task, load_path, load_task
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, DatasetError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
@@ -388,14 +391,15 @@ class Run:
                     hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
                     rec = {"type": "eval", "step": main_step, "update": n, **ev,
                            "action_dist_sample": [round(float(x), 5) for x in hist.cpu()]}
-                    log.write(rec)
-                    if not math.isfinite(ev["return_mean"]):
-                        return self._diverged(log, n, main_step, f"evaluation return {ev['return_mean']} at step "
-                                                                 f"{main_step:,}")
-                    if (reason := watch.check()) is not None:  # at any update since the last check
-                        return self._diverged(log, n, main_step, reason)
-                    scores.append(_shown_score(ev))
-                    self._checkpoint(agent, buffer, main_step)
+                    with _signals_held():  # the evaluation's record and its checkpoint, or neither
+                        log.write(rec)
+                        if not math.isfinite(ev["return_mean"]):
+                            return self._diverged(log, n, main_step, f"evaluation return {ev['return_mean']} at "
+                                                                     f"step {main_step:,}")
+                        if (reason := watch.check()) is not None:  # at any update since the last check
+                            return self._diverged(log, n, main_step, reason)
+                        scores.append(_shown_score(ev))
+                        self._checkpoint(agent, buffer, main_step)
                     clock.other_s += time.perf_counter() - te
                 if pre_id is not None and pre:
                     progress.update(pre_id, completed=n)
@@ -537,6 +541,23 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
 
 
 @contextmanager
+def _signals_held():
+    """Ctrl-C (SIGINT) and SIGTERM held back inside, and delivered as it ends: an evaluation's
+    record and the checkpoint written after it are kept together. A signal between the two left
+    an evaluation without its checkpoint, a folder that is not resumed (the first evaluation's
+    checkpoint is a run's first: a SIGTERM sent as soon as the first evaluation appeared in
+    metrics.jsonl hit that window). Only in the main thread, where Python runs signal handlers."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+
+
+@contextmanager
 def updates_flushing_denormals(device: torch.device):
     """On the CPU, float32 denormals (magnitudes below 1.2e-38) are read and written as zero
     inside (``torch.set_flush_denormal``: the CPU's flush-to-zero and denormals-are-zero modes, for
@@ -616,8 +637,6 @@ def load_trained(run: Path):
     (``tests/benchmarks/precision_grads.py``, ``tests/benchmarks/denormals.py``): (config.json's
     dict, the agent's class, its config, the run's dataset as a ``TensorBuffer`` normalised as the
     run trains, seeded 0, and the agent)."""
-    from offline_rl_bench.data.registry import get_task, load_path, load_task
-
     if not (run / "checkpoint.pt").exists() or not (run / "config.json").exists():
         raise ConfigError(f"{run}: no checkpoint.pt and config.json (a run folder of `bench run`, finished or partial)")
     config = json.loads((run / "config.json").read_text())

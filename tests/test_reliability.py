@@ -525,3 +525,27 @@ def test_sigterm_ends_a_run_as_an_interrupt_and_it_resumes(tmp_path, data):
     assert not (_folder(tmp_path / "runs", "td3bc") / ".lock").exists()
     read_records(metrics, strict=True)  # every record whole
     assert main(_argv(data, tmp_path / "runs", 300, "td3bc", "--threads", "1")) in (0,)
+
+
+def test_a_signal_during_an_evaluations_record_and_checkpoint_waits_for_both():
+    """``runner._signals_held`` (around an evaluation's record and its checkpoint): a SIGTERM sent
+    inside is delivered when it ends, not between the two."""
+    import os
+    import signal
+    import time
+
+    from offline_rl_bench.runner import _signals_held
+
+    seen = []
+    before = signal.signal(signal.SIGTERM, lambda *a: seen.append("SIGTERM"))
+    try:
+        with _signals_held():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+            assert seen == []  # held
+        deadline = time.perf_counter() + 5
+        while not seen and time.perf_counter() < deadline:
+            time.sleep(0.01)
+        assert seen == ["SIGTERM"]  # delivered once it ended
+    finally:
+        signal.signal(signal.SIGTERM, before)
