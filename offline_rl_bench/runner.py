@@ -542,19 +542,31 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
 
 @contextmanager
 def _signals_held():
-    """Ctrl-C (SIGINT) and SIGTERM held back inside, and delivered as it ends: an evaluation's
-    record and the checkpoint written after it are kept together. A signal between the two left
-    an evaluation without its checkpoint, a folder that is not resumed (the first evaluation's
+    """Ctrl-C (SIGINT) and SIGTERM held back inside, and handled as it ends, by the handlers they
+    had (``bench``'s SIGTERM handler and Python's SIGINT one raise there): an evaluation's record
+    and the checkpoint written after it are kept together. A signal between the two left an
+    evaluation without its checkpoint, a folder that is not resumed (the first evaluation's
     checkpoint is a run's first: a SIGTERM sent as soon as the first evaluation appeared in
-    metrics.jsonl hit that window). Only in the main thread, where Python runs signal handlers."""
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    metrics.jsonl hit that window). Handlers, not a signal mask: a process-directed signal is
+    delivered to any thread that does not block it (torch's worker threads), and Python runs its
+    handlers in the main thread. Only in the main thread, where handlers can be set."""
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    held: list[int] = []
+    before = {sig: signal.signal(sig, lambda signum, frame: held.append(signum))
+              for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+        for sig in held[:1]:  # the first one, as its handler would have taken it
+            handler = before[sig]
+            if callable(handler):
+                handler(sig, None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(sig)
 
 
 @contextmanager

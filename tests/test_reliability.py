@@ -529,15 +529,19 @@ def test_sigterm_ends_a_run_as_an_interrupt_and_it_resumes(tmp_path, data):
 
 def test_a_signal_during_an_evaluations_record_and_checkpoint_waits_for_both():
     """``runner._signals_held`` (around an evaluation's record and its checkpoint): a SIGTERM sent
-    inside is delivered when it ends, not between the two."""
+    inside is handled when it ends, not between the two, also with other threads running (a
+    process-directed signal may be delivered to any of them)."""
     import os
     import signal
+    import threading
     import time
 
     from offline_rl_bench.runner import _signals_held
 
     seen = []
     before = signal.signal(signal.SIGTERM, lambda *a: seen.append("SIGTERM"))
+    other = threading.Thread(target=time.sleep, args=(0.5,))  # a thread the kernel may deliver it to
+    other.start()
     try:
         with _signals_held():
             os.kill(os.getpid(), signal.SIGTERM)
@@ -549,3 +553,4 @@ def test_a_signal_during_an_evaluations_record_and_checkpoint_waits_for_both():
         assert seen == ["SIGTERM"]  # delivered once it ended
     finally:
         signal.signal(signal.SIGTERM, before)
+        other.join()
