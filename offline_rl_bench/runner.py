@@ -270,15 +270,12 @@ class Run:
         torch.manual_seed(spec.seed)
         np.random.seed(spec.seed)
         ds = spec.dataset
-        normalizer = StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states)
-        reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
+        normalizer, reward, buffer = training_data(ds, cfg, self.Algo, self.device, spec.seed)
         agent = self.agent = self.Algo(cfg, ds.obs_dim, ds.act_dim).to(self.device)
         # --precision: the losses under bf16 autocast, their backward pass outside it (Agent.forward)
         agent.autocast_dtype = torch.bfloat16 if self.spec.precision == "bf16" else None
         self.compiled = spec.compile and agent.compile_update(self.device)
         agent.horizon = p.steps  # learning-rate schedules run over the main phase
-        buffer = TensorBuffer(ds, normalizer, reward, self.device, seed=spec.seed,
-                              next_actions=self.Algo.needs_next_actions)
         agent.attach_data(buffer)
         total = cfg.pretrain_steps + p.steps
 
@@ -658,12 +655,23 @@ def load_trained(run: Path):
         ds = load_task(get_task(config["task"]), progress=False)
     except ConfigError:  # a --dataset run: the file it recorded
         ds = load_path(config["dataset"]["path"], clip_actions=config["dataset"].get("clipped_actions", 0) > 0)[0]
-    buf = TensorBuffer(ds, StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states),
-                       RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift),
-                       torch.device("cpu"), seed=0)
+    *_, buf = training_data(ds, cfg, cls, torch.device("cpu"), seed=0)
     agent = cls(cfg, ds.obs_dim, ds.act_dim)
+    agent.horizon = config["steps"]  # as the run set them: its learning-rate schedules, its data
+    agent.attach_data(buf)
     agent.load_full_state(safe_load(run / "checkpoint.pt")["agent"])
     return config, cls, cfg, buf, agent
+
+
+def training_data(ds: Dataset, cfg, algo: type, device: torch.device, seed: int):
+    """(state normaliser, reward transform, buffer): the transforms fitted on ``ds`` with the
+    run's settings, and the dataset through them on ``device`` as minibatches are drawn from it
+    (with the next actions where the algorithm asks for them), sampled from its own generator
+    seeded ``seed``."""
+    normalizer = StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states)
+    reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
+    buffer = TensorBuffer(ds, normalizer, reward, device, seed=seed, next_actions=algo.needs_next_actions)
+    return normalizer, reward, buffer
 
 
 def _move_aside(out: Path) -> None:

@@ -211,8 +211,8 @@ class Agent(nn.Module):
     # -- --compile of a whole update ---------------------------------------------------------
     def _adam_view(self) -> tuple[AdamGroup, ...]:
         """The optimiser's groups as the compiled step reads them: each group's parameters with
-        their Adam state, built at the first compiled update (and again after a checkpoint is
-        loaded, which replaces the state's tensors). State that Adam has not made yet (an owner
+        their Adam state, built at the first compiled update and again whenever the optimiser's
+        state tensors were replaced (a checkpoint loaded, ``optimizer.load_state_dict``). State that Adam has not made yet (an owner
         that has not stepped) is made here as Adam makes it: zeros, at step 0. The step counts
         are read once, here, and then kept on the host."""
         opt = self.optimizer
@@ -291,13 +291,13 @@ class Agent(nn.Module):
                                      f"loss (eager Adam skips it; the compiled step does not)")
         out, at = [], 0
         for i, g in enumerate(groups):
-            if g.name in losses:
-                gs = list(grads[at:at + len(g.names)])
-                at += len(g.names)
-                adam_step_(params[at - len(g.names):at], gs, g, scalars[i, 0], scalars[i, 1])
-                out.append(gs)
-            else:
+            if g.name not in losses:
                 out.append(None)
+                continue
+            part = slice(at, at + len(g.names))
+            at = part.stop
+            adam_step_(params[part], list(grads[part]), g, scalars[i, 0], scalars[i, 1])
+            out.append(list(grads[part]))
         if not self.in_pretraining:
             self.after_step()
         return {k: v.detach() for k, v in metrics.items()}, out, tuple(g.name for g in stepped)
@@ -370,7 +370,7 @@ class Agent(nn.Module):
         torch._dynamo.config.trace_autograd_ops = whole
         torch.compiler.config.dynamic_sources = "L['self'].num_updates" if whole else ""
         if whole:
-            self._adam_groups = None
+            self._adam_groups = None  # its host step counts are read again: eager steps may have come between
             # the function, not the bound method: a copy of the agent (copy.deepcopy) then steps itself
             self._whole_step = torch.compile(type(self)._step_graph)
         else:
@@ -402,8 +402,7 @@ class Agent(nn.Module):
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self._use_fused_adam()
-        self._adam_groups = None  # the loaded state's tensors replace those the compiled step read
+        self._use_fused_adam()  # (the compiled step's view of the state is rebuilt: _adam_view)
 
 
 class AdamGroup(NamedTuple):
