@@ -17,7 +17,7 @@ from pathlib import Path
 
 from offline_rl_bench.errors import BenchError, ConfigError
 from offline_rl_bench.paths import ALGORITHMS_DIR
-from offline_rl_bench.records import PRECISIONS
+from offline_rl_bench.stack import PRECISION_CHOICES
 
 
 def cmd_run(args) -> int:
@@ -36,6 +36,7 @@ def cmd_run(args) -> int:
     from offline_rl_bench.replicas import load_task
     from offline_rl_bench.report.summary import print_summary
     from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance
+    from offline_rl_bench.stack import resolve_precision
     from offline_rl_bench.sweep.spec import (
         check_name,
         load_preset,
@@ -51,6 +52,8 @@ def cmd_run(args) -> int:
     algos = parse_algos(args.algo)
     seeds = parse_seeds(args.seeds)
     preset = load_preset(args.preset)
+    for a in algos:  # before a dataset is read or a folder made
+        resolve_precision(args.precision, args.device, a, args.force_precision)
 
     def pick(flag: str, key: str) -> int:
         v = getattr(args, flag)
@@ -119,7 +122,8 @@ def cmd_run(args) -> int:
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
                         preset=args.preset, preset_overrides=budget.get(a, {}), label=label,
                         swept=sweep_field(args.sweep) if label else None,
-                        precision=args.precision, loggers=tuple(loggers), compile=args.compile), prov)
+                        precision=resolve_precision(args.precision, args.device, a, args.force_precision),
+                        loggers=tuple(loggers), compile=args.compile), prov)
             for s in seeds for a, label, over in variants]
     results = []
     with run_progress(not args.no_progress, "score") as prog:
@@ -156,8 +160,8 @@ def _run_parallel(args, task_name: str) -> int:
                              "set": args.set or []}],
                     preset=args.preset, runs_dir=args.runs_dir, steps=args.steps, eval_every=args.eval_every,
                     eval_episodes=args.eval_episodes, log_every=args.log_every, device=args.device,
-                    precision=args.precision, logger=args.logger, clip_actions=args.clip_actions,
-                    compile=args.compile, dataset=args.dataset, env=args.env)
+                    precision=args.precision, force_precision=args.force_precision, logger=args.logger,
+                    clip_actions=args.clip_actions, compile=args.compile, dataset=args.dataset, env=args.env)
     return run_grid(spec, LocalExecutor(args.jobs), report=args.report, restart=args.restart,
                     progress=not args.no_progress, record_failures=False)
 
@@ -185,6 +189,8 @@ def cmd_sweep(args) -> int:
             setattr(spec, flag, getattr(args, flag))
     if args.clip_actions:
         spec.clip_actions = True
+    if args.force_precision:
+        spec.force_precision = True
     if args.compile:
         spec.compile = True
     file_name = ex.pop("name", "local")
@@ -379,6 +385,72 @@ def cmd_data_ship(args) -> int:
     return 0
 
 
+def cmd_data_digests(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from offline_rl_bench import stack
+    from offline_rl_bench.data.dataset import file_sha256
+    from offline_rl_bench.data.registry import env_families, get_task
+    from offline_rl_bench.fsutil import atomic_write_json
+    from offline_rl_bench.replicas.generate import (
+        array_digests,
+        make_kind,
+        prefix_arrays,
+        replica_digests,
+        set_aside_if_stale,
+    )
+    from offline_rl_bench.replicas.make import KINDS
+    from offline_rl_bench.replicas.policies import read_manifest, shipped_dir
+    from offline_rl_bench.sweep.spec import csv_list
+
+    families = csv_list(args.env)
+    for f in families:
+        if f not in env_families() or not (shipped_dir(f) / "manifest.json").exists():
+            raise ConfigError(f"--env {f}: not an env family with a shipped policy folder; choose from "
+                              f"{', '.join(e for e in env_families() if (shipped_dir(e) / 'manifest.json').exists())}")
+    diffs = stack.warn_if_unpinned("data")
+    if args.write and diffs:
+        raise ConfigError(f"--write records digests for every machine to reproduce, so it needs the pinned stack; "
+                          f"installed: {stack.describe(diffs)}. Install it with `{stack.FIX}`")
+    table = Table(title=f"replica digests on {stack.cpu_label()}")
+    for col in ("replica", "sha256", "file", "prefix"):
+        table.add_column(col)
+    failed = 0
+    for fam in families:
+        pdir = shipped_dir(fam)
+        man = read_manifest(pdir)
+        shipped = man.get("replicas", {})
+        new = {}
+        for kind in KINDS:
+            task = get_task(f"{fam}-{kind}-replica")
+            if not args.write:
+                set_aside_if_stale(task)
+            if not task.path.exists():
+                task.path.parent.mkdir(parents=True, exist_ok=True)
+                make_kind(task.gym_id, kind, task.path, pdir, progress=not args.no_progress, verify=not args.write)
+            d = replica_digests(task.gym_id, kind, task.path, pdir) if args.write else None
+            sha = d["sha256"] if d else file_sha256(task.path)
+            exp = shipped.get(kind, {})
+            file_ok = "new" if not exp else ("matches" if exp["sha256"] == sha else "DIFFERS")
+            if kind == "medium-expert":
+                pre_ok = "-"
+            else:
+                got = d["prefix"] if d else array_digests(prefix_arrays(task.gym_id, kind, pdir, man))
+                pre_ok = "new" if "prefix" not in exp else ("matches" if exp["prefix"] == got else "DIFFERS")
+            failed += "DIFFERS" in (file_ok, pre_ok)
+            table.add_row(task.id, sha[:16] + "...", file_ok, pre_ok)
+            if d:
+                new[kind] = d
+        if args.write:
+            man["replicas"] = new
+            atomic_write_json(pdir / "manifest.json", man, indent=2)
+    Console().print(table)
+    if args.write:
+        print(f"recorded in {', '.join(str(shipped_dir(f) / 'manifest.json') for f in families)}")
+    return 1 if failed else 0
+
+
 def cmd_data_export(args) -> int:
     from offline_rl_bench.data.minari import write_minari
     from offline_rl_bench.data.registry import get_task, load_path
@@ -410,6 +482,63 @@ def cmd_report(args) -> int:
         print(f"P(PBRS > {a}) = {p:.2f} [{lo:.2f}, {hi:.2f}]")
     print(f"report: {res['out'] / 'index.html'} ({', '.join(res['figures']) or 'no figures'})")
     return 0
+
+
+def cmd_reproduce(args) -> int:
+    import concurrent.futures as cf
+    import json
+    import shlex
+    import time
+
+    from offline_rl_bench.fsutil import atomic_write_text
+    from offline_rl_bench.progress import console
+    from offline_rl_bench.report import reproduce as rp
+    from offline_rl_bench.report.runs import load_runs
+    from offline_rl_bench.sweep.executors import run_cell_process
+    from offline_rl_bench.sweep.spec import csv_list, parse_seeds
+
+    if not Path(args.runs).is_dir():
+        raise ConfigError(f"{args.runs}: no such folder of run records")
+    if args.steps is not None and args.steps < 1:
+        raise ConfigError(f"--steps {args.steps}: must be >= 1")
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs {args.jobs}: must be >= 1")
+    committed = load_runs([args.runs])
+    chosen = rp.select(committed, csv_list(args.cells) if args.cells else None,
+                       parse_seeds(args.seeds) if args.seeds else None)
+    out = Path(args.out or Path("reports") / "reproduce" / Path(args.runs).resolve().name)
+    fresh = out / "runs"
+    if fresh.resolve() == Path(args.runs).resolve():
+        raise ConfigError(f"--out {out}: its runs/ is the committed runs dir; choose another --out")
+    jobs = [(r, rp.run_argv(r, fresh, args.steps, args.force_precision)) for r in chosen]
+    console.print(f"re-running {len(jobs)} committed run(s) from {args.runs} into {fresh} "
+                  f"({args.jobs} at a time, one torch thread each; logs in {out / 'logs'})")
+
+    def one(job):
+        r, argv = job
+        t0 = time.perf_counter()
+        code = run_cell_process(argv, out / "logs" / f"{r.task}.{r.path.parent.name}.seed{r.seed}.log")
+        console.print(f"  {r.task}/{r.algo}/seed{r.seed}: {'done' if code == 0 else f'exit {code}'} "
+                      f"in {time.perf_counter() - t0:.0f} s")
+        return code
+
+    with cf.ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        codes = list(pool.map(one, jobs))
+    pairs = rp.compare(chosen, fresh, args.steps)
+    cells = rp.cell_verdicts(pairs, committed)
+    command = "bench reproduce " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["reproduce"] \
+        else f"bench reproduce {args.runs}"
+    md = rp.to_markdown(pairs, cells, command, args.runs)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "reproduce.md", md)
+    atomic_write_text(out / "reproduce.json", json.dumps(rp.to_json(pairs, cells), indent=1, default=str))
+    print(md)
+    print(f"written: {out / 'reproduce.md'}, {out / 'reproduce.json'}")
+    broken = [p for p in pairs if p.same_stack and p.identical is False]
+    for p in broken:
+        console.print(f"[bold red]not reproduced[/]: {p.committed.path} was made on this CPU and stack, and its "
+                      f"re-run differs from {p.difference}")
+    return 1 if broken or any(codes) else 0
 
 
 def cmd_export(args) -> int:
@@ -478,10 +607,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--eval-episodes", type=int, help="episodes per evaluation (overrides the preset)")
     r.add_argument("--log-every", type=int, help="write a train record every N steps")
     r.add_argument("--device", default="cpu", help="cpu or cuda (default: cpu)")
-    r.add_argument("--precision", default="fp32", choices=list(PRECISIONS),
+    r.add_argument("--precision", default="fp32", choices=list(PRECISION_CHOICES),
                    help="fp32 (default), or bf16: the losses under bfloat16 autocast; output layers, losses, Adam "
-                        "and the TD term (Bellman targets, Q of dataset actions; its gradient too) in fp32 (see README, "
-                        "Precision)")
+                        "and the TD term (Bellman targets, Q of dataset actions; its gradient too) in fp32 (see docs, "
+                        "Precision). bf16 is refused where the CPU has no native bf16 matmul (AMX, AVX512-BF16); "
+                        "auto: bf16 where native and checked for the algorithm (cql, pbrs), else fp32")
+    r.add_argument("--force-precision", action="store_true",
+                   help="run --precision bf16 even where the CPU emulates it (about 17x slower than fp32 for CQL)")
     r.add_argument("--compile", action="store_true",
                    help="torch.compile the update: the whole update (losses, gradients, Adam, targets) as one graph "
                         "for SAC, TD3+BC, IQL and BC, each network for the others (falls back to eager, with a warning, where it cannot compile); see README, "
@@ -526,7 +658,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--eval-episodes", type=int, help="episodes per evaluation (overrides the preset)")
     sw.add_argument("--log-every", type=int, help="write a train record every N steps")
     sw.add_argument("--device", help="cpu or cuda (default: cpu)")
-    sw.add_argument("--precision", choices=list(PRECISIONS), help="fp32 (default) or bf16")
+    sw.add_argument("--precision", choices=list(PRECISION_CHOICES), help="fp32 (default), bf16 or auto (bench run --help)")
+    sw.add_argument("--force-precision", action="store_true", help="bf16 even where the CPU emulates it")
     sw.add_argument("--compile", action="store_true", help="torch.compile every cell's update (as bench run --compile)")
     sw.add_argument("--logger", help="record sinks: jsonl (always), tensorboard, wandb")
     sw.add_argument("--clip-actions", action="store_true", help="clip dataset actions into the env's action space")
@@ -558,6 +691,19 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--format", choices=["csv", "parquet"], help="default: from --out's extension, else csv")
     ex.add_argument("--out", help="output file (default: runs.csv / runs.parquet)")
     ex.set_defaults(func=cmd_export)
+
+    rr = sub.add_parser("reproduce", help="train committed runs again here and compare them with their records "
+                                          "(record by record, and per cell with bootstrap intervals)")
+    rr.add_argument("runs", help="a folder of committed run records, e.g. reports/cpu-hopper/runs")
+    rr.add_argument("--cells", help="task/algorithm glob patterns, comma-separated (default: every run), e.g. "
+                                    "'hopper-medium-replica/cql,*/pbrs'")
+    rr.add_argument("--seeds", help="comma-separated seeds (default: every committed seed)")
+    rr.add_argument("--steps", type=int, help="re-run only this many steps and compare up to there (a quick check)")
+    rr.add_argument("--jobs", type=int, default=1, help="runs at a time (one torch thread each; default 1)")
+    rr.add_argument("--out", help="where reproduce.md, reproduce.json and the fresh runs go "
+                                  "(default: reports/reproduce/<name of RUNS>)")
+    rr.add_argument("--force-precision", action="store_true", help="re-run bf16 runs even where the CPU emulates bf16")
+    rr.set_defaults(func=cmd_reproduce)
 
     v = sub.add_parser("verify", help="check the PBRS paper's claims numerically (exit 1 if a check fails)")
     v.add_argument("claim", choices=["cql-brs", "theorem1"],
@@ -598,6 +744,15 @@ def build_parser() -> argparse.ArgumentParser:
     ds_.add_argument("--env", required=True, help="env family (hopper, halfcheetah, walker2d)")
     ds_.add_argument("--seed", type=int, default=0, help="the seed it was made with (default 0)")
     ds_.set_defaults(func=cmd_data_ship)
+
+    dg = dsub.add_parser("digests", help="check each replica (made if missing) and its regenerated prefix against "
+                                         "the sha256 its shipped manifest names; exit 1 if one differs")
+    dg.add_argument("--env", default="hopper,walker2d,halfcheetah", help="env families, comma-separated")
+    dg.add_argument("--write", action="store_true",
+                    help="record the digests of the replicas made here into datasets/policies/<env>/manifest.json "
+                         "(maintainers, after changing how replicas are made; needs the pinned stack)")
+    dg.add_argument("--no-progress", action="store_true")
+    dg.set_defaults(func=cmd_data_digests)
 
     de = dsub.add_parser("export", help="write a dataset as a local Minari dataset")
     de.add_argument("--minari", action="store_true", required=True, help="export format (Minari, hdf5 storage)")

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from offline_rl_bench import __version__
+from offline_rl_bench import __version__, stack
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.agent import CompileUnsupported, compile_mode
 from offline_rl_bench.core.buffer import TensorBuffer
@@ -176,7 +176,12 @@ class Run:
                 "offline_rl_bench": __version__, "torch": torch.__version__, "numpy": np.__version__,
                 "python": platform.python_version(), **_lib_versions(),
             },
+            # the CPU (model, matmul flags, torch's kernels): float rounding and speed depend on it
+            "machine": stack.cpu(),
+            # packages of the pinned stack (constraints.txt) installed at other versions: [] = pinned
+            "stack_differences": [f"{n} {h} (pinned {p})" for n, h, p in stack.differences()],
         }
+        stack.warn_if_unpinned("run")
 
     # -- folder ------------------------------------------------------------------------------
     @property

@@ -361,7 +361,7 @@ def test_a_folder_from_before_precision_detail_resumes_only_under_the_same_schem
     """bf16 folders made before the TD term moved to fp32 (config.json without precision_detail)
     are not resumed, nor counted done by a sweep, under the present bf16; fp32 meant what it means."""
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200, "td3bc", "--precision", precision)) == 0
+    assert main(_argv(data, runs, 200, "td3bc", "--precision", precision, "--force-precision")) == 0
     cfg_path = _folder(runs, "td3bc") / "config.json"
     cfg = json.loads(cfg_path.read_text())
     del cfg["precision_detail"]
@@ -369,14 +369,14 @@ def test_a_folder_from_before_precision_detail_resumes_only_under_the_same_schem
     before = _snapshot(_folder(runs, "td3bc"))
     sweep = ["sweep", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
              "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress",
-             "--precision", precision, "--dry-run", *TINY]
+             "--precision", precision, "--force-precision", "--dry-run", *TINY]
     code = main(sweep)
     out, err = capsys.readouterr()
     if resumes:
         assert code == 0 and "1 done" in out
     else:
         assert code == 2 and "different precision_detail" in err and "nothing was run" in err
-    code = main(_argv(data, runs, 300, "td3bc", "--precision", precision))
+    code = main(_argv(data, runs, 300, "td3bc", "--precision", precision, "--force-precision"))
     if resumes:
         assert code == 0
     else:
@@ -459,14 +459,14 @@ def test_a_bf16_folder_from_while_autocast_wrapped_backward_counts_as_the_scheme
     from offline_rl_bench.records import BF16_NAME_BEFORE
 
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200, "td3bc", "--precision", "bf16")) == 0
+    assert main(_argv(data, runs, 200, "td3bc", "--precision", "bf16", "--force-precision")) == 0
     cfg_path = _folder(runs, "td3bc") / "config.json"
     cfg = json.loads(cfg_path.read_text())
     cfg["precision_detail"], cfg["compile"] = BF16_NAME_BEFORE, compiled
     cfg_path.write_text(json.dumps(cfg))
     code = main(["sweep", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
                  "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress",
-                 "--precision", "bf16", "--dry-run", *TINY])
+                 "--precision", "bf16", "--force-precision", "--dry-run", *TINY])
     out, err = capsys.readouterr()
     if compiled:
         assert code == 0 and "1 done" in out
@@ -494,7 +494,7 @@ def test_bench_run_computes_the_losses_under_its_precision_and_the_backward_outs
         return out, metrics
 
     monkeypatch.setattr(SACAgent, "losses", spy)
-    assert main(_argv(data, tmp_path / "runs", 100, "sac", "--precision", precision, *extra)) == 0
+    assert main(_argv(data, tmp_path / "runs", 100, "sac", "--precision", precision, "--force-precision", *extra)) == 0
     assert seen["forward"] == {precision == "bf16"}
     assert seen["backward"] == ({False} if not extra else set())
 

@@ -15,8 +15,10 @@ step limit is one too).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 import gymnasium
@@ -25,6 +27,7 @@ import mujoco
 import numpy as np
 import torch
 
+from offline_rl_bench import stack
 from offline_rl_bench.data.d4rl import write_d4rl
 from offline_rl_bench.data.dataset import episode_returns, file_sha256
 from offline_rl_bench.data.registry import family_of, get_task
@@ -50,25 +53,49 @@ def uniform_policy(act_dim: int):
     return policy
 
 
-def actor_policy(agent, device="cpu"):
-    """Sample from a SAC actor (tanh-Gaussian) with its log-probabilities."""
+class Float64Policy:
+    """A behaviour actor (tanh-Gaussian) evaluated in float64, its outputs rounded to float32: the
+    policy of every replica rollout, so that a replica's bytes do not depend on the CPU.
 
-    def policy(obs, rng):
+    In float32 the matmul kernels of different CPUs (AMX, AVX-512, AVX2) sum in different orders
+    and round differently; one ulp in one action, and the chaotic dynamics make another dataset.
+    In float64 those differences are of order 1e-16, and after rounding to float32 (what the env
+    is stepped with and what the file stores) they survive only where the float64 value lies
+    within that distance of a float32 rounding boundary: about 2^-29 per action component. The
+    sampling noise is drawn by numpy's seeded ``Generator`` (ziggurat, the same numbers on every
+    CPU), not by torch's vectorised ``randn``, whose kernels differ by CPU. Each replica's sha256
+    is shipped in its policy folder's manifest and checked after every regeneration, so a flip
+    is an error, never a silent new dataset. Cost: about 35 us a call for 16 envs (float32: 270
+    us, float64: 305 us, one thread, AMD EPYC AVX2), 2 s of a 1M-transition rollout."""
+
+    def __init__(self, actor: torch.nn.Module):
+        self.actor = copy.deepcopy(actor).to("cpu", torch.float64).eval()
+        self.act_dim = self.actor.act_dim
+
+    def _obs(self, obs: np.ndarray) -> torch.Tensor:
+        # float32 observations, as the policy was trained on, widened exactly to float64
+        return torch.from_numpy(np.asarray(obs, np.float32).astype(np.float64))
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Sampled actions and their log-probabilities, float32."""
+        eps = torch.from_numpy(rng.standard_normal((obs.shape[0], self.act_dim)))
         with torch.no_grad():
-            a, lp = agent.actor(torch.as_tensor(obs, dtype=torch.float32, device=device))
-        return a.cpu().numpy(), lp.cpu().numpy()
+            a, lp = self.actor(self._obs(obs), eps=eps)
+        return a.numpy().astype(np.float32), lp.numpy().astype(np.float32)
 
-    return policy
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The deterministic (mean) action, float32: for the policy's evaluation on the card."""
+        with torch.no_grad():
+            a, _ = self.actor(self._obs(obs), deterministic=True)
+        return a.numpy().astype(np.float32)
 
 
 def rollout_arrays(env_id: str, policy, size: int, seed: int, num_envs: int = 16, progress: bool = True,
                    label: str = "") -> dict:
     """``size`` transitions of ``policy(obs (n, d), rng) -> (actions, log_probs)`` in D4RL layout,
     plus ``infos/qpos``, ``infos/qvel``, ``infos/action_log_probs``. The same seed gives the same
-    data: the envs, ``rng`` and torch's sampling noise are all seeded from it."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        return _rollout(env_id, policy, size, seed, num_envs, progress, label)
+    data: the envs and ``rng`` (the policy's only source of randomness) are seeded from it."""
+    return _rollout(env_id, policy, size, seed, num_envs, progress, label)
 
 
 def _rollout(env_id, policy, size, seed, num_envs, progress, label) -> dict:
@@ -189,15 +216,16 @@ def make_random(env_id: str, path: Path, size: int = D4RL_SIZE, seed: int = 0, p
 def make_from_policy(env_id: str, path: Path, policy_path: Path, kind: str, size: int = D4RL_SIZE, seed: int = 0,
                      progress: bool = True, extra_attrs: dict | None = None, target: dict | None = None) -> Path:
     agent, ckpt = load_actor(policy_path)
-    arrays = rollout_arrays(env_id, actor_policy(agent), size, seed, progress=progress,
-                            label=f"{kind} {env_id}")
-    ev = evaluate(agent.act, env_id, POLICY_EVAL_EPISODES)  # deterministic, fixed eval seeds
+    policy = Float64Policy(agent.actor)
+    arrays = rollout_arrays(env_id, policy.sample, size, seed, progress=progress, label=f"{kind} {env_id}")
+    ev = evaluate(policy.act, env_id, POLICY_EVAL_EPISODES)  # deterministic, fixed eval seeds
     return write_replica(path, arrays, {
         "env_id": env_id, "replica_of": kind, "seed": seed, "policy": f"behaviour SAC checkpoint {policy_path.name}",
         "policy_train_steps": ckpt["step"], "policy_seed": ckpt["seed"],
         "policy_return_mean": ev["return_mean"], "policy_return_std": ev["return_std"],
         "policy_eval_episodes": POLICY_EVAL_EPISODES,
         "policy_eval": "deterministic (mean action), fixed evaluation seeds; the data itself samples actions",
+        "policy_precision": "float64, actions rounded to float32",
         **(extra_attrs or {}),
     }, policy_state=agent.actor.state_dict(), target=target)
 
@@ -226,10 +254,18 @@ def _digest(x: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(x, dtype=np.float32).tobytes()).hexdigest()
 
 
-def unpack_replay(env_id: str, pack, source: str = "<pack>", progress: bool = True) -> dict:
+def unpack_replay(env_id: str, pack, source: str = "<pack>", progress: bool = True,
+                  episodes: int | None = None) -> dict:
     """Re-simulate a packed replay in ``env_id``: each episode is reset with its seed and stepped
     with the stored actions. MuJoCo is deterministic, so the result is the original data; the
-    digests check that, and a mismatch (another MuJoCo build, say) is an error naming the file."""
+    digests check that, and a mismatch (another MuJoCo build, say) is an error naming the file.
+    ``episodes``: only the first so many (a prefix, not checked against the whole's digests)."""
+    if episodes is not None:
+        k = int(episodes)
+        n = int(np.asarray(pack["episode_lengths"][:k]).sum())
+        pack = {"actions": pack["actions"][:n], "action_log_probs": pack["action_log_probs"][:n],
+                "episode_lengths": pack["episode_lengths"][:k], "episode_seeds": pack["episode_seeds"][:k],
+                "episode_ends": pack["episode_ends"][:k]}
     env = make_env(env_id)
     acts, lens, seeds = pack["actions"], pack["episode_lengths"], pack["episode_seeds"]
     n = int(lens.sum())
@@ -267,10 +303,13 @@ def unpack_replay(env_id: str, pack, source: str = "<pack>", progress: bool = Tr
               "infos/qpos": np.asarray(out["qpos"], np.float32), "infos/qvel": np.asarray(out["qvel"], np.float32),
               "infos/action_log_probs": np.asarray(pack["action_log_probs"], np.float32)}
     for key, dkey in (("observations", "observations_sha256"), ("rewards", "rewards_sha256")):
-        if _digest(arrays[key]) != str(pack[dkey]):
+        if episodes is None and _digest(arrays[key]) != str(pack[dkey]):
+            diffs = stack.differences()
+            fix = (f"The installed stack is not the pinned one ({stack.describe(diffs)}); install it from the "
+                   f"repository root: {stack.FIX}" if diffs else
+                   "The installed stack is the pinned one, so this is a defect: please report it, with this message")
             raise DatasetError(f"{source}: the re-simulated {key} differ from the shipped digest: this MuJoCo "
-                               f"({_mujoco_version()}) or gymnasium build does not reproduce the data exactly. "
-                               f"Make the dataset here with `bench data make` instead.")
+                               f"({_mujoco_version()}) or gymnasium build does not reproduce the data exactly. {fix}.")
     return arrays
 
 
@@ -296,11 +335,44 @@ def make_replica(task, path: Path, progress: bool = True, size: int | None = Non
     return make_kind(task.gym_id, task.dataset, path, pdir, progress=progress, size=size)
 
 
+def set_aside_if_stale(task) -> Path | None:
+    """A cached replica file whose sha256 is not the one its shipped policy folder names (made by
+    an older version of the suite, or on another stack) is moved aside to
+    ``<name>.stale-<sha256[:8]>.hdf5``, with a note on stderr, so that it is regenerated rather
+    than trained on. Returns where it went (None when the file is current or unchecked)."""
+    pdir = policy_dir(task.env)
+    exp = read_manifest(pdir).get("replicas", {}).get(task.dataset) if pdir is not None else None
+    if not exp or not task.path.exists():
+        return None
+    sha = file_sha256(task.path)
+    if sha == exp["sha256"]:
+        return None
+    aside = task.path.with_name(task.path.name.removesuffix(".hdf5") + f".stale-{sha[:8]}.hdf5")
+    task.path.replace(aside)
+    for card, card_aside in zip(card_paths(task.path), card_paths(aside), strict=True):
+        if card.exists():
+            card.replace(card_aside)
+    print(f"note: {task.path} is not the replica that {pdir / 'manifest.json'} names (sha256 {sha[:16]}..., "
+          f"expected {exp['sha256'][:16]}...): made by an older version of the suite or on another stack. "
+          f"Moved aside to {aside}; regenerating it.", file=sys.stderr)
+    return aside
+
+
 def make_kind(env_id: str, kind: str, path: Path, pdir: Path, progress: bool = True, size: int | None = None,
-              paths: dict | None = None) -> Path:
+              paths: dict | None = None, verify: bool = True) -> Path:
     """One replica of ``kind`` from the policy folder ``pdir`` (``paths``: where the other kinds are
-    or go, for medium-expert, which concatenates medium and expert)."""
+    or go, for medium-expert, which concatenates medium and expert). A full-size replica whose
+    folder ships its digest is checked against it (:func:`verify_replica`) unless ``verify`` is
+    False (``bench data digests --write``, which records new digests)."""
     man = read_manifest(pdir)
+    stack.warn_if_unpinned("data")
+    out = _make_kind(env_id, kind, path, pdir, man, progress, size, paths, verify)
+    if verify and (size or man["size"]) == man["size"]:
+        verify_replica(out, man, kind, pdir)
+    return out
+
+
+def _make_kind(env_id, kind, path, pdir, man, progress, size, paths, verify) -> Path:
     size = size or man["size"]
     seeds = man["rollout_seeds"]
     refs = {"ref_random_return": man["references"]["random_return_mean"],
@@ -328,10 +400,94 @@ def make_kind(env_id: str, kind: str, path: Path, pdir: Path, progress: bool = T
         for k in ("medium", "expert"):
             p = Path((paths or {}).get(k) or get_task(f"{family}-{k}-replica").path)
             if not p.exists():
-                make_kind(env_id, k, p, pdir, progress=progress, size=size)
+                make_kind(env_id, k, p, pdir, progress=progress, size=size, verify=verify)
             parts.append(p)
         return _concat_replicas(parts[0], parts[1], path, env_id, {"seed": man["behavior"]["seed"], **refs, **rule})
     raise ValueError(f"unknown replica kind '{kind}'")
+
+
+# -- digests: every replica regenerates to the bytes its manifest ships --------------------------
+
+#: The arrays whose content digests a manifest ships beside the file's sha256 (which also covers
+#: the attributes and HDF5's layout): on a mismatch they say what differs.
+DIGEST_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts",
+               "infos/qpos", "infos/qvel", "infos/action_log_probs")
+#: The prefix that the drift test (tests/test_replica_digests.py) regenerates in seconds: a rollout
+#: of this many transitions for random, medium and expert (the same process as the full rollout:
+#: each env's stream is the full one's beginning), and for medium-replay the first episodes
+#: that hold at least as many.
+PREFIX_TRANSITIONS = 2_048
+
+
+def array_digests(arrays: dict) -> dict[str, str]:
+    """sha256 of each of :data:`DIGEST_KEYS`' arrays, as stored (dtype and shape as in the file)."""
+    return {k: hashlib.sha256(np.ascontiguousarray(arrays[k]).tobytes()).hexdigest() for k in DIGEST_KEYS
+            if k in arrays}
+
+
+def file_digests(path: Path) -> dict[str, str]:
+    with h5py.File(path, "r") as f:
+        return array_digests({k: f[k][()] for k in DIGEST_KEYS if k in f})
+
+
+def prefix_arrays(env_id: str, kind: str, pdir: Path, man: dict | None = None) -> dict:
+    """The beginning of a replica kind, regenerated from the policy folder in seconds."""
+    man = man or read_manifest(pdir)
+    seeds = man["rollout_seeds"]
+    if kind == "random":
+        act_dim = make_env(env_id).action_space.shape[0]
+        return rollout_arrays(env_id, uniform_policy(act_dim), PREFIX_TRANSITIONS, seeds["random"], progress=False)
+    if kind in ("medium", "expert"):
+        agent, _ = load_actor(pdir / f"{kind}.pt")
+        return rollout_arrays(env_id, Float64Policy(agent.actor).sample, PREFIX_TRANSITIONS, seeds[kind],
+                              progress=False)
+    if kind == "medium-replay":
+        with np.load(pdir / "medium_replay.npz") as pack:
+            k = int(np.searchsorted(np.cumsum(pack["episode_lengths"]), PREFIX_TRANSITIONS)) + 1
+            return unpack_replay(env_id, pack, source=str(pdir / "medium_replay.npz"), progress=False, episodes=k)
+    raise ValueError(f"no prefix for replica kind '{kind}' (medium-expert is medium and expert concatenated)")
+
+
+def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:
+    """Check a regenerated replica against the sha256 its policy folder's manifest ships: True when
+    it matches, None when the manifest ships none. A mismatch moves the file aside (to
+    ``<name>.unverified.hdf5``, so that no run trains on it as the task's data) and raises an error
+    naming the file, what differs, the installed stack against the pinned one, and the fix."""
+    exp = man.get("replicas", {}).get(kind)
+    if not exp:
+        return None
+    sha = file_sha256(path)
+    if sha == exp["sha256"]:
+        return True
+    got = file_digests(path)
+    differ = [k for k in DIGEST_KEYS if k in exp.get("arrays", {}) and got.get(k) != exp["arrays"][k]]
+    aside = path.with_name(path.name.removesuffix(".hdf5") + ".unverified.hdf5")
+    path.replace(aside)
+    for card, card_aside in zip(card_paths(path), card_paths(aside), strict=True):
+        if card.exists():
+            card.replace(card_aside)
+    what = (f"its arrays differ ({', '.join(differ)})" if differ else
+            "its arrays are the shipped ones, so only the file's attributes or HDF5 layout differ")
+    diffs = stack.differences()
+    fix = (f"The installed stack is not the pinned one ({stack.describe(diffs)}): install it from the repository "
+           f"root with `{stack.FIX}`, then run again." if diffs else
+           f"The installed stack is the pinned one ({stack.describe_installed()}), on {stack.cpu_label()}: a "
+           f"float rounding this CPU does differently reached the data. Please report it with this message; "
+           f"the file is kept at {aside} and can be used explicitly with --dataset.")
+    raise DatasetError(f"{path}: the regenerated {kind} replica has sha256 {sha[:16]}..., not the {exp['sha256'][:16]}"
+                       f"... that {pdir / 'manifest.json'} ships (made on {exp.get('made_on', 'unknown')}): {what}. "
+                       f"Runs of this task would not be comparable with the committed ones, so it is moved aside to "
+                       f"{aside}. {fix}")
+
+
+def replica_digests(env_id: str, kind: str, path: Path, pdir: Path) -> dict:
+    """What a manifest ships for one replica: the file's sha256, its arrays' digests and (except
+    medium-expert) the digests of its regenerated prefix."""
+    out = {"file": path.name, "sha256": file_sha256(path), "arrays": file_digests(path),
+           "made_on": stack.cpu_label(), "versions": stack.installed()}
+    if kind != "medium-expert":
+        out["prefix"] = array_digests(prefix_arrays(env_id, kind, pdir))
+    return out
 
 
 def _concat_replicas(medium: Path, expert: Path, path: Path, env_id: str, attrs: dict) -> Path:

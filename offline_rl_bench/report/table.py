@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from offline_rl_bench import stack
 from offline_rl_bench.paths import DATASETS_DIR
 from offline_rl_bench.report.runs import PAPER_STEPS, RunData
 
@@ -163,6 +164,15 @@ def build_table(runs: list[RunData], published: bool = True) -> Table:
         mixed = mixed_settings(members)
         if mixed:
             tab.notes.append(f"{t} / {a} averages runs made with different settings: {'; '.join(mixed)}")
+    unpinned = defaultdict(list)  # runs made on a stack other than the pinned one (constraints.txt)
+    for r in runs:
+        diffs = stack.differences(r.config.get("versions") or {}) if r.config else []
+        if diffs:
+            unpinned[stack.describe(diffs)].append(f"{r.task}/{r.algo}/seed{r.seed}")
+    for what, which in sorted(unpinned.items()):
+        tab.notes.append(f"made on a stack other than the pinned one (constraints.txt), {what}: "
+                         f"{len(which)} run{'s' if len(which) > 1 else ''} ({', '.join(which[:4])}"
+                         f"{', ...' if len(which) > 4 else ''}); not reproducible as recorded")
     steps = {c.steps for c in cells.values() if c.status == "ok"}
     if len(steps) > 1:
         tab.notes.append(f"cells ran different numbers of steps ({', '.join(f'{s:,}' for s in sorted(steps))})")

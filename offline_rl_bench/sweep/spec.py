@@ -44,7 +44,6 @@ from offline_rl_bench.loggers import parse_loggers
 from offline_rl_bench.paths import ALGORITHMS_DIR
 from offline_rl_bench.records import (
     PRECISIONS,
-    check_precision,
     config_differences,
     folder_result,
     read_records,
@@ -52,6 +51,7 @@ from offline_rl_bench.records import (
     run_folder,
 )
 from offline_rl_bench.runner import Protocol
+from offline_rl_bench.stack import PRECISION_CHOICES, resolve_precision
 
 
 def csv_list(text: str) -> list[str]:
@@ -212,6 +212,7 @@ class GridSpec:
     log_every: int | None = None
     device: str = "cpu"
     precision: str = "fp32"
+    force_precision: bool = False
     logger: str = "jsonl"
     clip_actions: bool = False
     compile: bool = False  # torch.compile the update (bench run --compile)
@@ -319,7 +320,8 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
             raise ConfigError(f"--{key.replace('_', '-')} {v!r}: must be an integer >= 1")
         return v
 
-    check_precision(spec.precision)
+    if spec.precision not in PRECISION_CHOICES:
+        raise ConfigError(f"--precision {spec.precision}: choose {', '.join(PRECISION_CHOICES)}")
     try:
         torch.device(spec.device)
     except (RuntimeError, TypeError) as e:
@@ -333,7 +335,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
     dataset = str(Path(spec.dataset).resolve()) if (spec.dataset and absolute) else spec.dataset
     budget = preset.get("overrides", {})
     common = ["--preset", spec.preset, "--runs-dir", str(runs_dir), "--device", spec.device, "--threads", "1",
-              "--precision", spec.precision, *(["--clip-actions"] if spec.clip_actions else []),
+              *(["--force-precision"] if spec.force_precision else []), *(["--clip-actions"] if spec.clip_actions else []),
               *(["--compile"] if spec.compile else []),
               "--logger", spec.logger, "--steps", str(protocol.steps), "--eval-every", str(protocol.eval_every),
               "--eval-episodes", str(protocol.eval_episodes), "--log-every", str(protocol.log_every)]
@@ -364,6 +366,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
         for task, env_id, data_path in tasks:
             for a, _label, over in variants:  # settings checked before anything runs
                 resolve(get_algo(a).Config, a, task, over, layers=preset_layers(spec.preset, budget.get(a)))
+                resolve_precision(spec.precision, spec.device, a, spec.force_precision)
             where = ["--dataset", dataset, "--task", task] if dataset else ["--task", task]
             for seed in seeds:
                 for algo, label, over in variants:
@@ -377,11 +380,12 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
                                           f"{spec.source}); each cell must be distinct")
                     seen[out] = f"{label or algo} {task} s{seed}"
                     log = runs_dir / "logs" / f"{task}.{out.parent.name}.seed{seed}.log"
-                    argv = ["run", "--algo", algo, "--seeds", str(seed), *where, *common, *extra,
+                    precision = resolve_precision(spec.precision, spec.device, algo, spec.force_precision)
+                    argv = ["run", "--algo", algo, "--seeds", str(seed), *where, *common, "--precision", precision, *extra,
                             *(x for item in sets for x in ("--set", item))]
                     expected = {"algo": algo, "task": task, "seed": seed, "eval_every": protocol.eval_every,
-                                "eval_episodes": protocol.eval_episodes, "precision": spec.precision,
-                                "precision_detail": PRECISIONS[spec.precision],
+                                "eval_episodes": protocol.eval_episodes, "precision": precision,
+                                "precision_detail": PRECISIONS[precision],
                                 "env_id": env_id, "eval_seed": run_eval_seed(seed),
                                 "hparams": json.loads(json.dumps(dataclasses.asdict(cfg))), "steps": protocol.steps}
                     cells.append(Cell(seen[out], argv, out, log, task=task, algo=algo, label=label, seed=seed,
