@@ -5,15 +5,24 @@ import re
 from offline_rl_bench.paths import ROOT
 
 
+README_INSTALL = 'pip install torch==2.13.0 && pip install -e ".[dev]" -c constraints.txt && bench run --algo bc,td3bc --preset quick'
+README_TEST = "python3 -m pytest tests"
+
+
 def test_ci_runs_the_readme_test_command():
     readme = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```bash\n(.*?)\n```", readme, re.S)
-    assert len(blocks) >= 2, "the README's first two commands are the set-up and the tests"
+    assert len(blocks) >= 2, "the README's first two ```bash blocks are the set-up and the tests"
     install, test = blocks[0].strip(), blocks[1].strip()
-    assert install.startswith("pip install torch==2.13.0")
+    # the set-up: the pinned CPU torch first, then the suite with the pinned stack, then a first run
+    assert install.startswith(README_INSTALL), f"the README's first command changed: {install!r}"
+    assert "-c constraints.txt" in install.splitlines()[0]
+    assert (ROOT / "constraints.txt").exists()
+    assert test == README_TEST, f"the README's test command changed: {test!r}"
     ci = (ROOT / ".ci" / "run").read_text()
     assert test in ci.splitlines(), f"CI does not run the README's test command {test!r}"
     assert "torch==2.13.0" in ci
+    assert "-c constraints.txt" in ci
 
 
 def test_reference_scores_live_in_one_table():
