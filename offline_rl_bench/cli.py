@@ -15,7 +15,15 @@ import threading
 import tomllib
 from pathlib import Path
 
-from offline_rl_bench.errors import BenchError, ConfigError
+from offline_rl_bench.errors import (
+    EXIT_CUT,
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    BenchError,
+    ConfigError,
+    FolderLocked,
+    Terminated,
+)
 from offline_rl_bench.paths import ALGORITHMS_DIR
 from offline_rl_bench.stack import PRECISION_CHOICES
 
@@ -764,11 +772,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (``timeout``, a cluster scheduler, a sweep stopping its cells), raised where the
-    process is, so that it ends as an interrupt does: records closed, the folder's lock released."""
-
-
 def _raise_terminated(signum, frame):
     raise Terminated()
 
@@ -790,6 +793,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with _sigterm_as_interrupt():
             return args.func(args)
+    except FolderLocked as e:  # not a failure of the run: a sweep resumes the cell later
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_CUT
     except BenchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -807,8 +813,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt as e:
         how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
-        print(f"{how}: run the same command again to resume from the last checkpoint", file=sys.stderr)
-        return 143 if isinstance(e, Terminated) else 130
+        print(f"{how}: run the same command again to resume; each run goes on from its last checkpoint "
+              f"(one cut before its first checkpoint starts again)", file=sys.stderr)
+        return EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -24,13 +24,15 @@ class DamagedRecords(ValueError):
 
 def read_records(path: Path, strict: bool = False) -> list[dict]:
     """The records of a ``metrics.jsonl``. A torn *last* line (what a crash mid-write leaves) is
-    dropped. A bad line before the end, or a line that is not a record (an object with ``type``,
-    ``step`` and ``update``), is damage: with ``strict`` it raises :class:`DamagedRecords` naming
+    dropped. A bad line before the end, a line that is not a record (an object with ``type``,
+    ``step`` and ``update``), or an evaluation whose step is not after the one before it (a
+    duplicate, or out of order), is damage: with ``strict`` it raises :class:`DamagedRecords` naming
     the line; otherwise reading stops there."""
     if not path.exists():
         return []
     lines = path.read_text().splitlines()
     out = []
+    last_eval = None
     for i, line in enumerate(lines):
         line = line.strip()
         if not line:
@@ -40,6 +42,13 @@ def read_records(path: Path, strict: bool = False) -> list[dict]:
             ok = isinstance(rec, dict) and {"type", "step", "update"} <= rec.keys()
         except json.JSONDecodeError:
             rec, ok = None, False
+        if ok and rec["type"] == "eval":
+            if last_eval is not None and not rec["step"] > last_eval:
+                if strict:  # appended twice, or out of order: a report would count it again
+                    raise DamagedRecords(f"{path}: line {i + 1} is an evaluation at step {rec['step']:,} after one at "
+                                         f"step {last_eval:,} (a duplicate or out of order)")
+                break
+            last_eval = rec["step"]
         if ok:
             out.append(rec)
             continue

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import hashlib
 import json
 import math
 import os
@@ -41,7 +42,7 @@ from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, SeedStack, check_ve
 from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.registry import get_task, load_path, load_task
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
-from offline_rl_bench.errors import ConfigError, DatasetError, RunError
+from offline_rl_bench.errors import ConfigError, DatasetError, FolderLocked, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
 from offline_rl_bench.loggers import Loggers
@@ -199,6 +200,9 @@ class Run:
             if self.ckpt_path.exists():
                 raise RunError(f"{self.out}: checkpoint.pt without config.json: what it was trained with is unknown, "
                                f"so it is not resumed. {fix}")
+            if read_records(self.metrics_path):
+                raise RunError(f"{self.metrics_path}: run records without config.json: what they were trained with "
+                               f"is unknown, so they are not replaced. {fix}")
             return None
         try:
             old = json.loads(path.read_text())
@@ -289,6 +293,7 @@ class Run:
             try:
                 if not isinstance(ckpt, dict):
                     raise TypeError(f"it holds a {type(ckpt).__name__}, not a checkpoint's dict")
+                self._check_identity(ckpt)
                 agent.load_full_state(ckpt["agent"])
                 buffer.generator.set_state(ckpt["buffer_rng"])
                 torch.set_rng_state(ckpt["torch_rng"])
@@ -456,6 +461,25 @@ class Run:
         self._noise_gen = g
         return g
 
+    def identity(self) -> dict:
+        """What a checkpoint says of the run it belongs to: run id, seed, and a digest of the
+        config.json fields a resume must match (so a checkpoint copied from another seed's or
+        another setting's folder is refused)."""
+        fields = {k: self.config.get(k) for k in _MUST_MATCH}
+        digest = hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()
+        return {"run_id": self.config["run_id"], "seed": self.spec.seed, "config_sha256": digest}
+
+    def _check_identity(self, ckpt: dict) -> None:
+        ident = ckpt.get("identity")
+        if ident is None:  # checkpoints written before they carried an identity: trusted as before
+            return
+        mine = self.identity()
+        if ident != mine:
+            what = [k for k in ("run_id", "seed", "config_sha256") if ident.get(k) != mine[k]]
+            raise RunError(f"{self.ckpt_path}: belongs to another run (run {ident.get('run_id')}, seed "
+                           f"{ident.get('seed')}; its {', '.join(what)} differ from this folder's config.json), so it "
+                           f"is not resumed. Use --restart to move the folder aside and start again.")
+
     def _checkpoint(self, agent, buffer, main_step: int) -> None:
         g, cuda = self._noise_gen, self.device.type == "cuda"
         if g is None:  # one run: the global generators
@@ -468,6 +492,7 @@ class Run:
             "torch_rng": torch_rng,
             "cuda_rng": cuda_rng,
             "main_step": main_step,
+            "identity": self.identity(),
         }
         atomic_torch_save(state, self.ckpt_path)
 
@@ -736,8 +761,8 @@ class FolderLock:
                 self.f.seek(0)
                 holder = self.f.read().strip() or "unknown"
                 self.f.close()
-                raise RunError(f"{self.path.parent}: another process (pid {holder}) is writing this run folder; "
-                               f"nothing was changed. Wait for it to finish, or stop it.") from None
+                raise FolderLocked(f"{self.path.parent}: another process (pid {holder}) is writing this run folder; "
+                                   f"nothing was changed. Wait for it to finish, or stop it.") from None
             try:  # the folder may have been moved aside (--restart) between open and lock: lock the new one
                 same = os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino
             except FileNotFoundError:

@@ -1,12 +1,14 @@
 """The committed reports are rebuilt, number for number, by `bench report` from the committed run
 records (config.json, transforms.json and metrics.jsonl of each run; no checkpoints)."""
 
+import json
 import shutil
 import subprocess
 
 import pytest
 
 from offline_rl_bench.paths import ROOT
+from offline_rl_bench.records import read_records
 from offline_rl_bench.report.build import build_report
 
 REPORTS = {"cpu-hopper": "reports/cpu-hopper/runs"}
@@ -29,8 +31,14 @@ def _tracked_copy(rel: str, dst):
 def test_committed_report_is_rebuilt_from_the_committed_runs(name, tmp_path):
     runs, files = _tracked_copy(REPORTS[name], tmp_path / "src")
     assert files, f"no committed run records under {REPORTS[name]}"
-    assert not [f for f in files if f.endswith(".pt")], "checkpoints are not committed"
-    assert {f.rsplit("/", 1)[-1] for f in files} <= {"config.json", "transforms.json", "metrics.jsonl"}
+    # an unfinished run keeps its checkpoint committed (it resumes in a later sitting); a finished one drops it
+    for f in files:
+        if f.endswith("checkpoint.pt"):
+            folder = (tmp_path / "src" / f).parent
+            cfg = json.loads((folder / "config.json").read_text())
+            evals = [r for r in read_records(folder / "metrics.jsonl") if r["type"] == "eval"]
+            assert evals and evals[-1]["step"] < cfg["steps"], f"{f}: a finished run's checkpoint is committed"
+    assert {f.rsplit("/", 1)[-1] for f in files} <= {"config.json", "transforms.json", "metrics.jsonl", "checkpoint.pt"}
     out = tmp_path / "out"
     res = build_report([runs], out)
     committed = ROOT / "reports" / name

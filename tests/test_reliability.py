@@ -35,8 +35,8 @@ def test_a_second_writer_is_refused_and_changes_nothing(tmp_path, data, capsys):
     runs = tmp_path / "runs"
     assert main(_argv(data, runs)) == 0
     before = _snapshot(_folder(runs))
-    with FolderLock(_folder(runs)):  # another process holds the folder
-        assert main(_argv(data, runs, steps=300)) == 2
+    with FolderLock(_folder(runs)):  # another process holds the folder: refused as cut (75), not failed
+        assert main(_argv(data, runs, steps=300)) == 75
     assert "another process (pid" in capsys.readouterr().err
     assert _snapshot(_folder(runs)) == before
     assert main(_argv(data, runs, steps=300)) == 0  # once released, it resumes

@@ -226,7 +226,7 @@ def test_restart_moves_no_folder_aside_while_another_seeds_folder_is_busy(tmp_pa
     assert main(args) == 0
     folders = [tmp_path / "hopper_tiny-v2" / "td3bc" / f"seed{s}" for s in SEEDS]
     with FolderLock(folders[2]):  # another writer holds seed 2
-        assert main([*args, "--restart"]) == 2
+        assert main([*args, "--restart"]) == 75  # cut: another writer holds it (not a failure)
     assert "another process" in capsys.readouterr().err
     assert all((f / "checkpoint.pt").exists() for f in folders)
     assert not list(folders[0].parent.glob("*.old-*"))

@@ -22,7 +22,7 @@ Unstated in the paper, chosen here from the closest published settings (the CQL 
 CORL): N = 10 samples for the KL (CQL's ``n_actions``), 10 OOD actions per state, 3x256 actor,
 critics and behaviour policy, policy lr 3e-5, critic lr 3e-4, rewards scaled by 1000 / return
 range; 100k behaviour-pretraining updates (a choice: the MLE fit converges well within it on
-1M-transition datasets); BC warm-up 0 by default. c is per task (paper: {0.3, 0.5, 0.7, 0.9},
+1M-transition datasets); BC warm-up 40k updates (the CQL authors' policy_eval_start; algorithms/pbrs.toml). c is per task (paper: {0.3, 0.5, 0.7, 0.9},
 low for medium data, high for expert data; Figure 2): see ``algorithms/pbrs.toml``.
 """
 

@@ -3,7 +3,7 @@ Q-Ensemble", arXiv 2110.01548, sec. 3.1): SAC with N critics, the Bellman target
 using the minimum over all N (Eq. 2). Nothing else changes, so on the backbone it is SAC with
 ``n_critics = N``: all N critics run as one batched ensemble (one bmm per layer).
 
-Defaults: CORL's reproduction (``algorithms/sac_n.toml`` cites the configs): 3x256 actor and
+Defaults: CORL's reproduction (``algorithms/sacn.toml`` cites the configs): 3x256 actor and
 critics, lr 3e-4 for actor, critics and temperature, batch 256, tau 5e-3, entropy in the backup,
 N per task.
 DEVIATION: CORL (after the authors) initialises hidden biases to 0.1 and the output layers

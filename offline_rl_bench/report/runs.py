@@ -65,7 +65,16 @@ class RunData:
         return "complete" if self.steps_done >= self.target_steps else "running"
 
     def scores(self, key: str = "score_mean") -> list[float]:
-        return [e[key] for e in self.evals if e.get(key) is not None]
+        """The evaluations' ``key`` values as floats: the runner stores a non-finite one as None
+        (NaN, skipped here) or the string "inf" / "-inf" (records.jsonable)."""
+        out = []
+        for e in self.evals:
+            v = e.get(key)
+            if v in ("inf", "-inf"):
+                v = float(v)
+            if isinstance(v, int | float) and not isinstance(v, bool):
+                out.append(float(v))
+        return out
 
     def final(self, key: str = "score_mean") -> float | None:
         s = self.scores(key)

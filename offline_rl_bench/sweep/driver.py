@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.errors import CUT_EXITS, EXIT_CUT, EXIT_INTERRUPTED, EXIT_TERMINATED, ConfigError, Terminated
 from offline_rl_bench.fsutil import atomic_write_json
 from offline_rl_bench.progress import console, table_width
 from offline_rl_bench.records import read_records
@@ -142,6 +142,10 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
                     f"{head}: finished, but its folder cannot be read; see {cell.log}")
         elif rc == 3:
             line = f"{head}: DIVERGED (non-finite values; the run stopped there), {wall / 60:.1f} min; see {cell.log}"
+        elif rc in CUT_EXITS:  # interrupted, preempted, or its folder locked by another process: not failed
+            cell.reason = failure_reason(cell.log, starts[cell.name])
+            line = (f"{head}: cut (exit {rc}: {cell.reason}); it keeps its last checkpoint and the next run of the "
+                    f"same command resumes it")
         else:
             reason = failure_reason(cell.log, starts[cell.name])
             cell.reason = reason
@@ -164,21 +168,24 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
     try:
         with bar:
             status = executor.run(todo, on_done) if todo else {}
-    except KeyboardInterrupt:
-        console.print(f"interrupted after {len(finished)}/{len(todo)} cells: every cell keeps its last checkpoint; "
+    except KeyboardInterrupt as e:
+        how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+        console.print(f"{how} after {len(finished)}/{len(todo)} cells: every cell keeps its last checkpoint; "
                       f"run the same command again to continue the grid")
-        return 130
+        return EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
     finally:
         executor.close()
-    results, failed, diverged = [], [], []
+    results, failed, diverged, cut = [], [], [], []
     for c in cells:
         rc = status.get(c.name)
         if rc is None:
-            rc = {"done": 0, "diverged": 3, "failed": 1}.get(c.state, 1)
+            rc = {"done": 0, "diverged": 3, "failed": 1}.get(c.state, EXIT_CUT)
+        if rc in CUT_EXITS:  # finished meanwhile by whoever held its lock, or still to resume
+            rc = 0 if _finished(c) else EXIT_CUT
         r = cell_result(c) if rc in (0, 3) else None
         if r:
             results.append(r)
-        (diverged if rc == 3 else failed if rc != 0 else []).append(c)
+        (diverged if rc == 3 else cut if rc == EXIT_CUT else failed if rc != 0 else []).append(c)
     if results:
         print_summary(results, protocol)
     again = "`--retry-failed` " if record_failures else "the same command "
@@ -191,7 +198,17 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
                       f"aside, not deleted); log {c.log}")
     for c in failed:
         console.print(f"failed: {c.name}: {c.reason}; log {c.log}; {again}runs it again")
+    for c in cut:
+        console.print(f"cut: {c.name}: {c.reason or 'not finished'}; the same command resumes it")
     if report and results:
         res = build_report([runs_dir], report_out or spec.report_out or Path("reports") / runs_dir.resolve().name)
         print(f"report: {res['out'] / 'index.html'}")
-    return 1 if failed else 3 if diverged else 0
+    return 1 if failed else 3 if diverged else EXIT_CUT if cut else 0
+
+
+def _finished(cell: Cell) -> bool:
+    """Whether a cell's folder now holds its finished run (another driver may have finished it)."""
+    try:
+        return classify(cell).state == "done"
+    except (OSError, ValueError):
+        return False

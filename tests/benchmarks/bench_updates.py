@@ -20,6 +20,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.config import resolve
+from offline_rl_bench.stack import cpu_label, native_bf16
 from tests.benchmarks._results import RESULTS
 from tests.benchmarks.conftest import record
 from tests.conftest import tiny_buffer
@@ -241,6 +242,8 @@ CASES = {
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_update_throughput(benchmark, name):
+    if "bf16" in name and not native_bf16():
+        pytest.skip(f"{cpu_label()} has no native bf16 matmul: bf16 is emulated there (--precision bf16 is refused)")
     make, rounds = CASES[name]
     update = make()
     b = batch()
@@ -288,6 +291,8 @@ def test_paired_ratio(benchmark, pair):
     shared VM) hit both alike; the ratio is of the medians of the interleaved timings, each of
     :data:`PAIR_UPDATES` consecutive updates."""
     suite_name, ref_name, updates = PAIRS[pair]
+    if "bf16" in pair and not native_bf16():
+        pytest.skip(f"{cpu_label()} has no native bf16 matmul: bf16 is emulated there (--precision bf16 is refused)")
     suite, ref = CASES[suite_name][0](), CASES[ref_name][0]()
     b = batch()
     for _ in range(5):
@@ -381,6 +386,8 @@ def test_peak_matmul(benchmark):
         a @ c
     dt = (time.perf_counter() - t0) / n
     RESULTS["peak_matmul"] = {"gflops": 2 * 2048**3 / min(dt, benchmark.stats.stats.min) / 1e9}
+    if not native_bf16():  # emulated bf16 (no AMX, no AVX512-BF16): slow and beside the point
+        return
     ab, cb = a.bfloat16(), c.bfloat16()  # the bf16 peak (AMX on CPUs that have it): what --precision bf16 can reach
     for _ in range(3):
         ab @ cb

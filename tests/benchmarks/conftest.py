@@ -8,6 +8,7 @@ from pathlib import Path
 
 import torch
 
+from offline_rl_bench.stack import cpu, cpu_label, native_bf16
 from tests.benchmarks._results import RESULTS
 
 THREADS = int(os.environ.get("BENCH_THREADS", str(os.cpu_count() or 1)))
@@ -26,7 +27,9 @@ def pytest_terminal_summary(terminalreporter):
     w = terminalreporter.write_line
     peak = RESULTS.get("peak_matmul", {}).get("gflops")
     w("")
-    w(f"offline-rl-bench update throughput (torch {torch.__version__}, {THREADS} thread(s))")
+    # every figure below holds for this CPU only (bf16 and kernel choices differ by CPU): name it first
+    w(f"offline-rl-bench update throughput on {cpu_label()} (torch {torch.__version__}, {THREADS} thread(s); "
+      f"native bf16 matmul: {'yes' if native_bf16() else 'no, emulated'})")
     for name, r in RESULTS.items():
         if name == "peak_matmul" or name.startswith(("paired_", "bound_")):
             continue
@@ -63,4 +66,5 @@ def pytest_terminal_summary(terminalreporter):
               f"{r['suite_n_other']:.0f} / {r['ref_n_other']:.0f} |")
     out = Path(".benchmarks")
     out.mkdir(exist_ok=True)
-    (out / "summary.json").write_text(json.dumps({"threads": THREADS, "torch": torch.__version__, **RESULTS}, indent=2))
+    (out / "summary.json").write_text(json.dumps({"threads": THREADS, "torch": torch.__version__, "cpu": cpu(),
+                                                  **RESULTS}, indent=2))

@@ -12,7 +12,7 @@ committed records in ``reports/precision/`` are plotted. Writes ``reports/precis
 compares whole cpu-preset runs over seeds instead: the bf16 runs of ``reports/precision/cpu-bf16/runs``
 (made by ``bench sweep --preset cpu --algo cql --task hopper-medium-replica --seeds 0,1,2
 --precision bf16 --compile --runs-dir reports/precision/cpu-bf16/runs --jobs 2``, and ``--seeds 3,4``
-for CQL) against the fp32 runs of the same algorithm, task and seeds in ``reports/cpu-hopper/runs``
+for CQL) against the fp32 runs of the same algorithm, task and seeds in ``reports/cpu-hopper/runs-float32-replica``
 and ``reports/precision/cpu-fp32/runs`` (:data:`FP32_ROOTS`): final scores per seed, mean ±
 std, the difference of the means with a 95% bootstrap interval over seeds, P(bf16 > fp32), update
 rates; writes ``reports/precision/seeds-<algo>.md`` and ``.png``.
@@ -32,7 +32,7 @@ OUT = Path("reports/precision")
 #: fp32 runs compared with --seeds: the cpu-hopper grid's seeds 0-2 and the extra seeds (3, 4) run
 #: for the comparison (``bench sweep --preset cpu --algo cql --task hopper-medium-replica --seeds 3,4
 #: --runs-dir reports/precision/cpu-fp32/runs --jobs 2``)
-FP32_ROOTS = (Path("reports/cpu-hopper/runs"), OUT / "cpu-fp32" / "runs")
+FP32_ROOTS = (Path("reports/cpu-hopper/runs-float32-replica"), OUT / "cpu-fp32" / "runs")
 ALGOS = ("td3bc", "cql", "pbrs")
 
 

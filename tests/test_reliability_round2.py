@@ -1,0 +1,129 @@
+"""Reliability, second round (issue 27): a foreign checkpoint is refused; records without their
+config.json are never replaced; a cut cell (preempted, or locked by another driver) is resumed,
+not recorded as failed; a terminated driver exits 143; bench report reads non-finite records;
+duplicate or out-of-order evaluation records are damage."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from offline_rl_bench.cli import main
+from offline_rl_bench.errors import EXIT_CUT, Terminated
+from offline_rl_bench.records import DamagedRecords, read_records
+from offline_rl_bench.runner import FolderLock
+from tests.conftest import synthetic_arrays, write_h5
+
+TINY = ["--set", "hidden=[16,16]", "--set", "batch_size=32"]
+
+
+@pytest.fixture
+def data(tmp_path):
+    return write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+
+
+def _argv(data, runs, steps=200, *extra):
+    return ["run", "--algo", "td3bc", "--dataset", str(data), "--steps", str(steps), "--eval-every", "100",
+            "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress", *TINY, *extra]
+
+
+def _folder(runs, seed=0):
+    return runs / "hopper_tiny-v2" / "td3bc" / f"seed{seed}"
+
+
+def _files(folder):
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file() and p.name != ".lock"}
+
+
+def test_a_checkpoint_from_another_seed_is_refused(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    assert main(_argv(data, runs, 200, "--seeds", "1")) == 0
+    shutil.copyfile(_folder(runs, 1) / "checkpoint.pt", _folder(runs, 0) / "checkpoint.pt")
+    before = _files(_folder(runs, 0))
+    assert main(_argv(data, runs, 300)) == 2
+    err = capsys.readouterr().err
+    assert "belongs to another run" in err and "seed 1" in err and "run_id, seed, config_sha256" in err
+    assert _files(_folder(runs, 0)) == before
+
+
+def test_a_checkpoint_from_other_settings_is_refused(tmp_path, data, capsys):
+    runs, other = tmp_path / "runs", tmp_path / "other"
+    assert main(_argv(data, runs)) == 0
+    assert main(_argv(data, other, 200, "--set", "alpha=3.0")) == 0
+    shutil.copyfile(_folder(other) / "checkpoint.pt", _folder(runs) / "checkpoint.pt")
+    assert main(_argv(data, runs, 300)) == 2
+    assert "config_sha256" in capsys.readouterr().err
+
+
+def test_records_without_their_config_are_never_replaced(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    (_folder(runs) / "config.json").unlink()
+    (_folder(runs) / "checkpoint.pt").unlink()
+    before = _files(_folder(runs))
+    assert main(_argv(data, runs, 200, "--set", "alpha=3.0")) == 2
+    assert "run records without config.json" in capsys.readouterr().err
+    assert _files(_folder(runs)) == before
+
+
+def _sweep(data, runs, *extra):
+    return ["sweep", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
+            "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress", "--seeds", "0,1",
+            *TINY, *extra]
+
+
+def test_a_cell_locked_by_another_driver_is_cut_and_resumed_not_failed(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    _folder(runs).mkdir(parents=True)
+    with FolderLock(_folder(runs)):  # another driver is running this cell
+        assert main(_sweep(data, runs, "--no-report")) == EXIT_CUT
+    out = capsys.readouterr()
+    assert "cut" in out.err + out.out and "FAILED" not in out.err + out.out
+    assert not list((runs / "logs").glob("*.failed.json"))  # no failure record: the next run resumes it
+    assert main(_sweep(data, runs, "--no-report")) == 0
+    for seed in (0, 1):
+        assert [r["step"] for r in read_records(_folder(runs, seed) / "metrics.jsonl") if r["type"] == "eval"] == \
+            [100, 200]
+
+
+def test_a_terminated_driver_exits_143(tmp_path, data, monkeypatch, capsys):
+    from offline_rl_bench.sweep import executors
+
+    def preempted(self, cells, on_done):
+        raise Terminated()
+
+    monkeypatch.setattr(executors.LocalExecutor, "run", preempted)
+    assert main(_sweep(data, tmp_path / "runs", "--no-report")) == 143
+    assert "terminated (SIGTERM)" in capsys.readouterr().err
+
+
+def test_report_reads_non_finite_records_as_a_labelled_cell(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    m = _folder(runs) / "metrics.jsonl"
+    recs = [json.loads(x) for x in m.read_text().splitlines()]
+    for r in recs:
+        if r["type"] == "eval" and r["step"] == 200:
+            r["return_mean"], r["score_mean"], r["returns"] = "inf", "inf", ["inf"]
+    m.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
+    out = capsys.readouterr().out
+    assert "diverged" in out
+
+
+def test_duplicate_or_out_of_order_evaluations_are_damage(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    m = _folder(runs) / "metrics.jsonl"
+    lines = m.read_text().splitlines()
+    first_eval = next(x for x in lines if '"eval"' in x)
+    m.write_text("\n".join(lines + [first_eval] * 5) + "\n")
+    with pytest.raises(DamagedRecords, match="evaluation at step 100 after one at step 200"):
+        read_records(m, strict=True)
+    assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
+    assert "damaged" in capsys.readouterr().out
+    assert main(_argv(data, runs, 300)) == 2  # and a resume refuses it
+    assert "a duplicate or out of order" in capsys.readouterr().err
