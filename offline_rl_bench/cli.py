@@ -30,7 +30,6 @@ from offline_rl_bench.stack import PRECISION_CHOICES
 
 def cmd_run(args) -> int:
     from offline_rl_bench.algos import get_algo
-    from offline_rl_bench.core.config import preset_layers, resolve
     from offline_rl_bench.data.registry import (
         check_env_for_task,
         check_task_name_for_data,
@@ -43,13 +42,14 @@ def cmd_run(args) -> int:
     from offline_rl_bench.progress import console, run_progress
     from offline_rl_bench.replicas import load_task
     from offline_rl_bench.report.summary import print_summary
-    from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance
+    from offline_rl_bench.runner import Protocol, Run, RunSpec, dataset_provenance, resolve_device
     from offline_rl_bench.stack import resolve_precision
     from offline_rl_bench.sweep.spec import (
         check_name,
         load_preset,
         parse_algos,
         parse_seeds,
+        resolve_variant,
         split_overrides,
         sweep_field,
         sweep_variants,
@@ -60,7 +60,8 @@ def cmd_run(args) -> int:
     algos = parse_algos(args.algo)
     seeds = parse_seeds(args.seeds)
     preset = load_preset(args.preset)
-    for a in algos:  # before a dataset is read or a folder made
+    resolve_device(args.device)  # before a dataset is read or a folder made
+    for a in algos:
         resolve_precision(args.precision, args.device, a, args.force_precision)
 
     def pick(flag: str, key: str) -> int:
@@ -82,8 +83,8 @@ def cmd_run(args) -> int:
     variants = sweep_variants(args.sweep, algos, overrides)
 
     def check_settings(task_name: str) -> None:
-        for a, _label, over in variants:  # every variant's settings checked before anything runs
-            resolve(get_algo(a).Config, a, task_name, over, layers=preset_layers(args.preset, budget.get(a)))
+        for a, label, over in variants:  # every variant's settings checked before anything runs
+            resolve_variant(a, task_name, over, args.preset, budget.get(a), sweep_field(args.sweep) if label else None)
 
     # --set values checked before a dataset is read (or a replica made, which takes minutes)
     check_settings(args.task or (Path(args.dataset).name if args.dataset else default_task()))
@@ -205,6 +206,10 @@ def cmd_sweep(args) -> int:
     name = args.executor or file_name
     if name != file_name:
         ex = {}  # the file's settings are for its own executor
+    if name == "local":  # the cells run here: the device must exist here, before any is spawned
+        from offline_rl_bench.runner import resolve_device
+
+        resolve_device(spec.device or "cpu")
     for flag in ("jobs", "address", "cpus_per_cell", "gpus_per_cell"):
         if getattr(args, flag) is not None:
             ex[flag] = getattr(args, flag)

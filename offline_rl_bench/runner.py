@@ -22,6 +22,7 @@ import json
 import math
 import os
 import platform
+import re
 import signal
 import sys
 import threading
@@ -107,13 +108,18 @@ class RunSpec:
         return run_folder(self.runs_dir, self.task, self.algo, self.label, self.seed)
 
 
-def resolve_device(device: str) -> torch.device:
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__})")
-    try:
-        return torch.device(device)
-    except RuntimeError as e:
-        raise ConfigError(f"--device {device}: {e}") from None
+def resolve_device(device: str, here: bool = True) -> torch.device:
+    """``--device``: ``cpu``, ``cuda`` or ``cuda:N`` (the suite runs on nothing else). ``here``: the
+    device must exist on this machine (False for cells that run elsewhere, on a Ray cluster)."""
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", str(device)):
+        raise ConfigError(f"--device {device}: choose cpu, cuda or cuda:N (the suite runs on CPUs and CUDA GPUs)")
+    if here and device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__})")
+        index = int(device.split(":")[1]) if ":" in device else 0
+        if index >= torch.cuda.device_count():
+            raise ConfigError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return torch.device(device)
 
 
 def dataset_provenance(ds: Dataset) -> dict:

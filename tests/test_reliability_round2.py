@@ -127,3 +127,51 @@ def test_duplicate_or_out_of_order_evaluations_are_damage(tmp_path, data, capsys
     assert "damaged" in capsys.readouterr().out
     assert main(_argv(data, runs, 300)) == 2  # and a resume refuses it
     assert "a duplicate or out of order" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--seeds", "4294967296"], "seed 4294967296 is out of range"),
+    (["--device", "meta"], "choose cpu, cuda or cuda:N"),
+    (["--device", "mps"], "choose cpu, cuda or cuda:N"),
+    (["--device", "xpu"], "choose cpu, cuda or cuda:N"),
+    (["--task", "a" * 300], "300 characters"),
+    (["--sweep", "alpha=nan"], "--sweep: alpha = nan is out of range"),
+])
+def test_bad_flags_are_one_line_errors_before_any_folder(tmp_path, data, capsys, extra, message):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs, 100, *extra)) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not runs.exists()
+
+
+def test_a_sweep_on_a_device_this_machine_lacks_spawns_nothing(tmp_path, data, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    runs = tmp_path / "runs"
+    assert main(_sweep(data, runs, "--device", "cuda")) == 2
+    assert "CUDA is not available" in capsys.readouterr().err and not runs.exists()
+
+
+def test_a_fifo_as_dataset_is_refused_not_read(tmp_path, capsys):
+    import os
+
+    fifo = tmp_path / "hopper.hdf5"
+    os.mkfifo(fifo)
+    assert main(["run", "--algo", "bc", "--dataset", str(fifo), "--env", "Hopper-v4", "--runs-dir",
+                 str(tmp_path / "runs"), "--no-progress"]) == 2  # returns at once: nothing opens the pipe
+    assert "not a regular file or a folder" in capsys.readouterr().err
+
+
+def test_a_finite_float64_beyond_float32_is_named_as_such(tmp_path, capsys):
+    import numpy as np
+
+    arrays = {k: (v.astype(np.float64) if v.dtype == np.float32 else v) for k, v in synthetic_arrays(n=400).items()}
+    arrays["rewards"][3] = 1e300
+    path = write_h5(tmp_path / "big.hdf5", arrays)
+    assert main(["run", "--algo", "bc", "--dataset", str(path), "--env", "Hopper-v4", "--runs-dir",
+                 str(tmp_path / "runs"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "holds 1e+300 at row 3" in err and "beyond float32's range" in err and "contains inf" not in err

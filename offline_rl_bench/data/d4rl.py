@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offline_rl_bench.data.dataset import Dataset, as_flags, as_numbers
+from offline_rl_bench.data.dataset import Dataset, as_flags, as_numbers, check_float32_range
 from offline_rl_bench.errors import DatasetError
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -135,6 +135,9 @@ def read_d4rl(path: str | Path, kind: str = "d4rl-layout") -> Dataset:
     if n == 0:
         raise DatasetError(f"{path}: the dataset is empty (0 transitions)")
 
+    for key in ("observations", "actions", "rewards", "next_observations"):
+        if key in raw:
+            check_float32_range(raw[key], key, str(path))
     obs = raw["observations"].astype(np.float32)
     terminals = as_flags(raw["terminals"], "terminals", str(path))
     timeouts = as_flags(raw["timeouts"], "timeouts", str(path))

@@ -140,6 +140,21 @@ def nonfinite(arr: np.ndarray) -> tuple[str, int, int] | None:
     return what, int(bad.sum()), row
 
 
+def check_float32_range(arr: np.ndarray, key: str, source: str) -> None:
+    """A finite float64 value beyond float32's range (|x| > 3.4e38) would become inf in the
+    float32 copy the suite trains on: an error saying so (not "contains inf", which it does not)."""
+    if arr.dtype.kind != "f" or arr.dtype.itemsize <= 4 or arr.size == 0:
+        return
+    with np.errstate(invalid="ignore"):
+        big = np.isfinite(arr) & (np.abs(arr) > np.finfo(np.float32).max)
+    if big.any():
+        row = int(np.flatnonzero(big.reshape(arr.shape[0], -1).any(axis=1))[0])
+        val = arr.reshape(arr.shape[0], -1)[row][big.reshape(arr.shape[0], -1)[row]][0]
+        raise DatasetError(f"{source}: key '{key}' holds {val:.3g} at row {row} ({int(big.sum())} value(s) in all): "
+                           f"finite, but beyond float32's range (+-3.4e38), in which the suite stores and trains on "
+                           f"datasets")
+
+
 def as_numbers(arr: np.ndarray, key: str, source: str) -> np.ndarray:
     """``arr`` if it holds numbers (floats, integers or booleans); strings or objects, which numpy
     would parse or refuse at the float32 cast, are an error naming the file and the key."""

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from offline_rl_bench.data.dataset import Dataset, as_flags, as_numbers, nonfinite
+from offline_rl_bench.data.dataset import Dataset, as_flags, as_numbers, check_float32_range, nonfinite
 from offline_rl_bench.envs import DISPLAY_KWARGS, env_default_kwargs, make_env
 from offline_rl_bench.errors import DatasetError
 from offline_rl_bench.paths import minari_dir
@@ -147,6 +147,8 @@ def read_minari(id_or_path: str | Path) -> Dataset:
         raise DatasetError(f"{meta_path}: 'total_steps' is {said:,} but {main} holds {steps:,} steps; the file is "
                            f"incomplete or belongs to another dataset")
     cat = {k: np.concatenate(v) for k, v in parts.items()}
+    for key, name in (("obs", "observations"), ("act", "actions"), ("rew", "rewards")):
+        check_float32_range(cat[key], name, str(main))
     return Dataset(
         observations=cat["obs"].astype(np.float32),
         actions=cat["act"].astype(np.float32),

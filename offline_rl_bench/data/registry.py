@@ -156,6 +156,8 @@ def resolve_env(dataset: Dataset, env: str | None) -> str:
 def load_path(path: str | Path, env: str | None = None, clip_actions: bool = False) -> tuple[Dataset, str]:
     """Read a D4RL-layout file or a Minari dataset (directory or id) and check it fits its env."""
     p = Path(path).expanduser()
+    if p.exists() and not (p.is_file() or p.is_dir()):  # a FIFO or a device: reading it would block or never end
+        raise DatasetError(f"{p}: not a regular file or a folder (a pipe, socket or device); give a dataset file")
     if p.name == "main_data.hdf5" and (p.parent / "metadata.json").is_file():  # a Minari dataset's episode file
         p = p.parent
     if is_minari(p) or (not p.exists() and not p.suffix):

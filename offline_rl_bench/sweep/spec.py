@@ -25,8 +25,6 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
-import torch
-
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.core.config import coerce_field, parse_override, preset_layers, resolve
 from offline_rl_bench.data.dataset import file_sha256
@@ -50,7 +48,7 @@ from offline_rl_bench.records import (
     recorded_precision,
     run_folder,
 )
-from offline_rl_bench.runner import Protocol
+from offline_rl_bench.runner import Protocol, resolve_device
 from offline_rl_bench.stack import PRECISION_CHOICES, resolve_precision
 
 
@@ -78,7 +76,7 @@ def parse_seeds(text: str) -> list[int]:
     for t in csv_list(text):
         if not t.isdigit():
             raise ConfigError(f"--seeds {text}: '{t}' is not a non-negative integer")
-        out.append(int(t))
+        out.append(check_seed(int(t), f"--seeds {text}"))
     if not out:
         raise ConfigError(f"--seeds '{text}': give at least one seed, e.g. --seeds 0,1,2")
     if len(set(out)) != len(out):
@@ -91,7 +89,36 @@ def check_name(name: str, what: str, hint: str = "; pass --task NAME to choose o
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._+-]*", name) or ".." in name:
         raise ConfigError(f"{what} '{name}': it may hold only letters, digits and . _ + - (no path separators "
                           f"or '..'), since it names a run folder{hint}")
+    if len(name) > MAX_NAME:
+        raise ConfigError(f"{what} '{name[:40]}...': {len(name)} characters, more than the {MAX_NAME} a run folder's "
+                          f"name may have here (file systems allow 255 bytes, and logs add to it){hint}")
     return name
+
+
+#: The longest task or label name: it names a folder, and a log file name adds to it.
+MAX_NAME = 150
+
+
+def resolve_variant(algo: str, task: str, over: dict, preset: str, budget: dict | None, swept: str | None):
+    """(config, sources) of one run variant, as the run resolves it: the TOML, the preset's budget,
+    the swept field as its own ``--sweep`` layer (so an error names --sweep, not --set), then --set."""
+    over = dict(over)
+    layers = preset_layers(preset, budget)
+    if swept and swept in over:
+        layers = [*layers, ("--sweep", {swept: over.pop(swept)})]
+    return resolve(get_algo(algo).Config, algo, task, over, layers=layers)
+
+
+def check_seed(seed: int, where: str = "--seeds") -> int:
+    """Seeds seed numpy (below 2^32), the env resets and the evaluation seeds (10,000 + 1,000 x
+    seed): at most :data:`MAX_SEED`."""
+    if not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"{where}: seed {seed} is out of range: seeds are integers from 0 to {MAX_SEED:,}")
+    return seed
+
+
+#: The largest seed: its evaluation seeds (10,000 + 1,000 x seed + episode) stay below 2^32.
+MAX_SEED = 4_000_000
 
 
 def split_overrides(items: list[str], algos: list[str]) -> dict[str, dict]:
@@ -322,10 +349,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
 
     if spec.precision not in PRECISION_CHOICES:
         raise ConfigError(f"--precision {spec.precision}: choose {', '.join(PRECISION_CHOICES)}")
-    try:
-        torch.device(spec.device)
-    except (RuntimeError, TypeError) as e:
-        raise ConfigError(f"--device {spec.device}: {e}") from None
+    resolve_device(spec.device, here=False)  # its form; whether it exists: where the cells run (cmd_sweep)
     parse_loggers(spec.logger)
 
     protocol = Protocol(steps=pick(spec.steps, "steps"), eval_every=pick(spec.eval_every, "eval_every"),
@@ -364,14 +388,14 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
                 check_env_for_task(spec.env, t)
             tasks = [(t.id, t.gym_id, str(t.path)) for t in found]
         for task, env_id, data_path in tasks:
-            for a, _label, over in variants:  # settings checked before anything runs
-                resolve(get_algo(a).Config, a, task, over, layers=preset_layers(spec.preset, budget.get(a)))
+            for a, label, over in variants:  # settings checked before anything runs
+                resolve_variant(a, task, over, spec.preset, budget.get(a), sweep_key if label else None)
                 resolve_precision(spec.precision, spec.device, a, spec.force_precision)
             where = ["--dataset", dataset, "--task", task] if dataset else ["--task", task]
             for seed in seeds:
                 for algo, label, over in variants:
-                    cfg, _ = resolve(get_algo(algo).Config, algo, task, over,
-                                     layers=preset_layers(spec.preset, budget.get(algo)))
+                    cfg, _ = resolve_variant(algo, task, over, spec.preset, budget.get(algo),
+                                             sweep_key if label else None)
                     sets = [f"{algo}.{k}={toml_literal(v)}" for k, v in over.items() if k != sweep_key]
                     extra = ["--sweep", f"{sweep_key}={label.split('=', 1)[1]}"] if label else []
                     out = run_folder(runs_dir, task, algo, label, seed)
