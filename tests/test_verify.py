@@ -73,3 +73,25 @@ def test_cli_verify_theorem1(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "PASS" in out and "counterexample under gradient steps" in out
     assert (tmp_path / "theorem1.png").stat().st_size > 10_000 and (tmp_path / "theorem1.pdf").exists()
+
+
+def test_cql_equals_brs_along_a_whole_run_and_a_break_separates():
+    """Check 3: trained side by side from the same weights and draws, CQL and BRS with CQL's
+    proposal and b+- = +-alpha/2 keep equal weights to float64 rounding; b- = -alpha separates."""
+    r = cql_brs.train_run(40, seed=1, hidden=(16, 16), batch=32, every=10)
+    special, broken = r["rows"]
+    assert special["must_equal"] and special["worst"] <= cql_brs.SAME
+    assert [p["update"] for p in special["curve"]] == [10, 20, 30, 40]
+    assert not broken["must_equal"] and broken["end"] > cql_brs.APART and broken["first_apart"] is not None
+    assert r["ok"]
+
+
+def test_the_whole_run_check_fails_when_the_special_case_is_broken(monkeypatch):
+    """A check that cannot fail proves nothing: give the special case another b- and it fails."""
+    original = cql_brs._agents
+
+    def wrong(seed, alpha, n, over, *a):
+        return original(seed, alpha, n, {**over, "b_minus": -alpha}, *a)
+
+    monkeypatch.setattr(cql_brs, "_agents", wrong)
+    assert not cql_brs.train_run(20, seed=1, hidden=(16, 16), batch=32, every=10)["ok"]

@@ -209,8 +209,96 @@ def agents_run(seed: int = 0, alpha: float = 10.0, n: int = 10, obs_dim: int = 1
             "n_params": int(g_cql.numel()), "ok": ok}
 
 
-def main(seed: int = 0) -> int:
+#: Relative weight differences: the special case must stay below SAME, a deliberate break reach APART.
+SAME, APART = 1e-6, 1e-3
+
+
+def _relative(a: torch.nn.Module, b: torch.nn.Module) -> float:
+    wa = torch.cat([p.detach().reshape(-1) for p in a.parameters()])
+    wb = torch.cat([p.detach().reshape(-1) for p in b.parameters()])
+    return float((wa - wb).abs().max() / wa.abs().max().clamp_min(1e-300))
+
+
+def train_run(updates: int, seed: int = 0, alpha: float = 10.0, n: int = 10, hidden=(64, 64), batch: int = 64,
+              data: dict | None = None, every: int | None = None) -> dict:
+    """Check 3, on a whole run: a CQL agent and BRS agents from the same weights train for
+    ``updates`` updates each, in float64, on the same minibatches with the same random draws
+    (the torch generator is reseeded before every update, so neither agent's draws shift the
+    other's). After every ``every`` updates the critics', actors' and temperatures' weights are
+    compared (max |difference| / max |weight|) with CQL's, and the Q-values of the batch's
+    actions. BRS with CQL's proposal and b+- = +-alpha/2 must stay within :data:`SAME`
+    (float64 rounding, amplified by training); a deliberate break, b- = -alpha, must separate by
+    :data:`APART`. ``data``: arrays ``obs``, ``act``, ``rew``, ``next_obs``, ``done`` (a task's
+    dataset); default, a fixed random dataset of 4,096 transitions."""
+    obs_dim, act_dim = (data["obs"].shape[1], data["act"].shape[1]) if data else (11, 3)
+    if data is None:
+        g = torch.Generator().manual_seed(seed + 11)
+        m = 4096
+        data = {"obs": torch.randn(m, obs_dim, generator=g, dtype=torch.float64),
+                "act": torch.rand(m, act_dim, generator=g, dtype=torch.float64) * 2 - 1,
+                "rew": torch.randn(m, generator=g, dtype=torch.float64),
+                "next_obs": torch.randn(m, obs_dim, generator=g, dtype=torch.float64),
+                "done": (torch.rand(m, generator=g) < 0.05).double()}
+    data = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in data.items()}
+    size = data["obs"].shape[0]
+    every = every or max(1, updates // 10)
+    cases = [("special case: ood_actions = cql, b+ = alpha/2, b- = -alpha/2",
+              {"ood_actions": "cql", "b_plus": alpha / 2, "b_minus": -alpha / 2}, True),
+             ("deliberate break: b- = -alpha (b+ = alpha/2)",
+              {"ood_actions": "cql", "b_plus": alpha / 2, "b_minus": -alpha}, False)]
+    rows = []
+    for name, over, must_equal in cases:
+        cql, brs = _agents(seed, alpha, n, over, obs_dim, act_dim, hidden, batch)
+        idx_gen = torch.Generator().manual_seed(seed + 23)
+        curve, first_apart = [], None
+        for k in range(1, updates + 1):
+            idx = torch.randint(0, size, (batch,), generator=idx_gen)
+            b = {key: v[idx] for key, v in data.items()}
+            for agent in (cql, brs):
+                torch.manual_seed(seed * 1_000_003 + k)
+                agent.update(b)
+            if k % every == 0 or k == updates:
+                with torch.no_grad():
+                    q = (cql.critic(b["obs"], b["act"]) - brs.critic(b["obs"], b["act"])).abs().max()
+                    qs = cql.critic(b["obs"], b["act"]).abs().max()
+                point = {"update": k, "critic": _relative(cql.critic, brs.critic),
+                         "actor": _relative(cql.actor, brs.actor),
+                         "alpha": float((cql.log_alpha - brs.log_alpha).detach().abs()), "q": float(q / qs)}
+                curve.append(point)
+                if first_apart is None and max(point["critic"], point["actor"]) > APART:
+                    first_apart = k
+        end = curve[-1]
+        worst = max(max(p["critic"], p["actor"]) for p in curve)
+        rows.append({"case": name, "must_equal": must_equal, "curve": curve, "worst": worst,
+                     "end": max(end["critic"], end["actor"]), "first_apart": first_apart})
+    ok = all(r["worst"] <= SAME for r in rows if r["must_equal"]) and \
+        all(r["end"] > APART for r in rows if not r["must_equal"])
+    return {"rows": rows, "updates": updates, "alpha": alpha, "n": n, "ok": ok, "size": size}
+
+
+def _print_train(r: dict) -> bool:
+    print(f"CQL(H) = BRS on a whole run: {r['updates']:,} updates of each agent, float64, same weights, minibatches "
+          f"and draws ({r['size']:,} transitions, alpha = {r['alpha']}, {r['n']} + {r['n']} + {r['n']} actions)")
+    print(f"  relative weight difference from CQL's, max |w_CQL - w_BRS| / max |w_CQL| (critic, actor), and of "
+          f"Q(s, a) on the batch; the special case must stay <= {SAME:.0e}, the break must exceed {APART:.0e}")
+    for row in r["rows"]:
+        print(f"  {row['case']}")
+        for p in row["curve"]:
+            print(f"    update {p['update']:>7,}: critic {p['critic']:.2e}  actor {p['actor']:.2e}  "
+                  f"log-alpha {p['alpha']:.2e}  Q {p['q']:.2e}")
+        if row["must_equal"]:
+            print(f"    largest: {row['worst']:.2e} {'(equal to float64 rounding)' if row['worst'] <= SAME else 'NOT EQUAL'}")
+        else:
+            print(f"    {'separated' if row['end'] > APART else 'NOT SEPARATED'}"
+                  + (f" (beyond {APART:.0e} from update {row['first_apart']:,})" if row["first_apart"] else ""))
+    return r["ok"]
+
+
+def main(seed: int = 0, train: int = 0, data: dict | None = None) -> int:
     ok_agents = _print_agents(agents_run(seed))
+    if train:
+        print()
+        ok_agents = _print_train(train_run(train, seed=seed, data=data)) and ok_agents
     print()
     r = run(seed)
     print("CQL(H) = BRS (PBRS paper sec. 4.3): critic gradients compared, float64")
