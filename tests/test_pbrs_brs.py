@@ -154,3 +154,53 @@ def test_pbrs_bc_warmup_uses_dataset_log_likelihood():
     assert not agent.in_bc_warmup
     _, m = agent.losses(b)
     assert "actor/q_pi" in m
+
+
+def test_gaussian_kl_is_the_closed_form():
+    from offline_rl_bench.algos.pbrs import gaussian_kl
+
+    g = torch.Generator().manual_seed(0)
+    m1, m2, l1, l2 = (torch.randn(5, ACT, generator=g, dtype=torch.float64) for _ in range(4))
+    want = torch.distributions.kl_divergence(torch.distributions.Normal(m1, l1.exp()),
+                                             torch.distributions.Normal(m2, l2.exp())).sum(-1)
+    torch.testing.assert_close(gaussian_kl(m1, l1, m2, l2), want)
+    np.testing.assert_allclose(gaussian_kl(m1, l1, m2, l2).numpy(),
+                               _gauss_kl(m1.numpy(), l1.exp().numpy(), m2.numpy(), l2.exp().numpy()))
+
+
+def test_the_pre_tanh_estimate_equals_the_action_space_estimate_on_the_same_draws():
+    """With a tanh-Gaussian pi_beta the KL is estimated on the pre-tanh samples; on the same draws
+    it equals the action-space difference log pi(a) - log pi_beta(a) (where no action is clipped),
+    so the shortcut changes the arithmetic's stability, not its value."""
+    torch.manual_seed(0)
+    pi, beta = TanhGaussianActor(OBS, ACT, [16]).double(), TanhGaussianActor(OBS, ACT, [16]).double()
+    obs = torch.randn(6, OBS, dtype=torch.float64)
+    torch.manual_seed(5)
+    fast = mc_kl(pi, beta, obs, 64)
+    torch.manual_seed(5)  # the same normal draws, mapped to actions
+    mean, log_std = pi.dist_params(obs)
+    u = mean + log_std.exp() * torch.randn((64, *mean.shape), dtype=torch.float64)
+    a = torch.tanh(u)
+    from offline_rl_bench.nets.actors import gaussian_log_prob, tanh_log_det
+
+    logp = gaussian_log_prob(u, mean, log_std) - tanh_log_det(u)
+    slow = (logp - beta.log_prob(obs.expand(64, *obs.shape), a, eps=0.0)).mean(0)
+    torch.testing.assert_close(fast, slow.detach(), atol=1e-9, rtol=1e-9)
+
+
+def test_a_tanh_gaussian_behaviour_model_is_fitted_and_used(monkeypatch):
+    agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=40, behavior_model="tanh_gaussian")
+    assert isinstance(agent.behavior, TanhGaussianActor)
+    nll = [agent.update(batch(0))["behavior/nll"] for _ in range(40)]  # one batch: the fit must improve
+    assert float(nll[-1]) < float(nll[0])
+    m = agent.update(batch(1))  # the main phase: b_k from the same-family KL
+    assert torch.isfinite(torch.as_tensor(float(m["shift/kl_mean"])))
+
+
+def test_an_unknown_behaviour_model_is_refused():
+    import pytest
+
+    from offline_rl_bench.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="behavior_model"):
+        _agent(PBRS, PBRSConfig, "pbrs", behavior_model="mixture")

@@ -6,7 +6,14 @@ Algorithm 1), on the SAC backbone: BRS whose shifts adapt per state.
 
 - pi_beta is a Gaussian behaviour policy, pretrained by maximum likelihood for
   ``pretrain_steps`` updates (Eq. 11, Algorithm 1 lines 2-5), optionally with the entropy term
-  ``behavior_entropy * H(pi_beta(.|s))``; it is frozen afterwards.
+  ``behavior_entropy * H(pi_beta(.|s))``; it is frozen afterwards. ``behavior_model``:
+  ``gaussian`` (an unsquashed diagonal Gaussian, "a simple single Gaussian model", sec. 4.4) or
+  ``tanh_gaussian`` (the actor's own family, a tanh-squashed Gaussian, fitted by MLE on the
+  dataset's actions; Eq. 11 asks for pi_beta "consistent with the learned policy"). Between two
+  tanh-Gaussians the KL is the KL of the unsquashed Gaussians (tanh is a bijection): the Monte
+  Carlo estimate is then taken on the pre-tanh samples, where the two log-Jacobians cancel
+  exactly and no atanh of a rounded action is needed; an unsquashed pi_beta against the squashed
+  pi compares two families, and its KL carries the squashing's log-Jacobian.
 - The critic loss is Eq. 9 (BRS's, with b_k); the actor loss is SAC's, Eq. 10.
 - b_k(s) is computed without gradient.
 - An optional BC warm-up (sec. 5.3: "the warmup of behavior cloning"): for the first
@@ -36,7 +43,10 @@ import torch.nn.functional as F
 from offline_rl_bench.algos.brs import BRS, BRSConfig
 from offline_rl_bench.core.config import doc
 from offline_rl_bench.errors import ConfigError
-from offline_rl_bench.nets import GaussianPolicy
+from offline_rl_bench.nets import GaussianPolicy, TanhGaussianActor
+from offline_rl_bench.nets.actors import gaussian_log_prob
+
+BEHAVIOR_MODELS = ("gaussian", "tanh_gaussian")
 
 
 @dataclass
@@ -47,6 +57,7 @@ class PBRSConfig(BRSConfig):
     kl_samples: int = doc("N: actions a_i ~ pi(.|s) in the Monte Carlo KL estimate.")
     behavior_lr: float = doc("Learning rate of the behaviour policy (MLE, Eq. 11).")
     behavior_entropy: float = doc("tau of the optional entropy term added to Eq. 11 (0: plain MLE).")
+    behavior_model: str = doc("pi_beta's family: gaussian (unsquashed, sec. 4.4) or tanh_gaussian (the actor's own).")
 
 
 G = {"softplus": F.softplus, "identity": lambda x: x}
@@ -56,10 +67,23 @@ G = {"softplus": F.softplus, "identity": lambda x: x}
 def mc_kl(actor, behavior, obs: torch.Tensor, n: int) -> torch.Tensor:
     """Monte Carlo D_KL[pi(.|s) || pi_beta(.|s)] = (1/n) sum_i log pi(a_i|s) - log pi_beta(a_i|s),
     a_i ~ pi(.|s): (B,). ``actor(obs, n=n)`` returns samples and their log-densities;
-    ``behavior.log_prob`` evaluates pi_beta."""
+    ``behavior.log_prob`` evaluates pi_beta. A tanh-Gaussian pi_beta (the actor's family): on the
+    pre-tanh samples u_i (a_i = tanh(u_i)), where the log-Jacobians of the two cancel."""
+    if isinstance(behavior, TanhGaussianActor):
+        mean, log_std = actor.dist_params(obs)
+        u = mean + log_std.exp() * torch.randn((n, *mean.shape), device=mean.device, dtype=mean.dtype)
+        mb, lsb = behavior.dist_params(obs)
+        return (gaussian_log_prob(u, mean, log_std) - gaussian_log_prob(u, mb, lsb)).mean(0)
     a, logp = actor(obs, n=n)  # (n, B, A), (n, B)
     logb = behavior.log_prob(obs.expand(n, *obs.shape), a)
     return (logp - logb).mean(0)
+
+
+def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q) -> torch.Tensor:
+    """Closed-form D_KL[N(mean_p, std_p) || N(mean_q, std_q)] of diagonal Gaussians, summed over the
+    last dim; also the KL between the tanh-squashed pair (tanh is a bijection)."""
+    var_p, var_q = (2 * log_std_p).exp(), (2 * log_std_q).exp()
+    return (log_std_q - log_std_p + (var_p + (mean_p - mean_q) ** 2) / (2 * var_q) - 0.5).sum(-1)
 
 
 def adaptive_shift(kl: torch.Tensor, c: float, g: str, u: float) -> torch.Tensor:
@@ -74,8 +98,12 @@ class PBRS(BRS):
     def __init__(self, cfg: PBRSConfig, obs_dim: int, act_dim: int):
         if cfg.g not in G:
             raise ConfigError(f"pbrs: g = '{cfg.g}' is unknown; choose softplus or identity")
+        if cfg.behavior_model not in BEHAVIOR_MODELS:
+            raise ConfigError(f"pbrs: behavior_model = '{cfg.behavior_model}' is unknown; choose "
+                              f"{' or '.join(BEHAVIOR_MODELS)}")
         super().__init__(cfg, obs_dim, act_dim)
-        self.behavior = GaussianPolicy(obs_dim, act_dim, cfg.hidden)
+        self.behavior = (GaussianPolicy(obs_dim, act_dim, cfg.hidden) if cfg.behavior_model == "gaussian"
+                         else TanhGaussianActor(obs_dim, act_dim, cfg.hidden))
 
     def extra_owners(self):
         return {"behavior": (list(self.behavior.parameters()), self.cfg.behavior_lr)}

@@ -153,7 +153,8 @@ _UNIT_OPEN = {"expectile"}  # (0, 1)
 
 
 #: Text fields and the values they take (checked when a config is resolved, not when training starts).
-CHOICES = {"g": ("softplus", "identity"), "ood_actions": ("policy", "cql"), "actor_style": ("default", "corl"),
+CHOICES = {"g": ("softplus", "identity"), "ood_actions": ("policy", "cql"),
+           "behavior_model": ("gaussian", "tanh_gaussian"), "actor_style": ("default", "corl"),
            "reward_transform": ("none", "affine", "return_range"), "actor_lr_schedule": ("constant", "cosine"),
            "weight_form": ("exp", "inverse"), "mmd_kernel": ("gaussian", "laplacian")}
 
