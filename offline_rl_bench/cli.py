@@ -489,11 +489,69 @@ def cmd_report(args) -> int:
     if missing:
         raise ConfigError(f"{', '.join(missing)}: no such folder")
     out = args.out or str(Path("reports") / Path(args.runs[0]).resolve().name)
-    res = build_report(args.runs, out)
+    compare = None
+    if args.compare:
+        from offline_rl_bench.sweep.spec import csv_list
+
+        compare = tuple(csv_list(args.compare))
+        if len(compare) != 2 or compare[0] == compare[1]:
+            raise ConfigError(f"--compare {args.compare}: give two different algorithms, X,Y (P(X > Y))")
+    res = build_report(args.runs, out, compare=compare)
     print(res["markdown"])
-    for a, (p, lo, hi) in res["prob_improvement"].items():
-        print(f"P(PBRS > {a}) = {p:.2f} [{lo:.2f}, {hi:.2f}]")
+    for (x, a), (p, lo, hi) in res["prob_improvement"].items():
+        print(f"P({x} > {a}) = {p:.2f} [{lo:.2f}, {hi:.2f}] (95% stratified bootstrap over seeds)")
     print(f"report: {res['out'] / 'index.html'} ({', '.join(res['figures']) or 'no figures'})")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    import json
+    import os
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from offline_rl_bench.progress import console, table_width
+    from offline_rl_bench.runner import evaluate_run
+
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes {args.episodes}: must be >= 1")
+    folders = [Path(r) for r in args.runs]
+    for f in folders:
+        if not (f / "checkpoint.pt").exists():
+            raise ConfigError(f"{f}: no checkpoint.pt: bench eval needs a run folder with its checkpoint (finished "
+                              f"runs committed under reports/ keep only their records)")
+    if args.video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
+        Path(args.video).mkdir(parents=True, exist_ok=True)
+    rows = []
+    for f in folders:
+        frames = [] if args.video else None
+        r = evaluate_run(f, args.episodes, args.seed, frames)
+        if frames:
+            from PIL import Image
+
+            path = Path(args.video) / (r["run"].replace("/", ".") + ".gif")
+            images = [Image.fromarray(x) for x in frames[::2]]  # every second step: 62.5 frames/s of sim time
+            images[0].save(path, save_all=True, append_images=images[1:], duration=32, loop=0)
+            r["video"] = str(path)
+            console.print(f"video: {path} (the first episode, {len(frames)} steps)")
+        rows.append(r)
+    if args.json:
+        print(json.dumps(rows, indent=1, default=str))
+        return 0
+    t = Table(title="bench eval", width=table_width())
+    for col in ("run", "step", "episodes", "return", "score (D4RL refs)", "score (own refs)", "recorded"):
+        t.add_column(col)
+    for r in rows:
+        score = "—" if r["score_mean"] is None else f"{r['score_mean']:.1f} ± {r['score_std']:.1f}"
+        own = f"{r['score_own_mean']:.1f} ± {r['score_own_std']:.1f}" if "score_own_mean" in r else "—"
+        rec = ("—" if r["recorded_return_mean"] is None else
+               f"{r['recorded_return_mean']:.1f}" + {True: " (identical)", False: " (differs)", None: ""}[
+                   r["matches_record"]])
+        t.add_row(r["run"], f"{r['step']:,}", str(r["episodes"]), f"{r['return_mean']:.1f} ± {r['return_std']:.1f}",
+                  score, own, rec)
+    Console(width=table_width()).print(t)
     return 0
 
 
@@ -707,6 +765,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="Table 1, aggregates and figures from run folders")
     rp.add_argument("runs", nargs="+", help="run directories (searched recursively for config.json)")
     rp.add_argument("--out", help="output folder (default: reports/<name of the first runs dir>)")
+    rp.add_argument("--compare", metavar="X,Y", help="report P(X > Y) for this pair (default: PBRS against each other "
+                                                    "algorithm)")
     rp.set_defaults(func=cmd_report)
 
     ex = sub.add_parser("export", help="every evaluation of run folders as one long table (csv or parquet)")
@@ -714,6 +774,16 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--format", choices=["csv", "parquet"], help="default: from --out's extension, else csv")
     ex.add_argument("--out", help="output file (default: runs.csv / runs.parquet)")
     ex.set_defaults(func=cmd_export)
+
+    ev = sub.add_parser("eval", help="evaluate run folders' checkpoints again (optionally with a video)")
+    ev.add_argument("runs", nargs="+", help="run folders with a checkpoint.pt, e.g. runs/hopper-medium-replica/cql/seed0")
+    ev.add_argument("--episodes", type=int, help="episodes (default: the run's eval_episodes)")
+    ev.add_argument("--seed", type=int, help="first evaluation seed (default: the run's own, which reproduces the "
+                                             "recorded evaluation at the checkpoint's step)")
+    ev.add_argument("--video", metavar="DIR", help="write the first episode as an animated GIF into DIR "
+                                                   "(headless rendering: MUJOCO_GL=egl unless set)")
+    ev.add_argument("--json", action="store_true", help="print the results as JSON")
+    ev.set_defaults(func=cmd_eval)
 
     rr = sub.add_parser("reproduce", help="train committed runs again here and compare them with their records "
                                           "(record by record, and per cell with bootstrap intervals)")

@@ -19,13 +19,14 @@ def make_env(env_id: str, **kwargs):
             raise ConfigError(f"cannot make env '{env_id}': {e}") from None
 
 
-def make_vec_env(env_id: str, num_envs: int):
+def make_vec_env(env_id: str, num_envs: int, **kwargs):
+    """``num_envs`` copies in one ``SyncVectorEnv``; ``kwargs`` go to each (``render_mode``)."""
     import gymnasium as gym
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync")
+            return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync", **kwargs)
         except gym.error.Error as e:
             raise ConfigError(f"cannot make env '{env_id}': {e}") from None
 

@@ -699,6 +699,29 @@ def load_trained(run: Path):
     return config, cls, cfg, buf, agent
 
 
+def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None, frames: list | None = None) -> dict:
+    """``bench eval``: a run folder's agent, as its checkpoint left it, evaluated again with the
+    state normaliser the run recorded (transforms.json): ``episodes`` (default: the run's) from
+    evaluation seed ``seed`` (default: the run's own, so that an agent checkpointed at an
+    evaluation reproduces that evaluation's record). ``frames``: the first episode rendered into it."""
+    config, _cls, _cfg, _buf, agent = load_trained(run)
+    try:
+        norm = StateNormalizer(**json.loads((run / "transforms.json").read_text())["state_normalizer"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RunError(f"{run / 'transforms.json'}: cannot read the run's state normaliser ({e})") from None
+    own = config.get("own_reference_returns")
+    n = episodes or int(config["eval_episodes"])
+    first = run_eval_seed(int(config["seed"])) if seed is None else seed
+    ev = evaluate(agent.act, config["env_id"], n, seed=first, obs_transform=norm,
+                  own_refs=tuple(own) if own else None, frames=frames)
+    step = int(safe_load(run / "checkpoint.pt").get("main_step", 0))
+    recorded = next((r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval" and r["step"] == step), None)
+    same_protocol = seed is None and n == int(config["eval_episodes"])
+    return {"run": config["run_id"], "step": step, "episodes": n, "eval_seed": first, **ev,
+            "recorded_return_mean": recorded["return_mean"] if recorded else None,
+            "matches_record": (recorded["returns"] == ev["returns"]) if recorded and same_protocol else None}
+
+
 def training_data(ds: Dataset, cfg, algo: type, device: torch.device, seed: int):
     """(state normaliser, reward transform, buffer): the transforms fitted on ``ds`` with the
     run's settings, and the dataset through them on ``device`` as minibatches are drawn from it

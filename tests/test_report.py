@@ -107,9 +107,9 @@ def test_bench_report_writes_the_folder(runs, tmp_path, capsys):
               "figure2.png", "aggregates.png", "performance_profile.png"):
         assert (out / f).exists() and (out / f).stat().st_size > 0, f
     html = (out / "index.html").read_text()
-    assert "<b>70.0 ± 10.0</b>" in html and "P(PBRS &gt; cql)" in html
+    assert "<b>70.0 ± 10.0</b>" in html and "P(pbrs &gt; cql)" in html
     printed = capsys.readouterr().out
-    assert "| hopper-medium-v2 |" in printed and "P(PBRS > cql)" in printed
+    assert "| hopper-medium-v2 |" in printed and "P(pbrs > cql)" in printed
 
 
 def test_report_on_nothing_is_a_clear_error(tmp_path, capsys):
@@ -119,11 +119,23 @@ def test_report_on_nothing_is_a_clear_error(tmp_path, capsys):
 
 def test_prob_improvement_from_report(runs, tmp_path):
     res = build_report([runs], tmp_path / "r")
-    p, lo, hi = res["prob_improvement"]["cql"]
+    p, lo, hi = res["prob_improvement"][("pbrs", "cql")]
     # common tasks with complete runs for both: hopper only: pbrs {80, 60} vs cql {50, 70}: 3 of 4 pairs
     assert p == pytest.approx(0.75) and lo <= p <= hi
     assert not math.isnan(res["aggregates"]["pbrs"]["IQM"][0])
     assert np.isclose(res["aggregates"]["cql"]["Mean"][0], 60.0)
+
+
+def test_compare_reports_any_pair(runs, tmp_path, capsys):
+    res = build_report([runs], tmp_path / "r", compare=("cql", "pbrs"))
+    (key,) = res["prob_improvement"]
+    p, lo, hi = res["prob_improvement"][key]
+    assert key == ("cql", "pbrs") and p == pytest.approx(0.25)  # the complement of P(pbrs > cql)
+    assert main(["report", str(runs), "--out", str(tmp_path / "r2"), "--compare", "cql,pbrs"]) == 0
+    assert "P(cql > pbrs) = 0.25" in capsys.readouterr().out
+    assert main(["report", str(runs), "--out", str(tmp_path / "r3"), "--compare", "cql,nope"]) == 2
+    assert "no complete runs of nope" in capsys.readouterr().err
+    assert main(["report", str(runs), "--out", str(tmp_path / "r4"), "--compare", "cql"]) == 2
 
 
 def test_per_seed_scores_and_long_export(tmp_path, capsys):

@@ -466,3 +466,32 @@ def test_load_trained_rebuilds_a_run_folders_agent(tmp_path, tiny_file):
     (run / "checkpoint.pt").unlink()
     with pytest.raises(ConfigError, match="no checkpoint.pt"):
         load_trained(run)
+
+
+def test_bench_eval_reproduces_the_recorded_evaluation_and_writes_a_video(tmp_path, tiny_file, capsys, monkeypatch):
+    """``bench eval RUN``: the checkpoint's agent, evaluated with the run's normaliser and seeds,
+    gives the recorded evaluation's returns exactly; ``--video`` writes the first episode as a GIF;
+    a folder without a checkpoint is refused."""
+    import json
+
+    from PIL import Image
+
+    from offline_rl_bench.cli import main
+
+    runs = tmp_path / "runs"
+    assert main(["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--steps", "200", "--eval-every", "100",
+                 "--eval-episodes", "2", "--runs-dir", str(runs), "--no-progress", *TINY]) == 0
+    folder = next(runs.glob("*/td3bc/seed0"))
+    capsys.readouterr()
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    assert main(["eval", str(folder), "--json", "--video", str(tmp_path / "vid")]) == 0
+    (r,) = json.loads(capsys.readouterr().out)
+    assert r["step"] == 200 and r["matches_record"] is True and r["episodes"] == 2
+    gif = Image.open(r["video"])
+    assert gif.n_frames >= 2 and gif.size == (240, 240)
+    assert main(["eval", str(folder), "--episodes", "3", "--seed", "5", "--json"]) == 0
+    (r,) = json.loads(capsys.readouterr().out)
+    assert r["episodes"] == 3 and r["matches_record"] is None  # another protocol: nothing to match
+    (folder / "checkpoint.pt").unlink()
+    assert main(["eval", str(folder)]) == 2
+    assert "no checkpoint.pt" in capsys.readouterr().err

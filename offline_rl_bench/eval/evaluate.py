@@ -35,22 +35,28 @@ def evaluate(
     obs_transform: Callable[[np.ndarray], np.ndarray] | None = None,
     max_envs: int = 10,
     own_refs: tuple[float, float] | None = None,
+    frames: list | None = None,
 ) -> dict:
     """Returns ``{"returns", "lengths", "return_mean", "return_std", "score_mean", "score_std"}``
     (scores are D4RL-normalised x 100, None when the env has no reference scores). With
     ``own_refs`` (a replica's own measured random and expert returns) also
-    ``score_own_mean`` / ``score_own_std``, normalised against those."""
+    ``score_own_mean`` / ``score_own_std``, normalised against those. With ``frames`` (a list),
+    the first episode is rendered (``rgb_array``) into it, one frame per step; rendering changes
+    nothing of the episodes (the same seeds, actions and returns)."""
     returns, lengths = [], []
     done_eps = 0
     while done_eps < episodes:
         n = min(max_envs, episodes - done_eps)
-        env = make_vec_env(env_id, n)
+        record = frames is not None and done_eps == 0
+        env = make_vec_env(env_id, n, **({"render_mode": "rgb_array", "width": 240, "height": 240} if record else {}))
         try:
             obs, _ = env.reset(seed=[seed + done_eps + i for i in range(n)])
             active = np.ones(n, dtype=bool)
             ret = np.zeros(n)
             length = np.zeros(n, dtype=int)
             while active.any():
+                if record and active[0]:
+                    frames.append(env.envs[0].render())
                 x = obs_transform(obs) if obs_transform else obs
                 act = np.clip(policy(x.astype(np.float32)), -1.0, 1.0)
                 obs, rew, term, trunc, _ = env.step(act)

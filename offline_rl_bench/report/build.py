@@ -33,7 +33,10 @@ def per_algo_scores(runs) -> dict[str, dict[str, np.ndarray]]:
     return {a: {t: np.array(v) for t, v in d.items()} for a, d in out.items()}
 
 
-def build_report(roots: list[str], out: str | Path) -> dict:
+def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | None = None) -> dict:
+    """Table 1, scores.csv, figures, aggregates and P(X > Y) into ``out``. ``compare``: the pair
+    (X, Y) whose probability of improvement is reported (default: PBRS against every other
+    algorithm). ``prob_improvement`` maps (X, Y) to (P, low, high)."""
     runs = load_runs(roots)
     if not runs:
         raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")
@@ -64,10 +67,14 @@ def build_report(roots: list[str], out: str | Path) -> dict:
         figures.append(("aggregates.png", "IQM, mean and optimality gap over all tasks and seeds with 95% "
                                           "stratified-bootstrap confidence intervals (Agarwal et al. 2021)."))
         figures.append(("performance_profile.png", "Performance profile: fraction of runs above each score."))
-        if "pbrs" in scores:
-            for a in scores:
-                if a != "pbrs":
-                    pi[a] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores["pbrs"], scores[a])
+        x, others = (compare[0], [compare[1]]) if compare else ("pbrs", [a for a in scores if a != "pbrs"])
+        missing = [a for a in (x, *others) if a not in scores and compare]
+        if missing:
+            raise BenchError(f"--compare {','.join(compare)}: no complete runs of {', '.join(missing)} on the tasks the "
+                             f"aggregates use ({', '.join(sorted(common))}); algorithms there: {', '.join(scores)}")
+        if x in scores:
+            for a in others:
+                pi[(x, a)] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores[x], scores[a])
     rel = [os.path.relpath(Path(r).resolve(), out.resolve()) for r in roots]  # no machine-specific paths
     evals = min((len(r.evals) for r in main_runs if r.evals), default=10)
     seeds = min((c.seeds for (_, a), c in tab.cells.items() if c.status == "ok" and (a in scores or not scores)),
@@ -81,7 +88,7 @@ def build_report(roots: list[str], out: str | Path) -> dict:
     if "aggregates.png" not in drawn:
         omitted.append("Aggregates: they need complete runs of every algorithm on common tasks")
     if not pi:
-        omitted.append("P(improvement): it needs complete PBRS runs beside another algorithm's")
+        omitted.append("P(improvement): it needs complete runs of PBRS (or --compare's first) beside another's")
     if left_out:
         omitted.append("Aggregates and P(improvement) leave out " + ", ".join(left_out) +
                        ": aggregates need every algorithm on the same tasks")
@@ -136,8 +143,8 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
     agg_rows = "".join(
         f"<tr><td>{e(a)}</td>" + "".join(f"<td>{p:.1f} [{lo:.1f}, {hi:.1f}]</td>" for p, lo, hi in v.values()) + "</tr>"
         for a, v in agg.items())
-    pi_rows = "".join(f"<tr><td>P(PBRS &gt; {e(a)})</td><td>{p:.2f} [{lo:.2f}, {hi:.2f}]</td></tr>"
-                      for a, (p, lo, hi) in pi.items())
+    pi_rows = "".join(f"<tr><td>P({e(x)} &gt; {e(a)})</td><td>{p:.2f} [{lo:.2f}, {hi:.2f}]</td></tr>"
+                      for (x, a), (p, lo, hi) in pi.items())
     figs = "".join(f'<figure><img src="{f}" alt="{e(c)}"><figcaption>{e(c)}</figcaption></figure>' for f, c in figures)
     return f"""<!doctype html><html><head><meta charset="utf-8"><title>offline-rl-bench report</title>
 <style>
