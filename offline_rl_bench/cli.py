@@ -556,17 +556,15 @@ def cmd_eval(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    import concurrent.futures as cf
     import json
     import shlex
-    import time
 
     from offline_rl_bench.fsutil import atomic_write_text
     from offline_rl_bench.progress import console
     from offline_rl_bench.report import reproduce as rp
     from offline_rl_bench.report.runs import load_runs
-    from offline_rl_bench.sweep.executors import run_cell_process
-    from offline_rl_bench.sweep.spec import csv_list, parse_seeds
+    from offline_rl_bench.sweep.executors import LocalExecutor
+    from offline_rl_bench.sweep.spec import Cell, csv_list, parse_seeds
 
     if not Path(args.runs).is_dir():
         raise ConfigError(f"{args.runs}: no such folder of run records")
@@ -581,28 +579,25 @@ def cmd_reproduce(args) -> int:
     fresh = out / "runs"
     if fresh.resolve() == Path(args.runs).resolve():
         raise ConfigError(f"--out {out}: its runs/ is the committed runs dir; choose another --out")
-    jobs = [(r, rp.run_argv(r, fresh, args.steps, args.force_precision)) for r in chosen]
-    console.print(f"re-running {len(jobs)} committed run(s) from {args.runs} into {fresh} "
+    cells = [Cell(f"{r.task}/{r.algo}/seed{r.seed}", rp.run_argv(r, fresh, args.steps, args.force_precision),
+                  out=fresh / r.path.relative_to(Path(args.runs)),
+                  log=out / "logs" / f"{r.task}.{r.path.parent.name}.seed{r.seed}.log") for r in chosen]
+    console.print(f"re-running {len(cells)} committed run(s) from {args.runs} into {fresh} "
                   f"({args.jobs} at a time, one torch thread each; logs in {out / 'logs'})")
 
-    def one(job):
-        r, argv = job
-        t0 = time.perf_counter()
-        code = run_cell_process(argv, out / "logs" / f"{r.task}.{r.path.parent.name}.seed{r.seed}.log")
-        console.print(f"  {r.task}/{r.algo}/seed{r.seed}: {'done' if code == 0 else f'exit {code}'} "
-                      f"in {time.perf_counter() - t0:.0f} s")
-        return code
+    def on_done(cell, rc: int, wall: float, host: str) -> None:
+        console.print(f"  {cell.name}: {'done' if rc == 0 else f'exit {rc}'} in {wall:.0f} s")
 
-    with cf.ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        codes = list(pool.map(one, jobs))
+    # the local executor: Ctrl-C or SIGTERM stops every re-run (each keeps its last checkpoint)
+    codes = list(LocalExecutor(args.jobs).run(cells, on_done).values())
     pairs = rp.compare(chosen, fresh, args.steps)
-    cells = rp.cell_verdicts(pairs, committed)
+    verdicts = rp.cell_verdicts(pairs, committed)
     command = "bench reproduce " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["reproduce"] \
         else f"bench reproduce {args.runs}"
-    md = rp.to_markdown(pairs, cells, command, args.runs)
+    md = rp.to_markdown(pairs, verdicts, command, args.runs)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "reproduce.md", md)
-    atomic_write_text(out / "reproduce.json", json.dumps(rp.to_json(pairs, cells), indent=1, default=str))
+    atomic_write_text(out / "reproduce.json", json.dumps(rp.to_json(pairs, verdicts), indent=1, default=str))
     print(md)
     print(f"written: {out / 'reproduce.md'}, {out / 'reproduce.json'}")
     broken = [p for p in pairs if p.same_stack and p.identical is False]

@@ -146,6 +146,18 @@ def recorded_precision(config: dict) -> dict:
     return {**config, "precision_detail": PRECISIONS["fp32"] if prec == "fp32" else BF16_EVERYWHERE}
 
 
+#: Hyperparameters added to a config after runs were recorded without them, with the value that
+#: does what those runs did: a folder without the field is read as having that value (so it
+#: resumes, and a sweep counts it done), and a run asking for another value differs from it.
+HPARAMS_ADDED = {"behavior_model": "gaussian"}
+
+
+def recorded_hparams(hparams: dict, like: dict) -> dict:
+    """A folder's recorded ``hparams`` with the fields of :data:`HPARAMS_ADDED` that ``like`` (the
+    run asked for) has and it lacks filled in."""
+    return {**{k: v for k, v in HPARAMS_ADDED.items() if k in like and k not in hparams}, **hparams}
+
+
 def config_differences(old: dict, new: dict, keys) -> list[str]:
     """What differs between a run folder's config.json (``old``) and the run asked for (``new``),
     for the error messages of ``bench run`` and ``bench sweep``: each key with both values, and
@@ -153,7 +165,8 @@ def config_differences(old: dict, new: dict, keys) -> list[str]:
     out = []
     for k in keys:
         if k == "hparams":
-            oh, nh = old.get("hparams") or {}, new.get("hparams") or {}
+            nh = new.get("hparams") or {}
+            oh = recorded_hparams(old.get("hparams") or {}, nh)
             out += [f"{h} ({oh.get(h)!r} there, {nh.get(h)!r} here)" for h in sorted(set(oh) | set(nh))
                     if oh.get(h) != nh.get(h)]
         elif old.get(k) != new.get(k):

@@ -175,3 +175,19 @@ def test_a_finite_float64_beyond_float32_is_named_as_such(tmp_path, capsys):
                  str(tmp_path / "runs"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "holds 1e+300 at row 3" in err and "beyond float32's range" in err and "contains inf" not in err
+
+
+def test_a_folder_recorded_before_a_field_existed_resumes_with_that_fields_old_value(tmp_path, data, capsys):
+    """PBRS's behavior_model came after runs were recorded without it; they ran the unsquashed
+    Gaussian, so such a folder resumes as gaussian and refuses tanh_gaussian."""
+    runs = tmp_path / "runs"
+    base = ["run", "--algo", "pbrs", "--dataset", str(data), "--eval-every", "100", "--eval-episodes", "1",
+            "--log-every", "50", "--runs-dir", str(runs), "--no-progress", "--preset", "smoke", *TINY]
+    assert main([*base, "--steps", "100"]) == 0
+    cfg_path = runs / "hopper_tiny-v2" / "pbrs" / "seed0" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    del cfg["hparams"]["behavior_model"]
+    cfg_path.write_text(json.dumps(cfg))
+    assert main([*base, "--steps", "200", "--set", "behavior_model=tanh_gaussian"]) == 2
+    assert "behavior_model ('gaussian' there, 'tanh_gaussian' here)" in capsys.readouterr().err
+    assert main([*base, "--steps", "200"]) == 0

@@ -90,3 +90,37 @@ def test_selection_and_argv(committed, tmp_path):
     argv = rp.run_argv(runs[0], tmp_path / "fresh", 50)
     assert argv[argv.index("--steps") + 1] == "50" and "td3bc.hidden=[16, 16]" in argv
     assert rp.timing_key("update_steps_per_s") and not rp.timing_key("critic/loss")
+
+
+def test_sigterm_stops_the_reproduction_and_its_re_runs(tmp_path):
+    """SIGTERM (or Ctrl-C) to `bench reproduce` ends its re-runs too: none is left writing."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from offline_rl_bench.runner import FolderLock
+
+    data = write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+    runs = tmp_path / "committed"
+    assert main(["run", "--algo", "td3bc", "--dataset", str(data), "--steps", "100", "--eval-every", "50",
+                 "--eval-episodes", "1", "--runs-dir", str(runs), "--no-progress", *TINY]) == 0
+    cfg = runs / "hopper_tiny-v2" / "td3bc" / "seed0" / "config.json"
+    c = json.loads(cfg.read_text())
+    c["steps"] = 100_000  # a long committed run, so the re-run is still going when the signal comes
+    cfg.write_text(json.dumps(c))
+    out = tmp_path / "repro"
+    p = subprocess.Popen([sys.executable, "-m", "offline_rl_bench.cli", "reproduce", str(runs), "--out", str(out)],
+                         env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True)
+    metrics = out / "runs" / "hopper_tiny-v2" / "td3bc" / "seed0" / "metrics.jsonl"
+    deadline = time.perf_counter() + 120
+    while p.poll() is None and not metrics.exists() and time.perf_counter() < deadline:
+        time.sleep(0.1)
+    assert p.poll() is None, p.communicate()[1]
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    with FolderLock(metrics.parent):  # free: no re-run is left holding it
+        pass

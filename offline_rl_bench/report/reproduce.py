@@ -30,7 +30,7 @@ import numpy as np
 from offline_rl_bench import stack
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval.scores import FINAL_EVALS, normalized_score
-from offline_rl_bench.records import read_records
+from offline_rl_bench.records import read_records, recorded_hparams
 from offline_rl_bench.report.runs import RunData, load_runs
 
 #: Bootstrap draws of each interval.
@@ -175,7 +175,8 @@ def compare(committed: list[RunData], fresh_root: Path, steps: int | None) -> li
         if f is None or f.steps_done < n:
             p.note = "not re-run" if f is None else f"re-run stopped at step {f.steps_done:,}"
         else:
-            if (f.config.get("hparams") != c.config.get("hparams")):
+            fh = f.config.get("hparams") or {}
+            if recorded_hparams(c.config.get("hparams") or {}, fh) != fh:
                 p.note = "settings differ from the committed run's"
             p.difference = first_difference(_records(c.path, n), _records(f.path, n))
             p.identical = p.difference is None

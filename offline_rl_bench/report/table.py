@@ -17,6 +17,7 @@ import numpy as np
 
 from offline_rl_bench import stack
 from offline_rl_bench.paths import DATASETS_DIR
+from offline_rl_bench.records import HPARAMS_ADDED
 from offline_rl_bench.report.runs import PAPER_STEPS, RunData
 
 ALGO_ORDER = ["bc", "td3bc", "cql", "iql", "td3cvae", "uwac", "mopo", "rebrac", "sacn", "edac", "brs", "pbrs", "sac"]
@@ -125,7 +126,8 @@ def mixed_settings(runs: list[RunData]) -> list[str]:
 
     keys = [(k, lambda r, k=k: r.config.get(k)) for k in _CELL_KEYS]
     names = sorted({h for r in runs for h in (r.config.get("hparams") or {})})
-    keys += [(h, lambda r, h=h: (r.config.get("hparams") or {}).get(h)) for h in names]
+    # a field added since some runs were recorded reads as the value they ran with (HPARAMS_ADDED)
+    keys += [(h, lambda r, h=h: (r.config.get("hparams") or {}).get(h, HPARAMS_ADDED.get(h))) for h in names]
     for name, get in keys:
         by = values(get)
         if len(by) > 1:
