@@ -496,7 +496,12 @@ def cmd_report(args) -> int:
         compare = tuple(csv_list(args.compare))
         if len(compare) != 2 or compare[0] == compare[1]:
             raise ConfigError(f"--compare {args.compare}: give two different algorithms, X,Y (P(X > Y))")
-    res = build_report(args.runs, out, compare=compare)
+    draw = None
+    if args.algos:
+        from offline_rl_bench.sweep.spec import csv_list
+
+        draw = csv_list(args.algos)
+    res = build_report(args.runs, out, compare=compare, draw=draw)
     print(res["markdown"])
     for (x, a), (p, lo, hi) in res["prob_improvement"].items():
         print(f"P({x} > {a}) = {p:.2f} [{lo:.2f}, {hi:.2f}] (95% stratified bootstrap over seeds)")
@@ -760,6 +765,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="Table 1, aggregates and figures from run folders")
     rp.add_argument("runs", nargs="+", help="run directories (searched recursively for config.json)")
     rp.add_argument("--out", help="output folder (default: reports/<name of the first runs dir>)")
+    rp.add_argument("--algos", metavar="A,B,...", help="the algorithms the learning curves, aggregates and profile "
+                                                      "draw (default: all; the table keeps every one)")
     rp.add_argument("--compare", metavar="X,Y", help="report P(X > Y) for this pair (default: PBRS against each other "
                                                     "algorithm)")
     rp.set_defaults(func=cmd_report)

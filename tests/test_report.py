@@ -219,3 +219,21 @@ def test_bench_runs_table_shows_the_range_of_steps_when_seeds_differ():
     rows = print_summary([res(0, 200), res(1, 300), res(2, 300)], None, console=console)
     assert (rows[0]["steps"], rows[0]["steps_max"]) == (200, 300)
     assert "200-300 *" in console.export_text()
+
+
+def test_every_algorithm_has_its_own_colour_and_pbrs_and_cql_stand_out():
+    from offline_rl_bench.report.plots import STYLES, _style
+    from offline_rl_bench.report.table import ALGO_ORDER
+
+    assert set(STYLES) == set(ALGO_ORDER)
+    assert len({c for c, _, _ in STYLES.values()}) == len(STYLES)  # no two algorithms share a colour
+    assert _style("pbrs c=0.3") == STYLES["pbrs"]
+    assert STYLES["pbrs"][2] == STYLES["cql"][2] == max(w for _, _, w in STYLES.values())
+
+
+def test_algos_chooses_what_the_figures_draw(runs, tmp_path, capsys):
+    res = build_report([runs], tmp_path / "r", draw=["pbrs"])
+    assert set(res["aggregates"]) == {"pbrs"}  # the table keeps every algorithm
+    assert "cql" in res["markdown"]
+    assert main(["report", str(runs), "--out", str(tmp_path / "r2"), "--algos", "pbrs,nope"]) == 2
+    assert "no runs of nope" in capsys.readouterr().err

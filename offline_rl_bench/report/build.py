@@ -33,10 +33,12 @@ def per_algo_scores(runs) -> dict[str, dict[str, np.ndarray]]:
     return {a: {t: np.array(v) for t, v in d.items()} for a, d in out.items()}
 
 
-def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | None = None) -> dict:
+def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | None = None,
+                 draw: list[str] | None = None) -> dict:
     """Table 1, scores.csv, figures, aggregates and P(X > Y) into ``out``. ``compare``: the pair
     (X, Y) whose probability of improvement is reported (default: PBRS against every other
-    algorithm). ``prob_improvement`` maps (X, Y) to (P, low, high)."""
+    algorithm). ``prob_improvement`` maps (X, Y) to (P, low, high). ``draw``: the algorithms the
+    learning curves, aggregates and performance profile show (default: all; the table keeps all)."""
     runs = load_runs(roots)
     if not runs:
         raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")
@@ -48,7 +50,13 @@ def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | N
     write_tables(tab, out)
     write_csv(final_scores_rows(runs), out / "scores.csv")
     figures = []
-    if plots.learning_curves(main_runs, out / "learning_curves.png"):
+    if draw:
+        unknown = sorted(set(draw) - {r.algo for r in main_runs})
+        if unknown:
+            raise BenchError(f"--algos: no runs of {', '.join(unknown)}; algorithms here: "
+                             f"{', '.join(sorted({r.algo for r in main_runs}))}")
+    drawn_runs = [r for r in main_runs if not draw or r.algo in draw]
+    if plots.learning_curves(drawn_runs, out / "learning_curves.png"):
         figures.append(("learning_curves.png", "Learning curves: D4RL-normalised score against gradient steps, "
                                                "one panel per task, mean ± std band over seeds."))
     if plots.figure1(main_runs, out / "figure1.png"):
@@ -60,7 +68,7 @@ def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | N
         figures.append(("figure2.png", "Figure 2 (PBRS paper): PBRS's final score for each c of the sweep, per task."))
     agg = {}
     pi = {}
-    scores, common, left_out = aggregate_selection(per_algo_scores(main_runs))
+    scores, common, left_out = aggregate_selection(per_algo_scores(drawn_runs))
     if scores:
         agg = plots.aggregates(scores, out / "aggregates.png", out / "performance_profile.png",
                                label=protocol_label(main_runs))

@@ -11,7 +11,7 @@ import numpy as np
 
 from offline_rl_bench.report import stats
 from offline_rl_bench.report.runs import RunData, protocol_label
-from offline_rl_bench.report.table import ALGO_ORDER, _algo_key, _task_key
+from offline_rl_bench.report.table import _algo_key, _task_key
 
 
 def _fit(fig, text: str, fontsize: float) -> str:
@@ -62,8 +62,9 @@ def learning_curves(runs: list[RunData], path: Path) -> bool:
             x, m, s = _series(by_task[task][algo], "score_mean")
             if len(x):
                 n = len(by_task[task][algo])
-                ax.plot(x, m, label=f"{algo} ({n} seed{'s' if n > 1 else ''})", color=_color(algo))
-                ax.fill_between(x, m - s, m + s, alpha=0.2, color=_color(algo))
+                c, ls, lw = _style(algo)
+                ax.plot(x, m, label=f"{algo} ({n} seed{'s' if n > 1 else ''})", color=c, ls=ls, lw=lw)
+                ax.fill_between(x, m - s, m + s, alpha=0.12, color=c, lw=0)
         ax.set_title(task, fontsize=10)
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("D4RL-normalised score")
@@ -83,9 +84,26 @@ def learning_curves(runs: list[RunData], path: Path) -> bool:
     return True
 
 
+#: One colour, line style and width per algorithm, the same in every figure and every report:
+#: PBRS (red) and CQL (blue), the suite's subject, solid and heavier; BRS, PBRS's constant-shift
+#: parent, dashed in orange; the floor (BC) dotted grey. 13 algorithms, 13 distinct colours.
+STYLES = {
+    "pbrs": ("#d62728", "-", 2.4), "cql": ("#1f4e9c", "-", 2.4), "brs": ("#ff7f0e", "--", 1.8),
+    "td3bc": ("#2ca02c", "-", 1.5), "iql": ("#9467bd", "-", 1.5), "bc": ("#7f7f7f", ":", 1.6),
+    "td3cvae": ("#8c564b", "-.", 1.4), "uwac": ("#e377c2", "-.", 1.4), "mopo": ("#bcbd22", "-.", 1.4),
+    "rebrac": ("#17becf", "--", 1.4), "sacn": ("#393b79", ":", 1.4), "edac": ("#00876c", ":", 1.4),
+    "sac": ("#000000", ":", 1.2),
+}
+_OTHER = ("#999999", "-", 1.2)
+
+
+def _style(algo: str) -> tuple[str, str, float]:
+    """(colour, line style, width) of an algorithm or a sweep member of it (``pbrs c=0.3``)."""
+    return STYLES.get(algo.split()[0], _OTHER)
+
+
 def _color(algo: str) -> str:
-    base = algo.split()[0]
-    return f"C{ALGO_ORDER.index(base) % 10}" if base in ALGO_ORDER else "C9"
+    return _style(algo)[0]
 
 
 def _save(fig, path: Path, **kw) -> None:
@@ -142,12 +160,13 @@ def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs") ->
             axes[i, j].set_xlabel("gradient steps")
         for ax in axes[:, j]:
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=8, loc="best")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, frameon=False, bbox_to_anchor=(0.5, 0.0))
     used = [r for r in runs if r.algo in (a, b) and r.task in tasks]
     title = _fit(fig, f"Figure 1: CQL vs PBRS ({protocol_label(used)}). Rows: target shift mean and std, action "
                       f"distance, value gap (a_ood half uniform, half from pi)", 11)
     fig.suptitle(title, fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.012 * (title.count("\n") + 2)))
+    fig.tight_layout(rect=(0, 0.03, 1, 1 - 0.012 * (title.count("\n") + 2)))
     _save(fig, path)
     plt.close(fig)
     return True
@@ -234,7 +253,8 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
     taus = np.linspace(float(allv.min()) - pad, float(allv.max()) + pad, 201)
     fig, ax = plt.subplots(figsize=(6, 4))
     for a in algos:
-        ax.plot(taus, stats.performance_profile(per_algo[a], taus), label=a, color=_color(a))
+        c, ls, lw = _style(a)
+        ax.plot(taus, stats.performance_profile(per_algo[a], taus), label=a, color=c, ls=ls, lw=lw)
     ax.set_xlabel(r"D4RL-normalised score $\tau$")
     ax.set_ylabel(r"fraction of runs with score $> \tau$")
     ax.set_title("Performance profile (all tasks and seeds)" + (f"\n{label}" if label else ""), fontsize=11)
