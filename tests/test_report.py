@@ -237,3 +237,31 @@ def test_algos_chooses_what_the_figures_draw(runs, tmp_path, capsys):
     assert "cql" in res["markdown"]
     assert main(["report", str(runs), "--out", str(tmp_path / "r2"), "--algos", "pbrs,nope"]) == 2
     assert "no runs of nope" in capsys.readouterr().err
+
+
+def test_best_beside_last(runs, tmp_path):
+    """CORL's "best" (each seed's highest evaluation) in scores.csv and table_best.md, beside the
+    paper's "last" (mean of the last 10), never replacing it."""
+    import csv
+
+    build_report([runs], tmp_path / "r")
+    rows = list(csv.DictReader(open(tmp_path / "r" / "scores.csv")))
+    for row in rows:
+        if row["final_score"] and row["best_score"]:
+            assert float(row["best_score"]) >= float(row["final_score"]) - 1e-9
+    best = (tmp_path / "r" / "table_best.md").read_text()
+    assert 'each seed\'s highest single evaluation (CORL\'s "best")' in best
+    tab = build_table(load_runs([runs]), which="best")
+    assert not tab.reported_cols  # published numbers are "last": not beside a "best" table
+
+
+def test_a_run_off_the_pinned_stack_is_noted(runs, tmp_path):
+    import json
+
+    cfg = next(runs.rglob("config.json"))
+    c = json.loads(cfg.read_text())
+    c["versions"] = {**c.get("versions", {}), "mujoco": "4.2.0", "torch": "2.13.0", "numpy": "2.4.6",
+                     "gymnasium": "1.4.0", "h5py": "3.16.0"}
+    cfg.write_text(json.dumps(c))
+    md = to_markdown(build_table(load_runs([runs])))
+    assert "made on a stack other than the pinned one" in md and "mujoco 4.2.0 (pinned 4.0.1)" in md

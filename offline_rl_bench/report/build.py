@@ -20,6 +20,7 @@ from offline_rl_bench.report.table import (
     reported_total,
     row_label,
     seeds_steps,
+    to_markdown,
     write_tables,
 )
 
@@ -48,6 +49,7 @@ def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | N
     main_runs = [r for r in runs if " " not in r.algo]  # sweeps ("pbrs c=0.3") go to Figure 2 only
     tab = build_table(main_runs)
     write_tables(tab, out)
+    (out / "table_best.md").write_text(to_markdown(build_table(main_runs, which="best")))
     write_csv(final_scores_rows(runs), out / "scores.csv")
     figures = []
     if draw:
@@ -172,6 +174,9 @@ figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
 <h2>Table 1</h2>
 <div style="overflow-x:auto"><table><tr>{head}</tr>{''.join(rows)}</table></div>
 <ul>{notes}</ul>
+<p>Files: <a href="table.md">table.md</a>, <a href="table.csv">table.csv</a>, <a href="table.tex">table.tex</a>,
+<a href="table_best.md">table_best.md</a> (CORL's "best": each seed's highest evaluation, beside this "last"),
+<a href="scores.csv">scores.csv</a> (one row per seed: last and best).</p>
 <h2>Aggregates</h2>
 <p>Over the tasks every algorithm kept has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.{e(ci_note)}</p>
 <table><tr><th>algorithm</th><th>IQM [95% CI]</th><th>mean [95% CI]</th><th>optimality gap [95% CI]</th></tr>{agg_rows}</table>

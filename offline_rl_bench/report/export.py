@@ -1,7 +1,8 @@
 """Run records in the shapes other tools read.
 
 - ``scores.csv`` (written by ``bench report``): one row per (task, algorithm, seed) with the
-  seed's final score, the input of rliable's runs x tasks matrices.
+  seed's final ("last": mean of the last 10 evaluations) and "best" (highest evaluation) scores,
+  the input of rliable's runs x tasks matrices.
 - ``bench export RUNS... --format csv|parquet --out FILE``: long format, one row per (task,
   algorithm, seed, evaluation step), for pandas or rliable without a join.
 """
@@ -24,7 +25,7 @@ def final_scores_rows(runs: list[RunData]) -> list[dict]:
         rows.append({"task": r.task, "algo": r.config.get("algo", r.algo), "label": r.algo, "seed": r.seed,
                      "status": r.status if not r.damage else f"damaged: {r.damage}",
                      "final_score": r.final(), "final_score_own": r.final("score_own_mean"),
-                     "final_return": r.final("return_mean"), "steps": r.steps_done, "target_steps": r.target_steps,
+                     "final_return": r.final("return_mean"), "best_score": r.best(), "steps": r.steps_done, "target_steps": r.target_steps,
                      "evaluations": len(r.evals), "preset": r.preset, "dataset_kind": r.kind})
     return rows
 

@@ -77,8 +77,15 @@ class RunData:
         return out
 
     def final(self, key: str = "score_mean") -> float | None:
+        """The "last" score (the paper's and CORL's): the mean of the last 10 evaluations."""
         s = self.scores(key)
         return float(np.mean(s[-FINAL_EVALS:])) if s else None
+
+    def best(self, key: str = "score_mean") -> float | None:
+        """CORL's "best" score: the highest single evaluation of the run (an optimistic number,
+        reported beside "last", never instead of it)."""
+        s = self.scores(key)
+        return float(np.max(s)) if s else None
 
 
 def protocol_label(runs: list[RunData]) -> str:

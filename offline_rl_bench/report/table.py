@@ -85,7 +85,7 @@ def load_published() -> dict[tuple[str, str, str], tuple[float, float]]:
     return out
 
 
-def make_cell(runs: list[RunData]) -> Cell:
+def make_cell(runs: list[RunData], which: str = "last") -> Cell:
     if not runs:
         return Cell("no run")
     broken = [r for r in runs if r.status == "damaged"]
@@ -101,8 +101,9 @@ def make_cell(runs: list[RunData]) -> Cell:
         return Cell("running", seeds=len(runs), detail=f"running ({r.steps_done:,}/{r.target_steps:,} steps)")
     if any(r.status == "no evaluations" for r in runs):
         return Cell("no evaluations", seeds=len(runs), detail="no evaluation yet")
-    finals = np.array([r.final() for r in runs], dtype=float)
-    own = [r.final("score_own_mean") for r in runs]
+    score = RunData.final if which == "last" else RunData.best
+    finals = np.array([score(r) for r in runs], dtype=float)
+    own = [score(r, "score_own_mean") for r in runs]
     own = np.array(own, dtype=float) if all(o is not None for o in own) else None
     return Cell("ok", float(finals.mean()), float(finals.std()),
                 None if own is None else float(own.mean()), None if own is None else float(own.std()),
@@ -136,7 +137,10 @@ def mixed_settings(runs: list[RunData]) -> list[str]:
     return out
 
 
-def build_table(runs: list[RunData], published: bool = True) -> Table:
+def build_table(runs: list[RunData], published: bool = True, which: str = "last") -> Table:
+    """Table 1 of ``runs``: each cell the seeds' "last" scores (the mean of each seed's last 10
+    evaluations, the paper's protocol), or with ``which="best"`` CORL's "best" (each seed's highest
+    evaluation; then without published columns, which report "last")."""
     groups: dict = defaultdict(list)
     kinds = {}
     for r in runs:
@@ -144,7 +148,7 @@ def build_table(runs: list[RunData], published: bool = True) -> Table:
         kinds[r.task] = r.kind
     tasks = sorted({r.task for r in runs}, key=_task_key)
     algos = sorted({r.algo for r in runs}, key=_algo_key)
-    cells = {(t, a): make_cell(groups.get((t, a), [])) for t in tasks for a in algos}
+    cells = {(t, a): make_cell(groups.get((t, a), []), which) for t in tasks for a in algos}
     for t in tasks:
         vals = [cells[(t, a)].mean for a in algos if cells[(t, a)].status == "ok"]
         if vals:
@@ -171,10 +175,10 @@ def build_table(runs: list[RunData], published: bool = True) -> Table:
         diffs = stack.differences(r.config.get("versions") or {}) if r.config else []
         if diffs:
             unpinned[stack.describe(diffs)].append(f"{r.task}/{r.algo}/seed{r.seed}")
-    for what, which in sorted(unpinned.items()):
+    for what, names in sorted(unpinned.items()):
         tab.notes.append(f"made on a stack other than the pinned one (constraints.txt), {what}: "
-                         f"{len(which)} run{'s' if len(which) > 1 else ''} ({', '.join(which[:4])}"
-                         f"{', ...' if len(which) > 4 else ''}); not reproducible as recorded")
+                         f"{len(names)} run{'s' if len(names) > 1 else ''} ({', '.join(names[:4])}"
+                         f"{', ...' if len(names) > 4 else ''}); not reproducible as recorded")
     steps = {c.steps for c in cells.values() if c.status == "ok"}
     if len(steps) > 1:
         tab.notes.append(f"cells ran different numbers of steps ({', '.join(f'{s:,}' for s in sorted(steps))})")
@@ -189,7 +193,10 @@ def build_table(runs: list[RunData], published: bool = True) -> Table:
                          "scores are normalised with D4RL's reference returns, and 'own' with the replica's own "
                          "measured random and expert returns; reported numbers are for D4RL's data and are not "
                          "comparable (n/c)")
-    if published and any(d4rl_task_of(t) for t in tasks):  # replica rows alone: nothing comparable
+    if which == "best":
+        tab.notes.insert(0, "best: each seed's highest single evaluation (CORL's \"best\"), averaged over seeds; "
+                            "optimistic by construction: table.md (\"last\") holds the paper's protocol")
+    if published and which == "last" and any(d4rl_task_of(t) for t in tasks):  # replica rows alone: nothing comparable
         pub = load_published()
         for src in SOURCES:
             for a in algos:
