@@ -903,6 +903,16 @@ def main(argv: list[str] | None = None) -> int:
                 IsADirectoryError: " (a folder stands where a file is needed)"}.get(type(e), "")
         print(f"error: {where}: {e.strerror}{hint}", file=sys.stderr)
         return 2
+    except OSError as e:
+        # what the OS refuses (a full disk, a read-only file system, a name too long, a quota):
+        # one line naming the file; the atomic writers removed their partial files
+        import errno
+
+        if e.errno not in (errno.ENOSPC, errno.EROFS, errno.ENAMETOOLONG, errno.EDQUOT, errno.EACCES, errno.EMFILE):
+            raise
+        where = e.filename if e.filename2 is None else f"{e.filename} -> {e.filename2}"
+        print(f"error: {where or 'a file'}: {e.strerror}; nothing was left half-written", file=sys.stderr)
+        return 2
     except KeyboardInterrupt as e:
         how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
         print(f"{how}: run the same command again to resume; each run goes on from its last checkpoint "

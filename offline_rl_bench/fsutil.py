@@ -11,10 +11,22 @@ from pathlib import Path
 from offline_rl_bench.errors import DatasetError
 
 
+def _replace_or_clean(tmp: Path, path: Path, write) -> None:
+    """``write(tmp)`` then move it over ``path``; a failed write (a full disk: ENOSPC) removes the
+    partial ``tmp`` and leaves ``path`` as it was."""
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
+
+
 def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    _replace_or_clean(path.with_name(path.name + ".tmp"), path, lambda t: t.write_text(text))
 
 
 def atomic_write_json(path: Path, obj, **kw) -> None:
@@ -24,9 +36,13 @@ def atomic_write_json(path: Path, obj, **kw) -> None:
 def atomic_torch_save(obj, path: Path) -> None:
     import torch
 
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        _replace_or_clean(path.with_name(path.name + ".tmp"), path, lambda t: torch.save(obj, t))
+    except RuntimeError as e:  # torch's writer reports a full disk as a RuntimeError
+        from offline_rl_bench.errors import RunError
+
+        raise RunError(f"{path}: could not be written ({(str(e).splitlines() or [''])[0]}; a full disk?); the "
+                       f"previous file, if any, is kept") from None
 
 
 def safe_load(path: Path, map_location="cpu"):

@@ -191,3 +191,81 @@ def test_a_folder_recorded_before_a_field_existed_resumes_with_that_fields_old_v
     assert main([*base, "--steps", "200", "--set", "behavior_model=tanh_gaussian"]) == 2
     assert "behavior_model ('gaussian' there, 'tanh_gaussian' here)" in capsys.readouterr().err
     assert main([*base, "--steps", "200"]) == 0
+
+
+def test_a_full_disk_is_one_line_and_leaves_no_partial_file(tmp_path, data, monkeypatch, capsys):
+    import errno
+    from pathlib import Path
+
+    from offline_rl_bench import fsutil
+
+    target = tmp_path / "x.json"
+    target.write_text("old")
+    real = Path.write_text
+
+    def full(self, *a, **k):
+        if self.name.endswith(".tmp"):
+            real(self, "partial")
+            raise OSError(errno.ENOSPC, "No space left on device", str(self))
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Path, "write_text", full)
+    with pytest.raises(OSError):
+        fsutil.atomic_write_text(target, "new")
+    assert target.read_text() == "old" and not (tmp_path / "x.json.tmp").exists()
+    assert main(_argv(data, tmp_path / "runs")) == 2
+    err = capsys.readouterr().err
+    assert "No space left on device; nothing was left half-written" in err and "Traceback" not in err
+    assert not list((tmp_path / "runs").rglob("*.tmp"))
+
+
+def test_a_checkpoint_the_disk_cannot_take_is_an_error_that_keeps_the_old_one(tmp_path, monkeypatch):
+    import torch
+
+    from offline_rl_bench import fsutil
+    from offline_rl_bench.errors import RunError
+
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"a": 1}, path)
+
+    def failing(obj, f):
+        open(f, "wb").write(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:626] . unexpected pos 64 vs 0")
+
+    monkeypatch.setattr(torch, "save", failing)
+    with pytest.raises(RunError, match="could not be written"):
+        fsutil.atomic_torch_save({"a": 2}, path)
+    assert torch.load(path) == {"a": 1} and not (tmp_path / "checkpoint.pt.tmp").exists()
+
+
+def test_a_grid_file_that_is_not_utf8_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "grid.toml"
+    bad.write_bytes(b'preset = "smoke"\n[[grid]]\nalgo = ["bc"] # \xff\xfe\n')
+    assert main(["sweep", str(bad), "--dry-run"]) == 2
+    assert "not a UTF-8 text file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("damage", ["objects", "cut", "missing"])
+def test_a_damaged_packed_replay_names_the_file(tmp_path, damage):
+    import numpy as np
+
+    from offline_rl_bench.errors import DatasetError
+    from offline_rl_bench.replicas.generate import load_pack
+    from offline_rl_bench.replicas.policies import shipped_dir
+
+    path = tmp_path / "medium_replay.npz"
+    good = shipped_dir("hopper") / "medium_replay.npz"
+    if damage == "objects":
+        np.savez(path, actions=np.array([object()], dtype=object))
+    elif damage == "cut":
+        path.write_bytes(good.read_bytes()[:100_000])
+    else:
+        np.savez(path, actions=np.zeros((2, 3), np.float32))
+    with pytest.raises(DatasetError, match=str(path)):
+        load_pack(path)
+    assert set(load_pack(good)) >= {"actions", "episode_seeds"}
+
+
+def test_a_layer_too_wide_to_allocate_is_refused_before_any_folder(tmp_path, data, capsys):
+    assert main(_argv(data, tmp_path / "runs", 100, "--set", "hidden=[200000,200000]")) == 2
+    assert "at most 16,384" in capsys.readouterr().err and not (tmp_path / "runs").exists()

@@ -152,6 +152,9 @@ _NONNEG_INT = {"pretrain_steps", "bc_warmup_steps", "latent_dim", "mmd_warmup_st
 _UNIT_OPEN = {"expectile"}  # (0, 1)
 
 
+#: The widest hidden layer (two of them hold 268M float32 weights, 1 GB).
+MAX_LAYER = 16_384
+
 #: Text fields and the values they take (checked when a config is resolved, not when training starts).
 CHOICES = {"g": ("softplus", "identity"), "ood_actions": ("policy", "cql"),
            "behavior_model": ("gaussian", "tanh_gaussian"), "actor_style": ("default", "corl"),
@@ -169,7 +172,10 @@ def _violated(name: str, v) -> str | None:
         return "a finite number"
     if name == "hidden" or name.endswith("_hidden"):  # hidden, vae_hidden, model_hidden
         ok = bool(v) and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in v)
-        return None if ok else "a non-empty list of positive layer sizes"
+        if not ok:
+            return "a non-empty list of positive layer sizes"
+        # a 200,000-unit layer would ask for 160 GB of weights: refused here, not by the allocator
+        return None if all(h <= MAX_LAYER for h in v) else f"a list of layer sizes of at most {MAX_LAYER:,}"
     rules = [(name in _POSITIVE_INT, v >= 1 if name in _POSITIVE_INT else True, ">= 1"),
              (name in _NONNEG_INT, v >= 0 if name in _NONNEG_INT else True, ">= 0"),
              (name.endswith("_lr"), name.endswith("_lr") and v > 0, "> 0"),

@@ -387,7 +387,7 @@ def _make_kind(env_id, kind, path, pdir, man, progress, size, paths, verify) -> 
                                 progress=progress, extra_attrs={**refs, **rule},
                                 target={key: t[key]} if key in t else None)
     if kind == "medium-replay":
-        pack = np.load(pdir / "medium_replay.npz")
+        pack = load_pack(pdir / "medium_replay.npz")
         arrays = unpack_replay(env_id, pack, source=str(pdir / "medium_replay.npz"), progress=progress)
         return write_replica(path, arrays, {
             "env_id": env_id, "replica_of": "medium-replay", "seed": man["behavior"]["seed"],
@@ -442,10 +442,28 @@ def prefix_arrays(env_id: str, kind: str, pdir: Path, man: dict | None = None) -
         return rollout_arrays(env_id, Float64Policy(agent.actor).sample, PREFIX_TRANSITIONS, seeds[kind],
                               progress=False)
     if kind == "medium-replay":
-        with np.load(pdir / "medium_replay.npz") as pack:
-            k = int(np.searchsorted(np.cumsum(pack["episode_lengths"]), PREFIX_TRANSITIONS)) + 1
-            return unpack_replay(env_id, pack, source=str(pdir / "medium_replay.npz"), progress=False, episodes=k)
+        pack = load_pack(pdir / "medium_replay.npz")
+        k = int(np.searchsorted(np.cumsum(pack["episode_lengths"]), PREFIX_TRANSITIONS)) + 1
+        return unpack_replay(env_id, pack, source=str(pdir / "medium_replay.npz"), progress=False, episodes=k)
     raise ValueError(f"no prefix for replica kind '{kind}' (medium-expert is medium and expert concatenated)")
+
+
+def load_pack(path: Path) -> dict:
+    """A shipped ``medium_replay.npz``, read whole, or a DatasetError naming it (a cut or damaged
+    file, one holding objects, which are never unpickled, or one missing a field)."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            pack = {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise DatasetError(f"{path}: cannot be read as a packed replay ({type(e).__name__}: {e}); restore it from "
+                           f"the repository (git checkout -- {path.name})") from None
+    need = {"actions", "action_log_probs", "episode_lengths", "episode_ends", "episode_seeds",
+            "observations_sha256", "rewards_sha256"}
+    if need - set(pack):
+        raise DatasetError(f"{path}: a packed replay lacks {', '.join(sorted(need - set(pack)))}")
+    return pack
 
 
 def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:

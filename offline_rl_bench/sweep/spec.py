@@ -288,6 +288,10 @@ def read_grid_file(path: str | Path) -> tuple[GridSpec, dict]:
         raise ConfigError(f"{path}: no such grid file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason}); a grid file is TOML") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: a folder, not a grid file") from None
     unknown = set(data) - _TOP_KEYS
     if unknown:
         raise ConfigError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; a grid file takes "
