@@ -269,3 +269,25 @@ def test_a_damaged_packed_replay_names_the_file(tmp_path, damage):
 def test_a_layer_too_wide_to_allocate_is_refused_before_any_folder(tmp_path, data, capsys):
     assert main(_argv(data, tmp_path / "runs", 100, "--set", "hidden=[200000,200000]")) == 2
     assert "at most 16,384" in capsys.readouterr().err and not (tmp_path / "runs").exists()
+
+
+def test_a_d4rl_named_file_run_on_another_env_version_is_refused(tmp_path, capsys):
+    path = write_h5(tmp_path / "hopper_medium_replay-v2.hdf5", synthetic_arrays(n=400))
+    argv = ["run", "--algo", "bc", "--dataset", str(path), "--runs-dir", str(tmp_path / "runs"), "--no-progress",
+            "--steps", "100", "--eval-every", "100", "--eval-episodes", "1", *TINY]
+    assert main([*argv, "--env", "Hopper-v5"]) == 2
+    err = capsys.readouterr().err
+    assert "named as registry task hopper-medium-replay-v2, whose env is Hopper-v4" in err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_minari_dataset_recorded_on_v5_is_not_evaluated_on_v4(tmp_path, monkeypatch, capsys):
+    from tests.conftest import write_minari
+
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    write_minari(root, "mujoco/hopper/medium-v0", synthetic_arrays(n=400), env_id="Hopper-v5")
+    argv = ["run", "--algo", "bc", "--dataset", "mujoco/hopper/medium-v0", "--runs-dir", str(tmp_path / "runs"),
+            "--no-progress", "--steps", "100", "--eval-every", "100", "--eval-episodes", "1", *TINY]
+    assert main([*argv, "--env", "Hopper-v4"]) == 2
+    assert "recorded on Hopper-v5" in capsys.readouterr().err and not (tmp_path / "runs").exists()

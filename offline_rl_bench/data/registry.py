@@ -141,6 +141,13 @@ def resolve_env(dataset: Dataset, env: str | None) -> str:
                 f"{'metadata' if dataset.env_id else 'D4RL file name'} says so) but --env is {env_id}. "
                 f"Pass the matching --env, or rename the file if its name is wrong."
             )
+        if dataset.env_id and dataset.env_id != env_id and family_of(dataset.env_id) == family_of(env_id):
+            # recorded on another version of the env (Minari's env_spec, a replica's attributes):
+            # v4 and v5 differ in rewards and physics, so its results would be for another env
+            raise DatasetError(
+                f"{dataset.source}: the data was recorded on {dataset.env_id} (its metadata says so) but --env is "
+                f"{env_id}, another version of that env (their rewards and dynamics differ). Drop --env, or pass "
+                f"--env {dataset.env_id}.")
         return env_id
     if dataset.env_id:
         return dataset.env_id
@@ -185,5 +192,10 @@ def dataset_label(ds: Dataset, given: str | Path) -> tuple[str, str]:
         if t.path.name.removesuffix(".hdf5") == name and (t.kind == "replica") == (ds.kind == "replica"):
             if ds.env_id and family_of(ds.env_id) != t.env:
                 break
+            if ds.env_id and ds.env_id != t.gym_id:  # the same family, another version (--env Hopper-v5)
+                raise ConfigError(
+                    f"{given}: the file is named as registry task {t.id}, whose env is {t.gym_id}, but it is run as "
+                    f"{ds.env_id} data: its results would be filed, normalised and compared as {t.id}'s. Drop "
+                    f"--env (or pass --env {t.gym_id}), or give --task NAME with a name that is not a registry task's")
             return t.id, f"the file name {Path(given).name} is registry task {t.id}'s"
     return name, "the file's name"
