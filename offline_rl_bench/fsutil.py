@@ -8,7 +8,7 @@ import os
 import zipfile
 from pathlib import Path
 
-from offline_rl_bench.errors import DatasetError
+from offline_rl_bench.errors import DatasetError, RunError
 
 
 def _replace_or_clean(tmp: Path, path: Path, write) -> None:
@@ -39,8 +39,6 @@ def atomic_torch_save(obj, path: Path) -> None:
     try:
         _replace_or_clean(path.with_name(path.name + ".tmp"), path, lambda t: torch.save(obj, t))
     except RuntimeError as e:  # torch's writer reports a full disk as a RuntimeError
-        from offline_rl_bench.errors import RunError
-
         raise RunError(f"{path}: could not be written ({(str(e).splitlines() or [''])[0]}; a full disk?); the "
                        f"previous file, if any, is kept") from None
 

@@ -16,11 +16,8 @@ step are dropped first (they are recomputed identically), so no record is duplic
 from __future__ import annotations
 
 import dataclasses
-import fcntl
-import hashlib
 import json
 import math
-import os
 import platform
 import re
 import signal
@@ -43,30 +40,25 @@ from offline_rl_bench.core.seedstack import COMPILE_REFUSAL, SeedStack, check_ve
 from offline_rl_bench.data.dataset import Dataset, file_sha256
 from offline_rl_bench.data.registry import get_task, load_path, load_task
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
-from offline_rl_bench.errors import ConfigError, DatasetError, FolderLocked, RunError
+from offline_rl_bench.errors import ConfigError, DatasetError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
 from offline_rl_bench.loggers import Loggers
 from offline_rl_bench.records import (
     PRECISIONS,
-    DamagedRecords,
     check_precision,
-    config_differences,
     dumps,
     folder_result,
     read_records,
-    recorded_precision,
     run_folder,
 )
+from offline_rl_bench.runfolder import FolderLock, RecordLog, RunFolder, move_aside
 
 #: States used for the property metrics, and how many per-state action distances each
 #: evaluation record keeps for the Figure 1 histograms.
 DIAG_BATCH = 1024
 HIST_SAMPLES = 256
 
-#: Fields of config.json that must match for a folder to be resumed (steps may grow).
-_MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
-               "eval_seed", "precision", "precision_detail")
 
 
 @dataclass
@@ -189,60 +181,17 @@ class Run:
             "stack_differences": [f"{n} {h} (pinned {p})" for n, h, p in stack.differences()],
         }
         stack.warn_if_unpinned("run")
+        self.folder = RunFolder(self.out, self.config, spec.seed,
+                                schedule=getattr(self.cfg, "actor_lr_schedule", "constant") != "constant")
 
     # -- folder ------------------------------------------------------------------------------
     @property
     def metrics_path(self) -> Path:
-        return self.out / "metrics.jsonl"
+        return self.folder.metrics_path
 
     @property
     def ckpt_path(self) -> Path:
-        return self.out / "checkpoint.pt"
-
-    def _check_existing(self) -> None:
-        path = self.out / "config.json"
-        fix = "Use --restart to move this folder aside and start the run again, or another --runs-dir."
-        if not path.exists():
-            if self.ckpt_path.exists():
-                raise RunError(f"{self.out}: checkpoint.pt without config.json: what it was trained with is unknown, "
-                               f"so it is not resumed. {fix}")
-            if read_records(self.metrics_path):
-                raise RunError(f"{self.metrics_path}: run records without config.json: what they were trained with "
-                               f"is unknown, so they are not replaced. {fix}")
-            return None
-        try:
-            old = json.loads(path.read_text())
-            if not isinstance(old, dict):
-                raise ValueError("not a JSON object")
-        except (ValueError, OSError) as e:
-            raise RunError(f"{path}: damaged ({e}); the run is not resumed. {fix}") from None
-        diff = config_differences(recorded_precision(old), self.config, _MUST_MATCH)
-        if diff:
-            raise RunError(f"{self.out}: this folder holds a run with a different {', '.join(diff)}; it is not "
-                           f"overwritten. Use another --runs-dir, or --restart to move the folder aside and start again.")
-        if old.get("steps") != self.config["steps"] and getattr(self.cfg, "actor_lr_schedule", "constant") != "constant":
-            raise RunError(f"{self.out}: this run's learning-rate schedule runs over its {old.get('steps'):,} steps; "
-                           f"a run of {self.config['steps']:,} steps would follow another schedule, so it is not "
-                           f"extended. Use another --runs-dir for the longer run.")
-        return old
-
-    def _records_without_checkpoint(self, steps: int) -> dict | None:
-        """A folder with records but no checkpoint.pt (a committed run: records kept, checkpoint
-        not): finished at ``steps`` -> its result, read, not retrained; evaluations that stop
-        short -> an error, since nothing can continue them and retraining would overwrite them;
-        no evaluation yet -> None (the run starts again)."""
-        try:
-            evals = [r for r in read_records(self.metrics_path, strict=True) if r["type"] == "eval"]
-        except DamagedRecords as e:
-            raise RunError(f"{e}. The records cannot be trusted. Use --restart to move the folder aside and start "
-                           f"again.") from None
-        if not evals:
-            return None
-        if evals[-1]["step"] >= steps:
-            return self.result()
-        raise RunError(f"{self.out}: evaluations up to step {evals[-1]['step']:,} of {steps:,} but no checkpoint.pt "
-                       f"to continue from (a run copied without its checkpoint); it is not retrained over its "
-                       f"records. Use --restart to move the folder aside and start again, or another --runs-dir.")
+        return self.folder.ckpt_path
 
     def eval_records(self) -> list[dict]:
         return [r for r in read_records(self.metrics_path) if r.get("type") == "eval"]
@@ -252,7 +201,7 @@ class Run:
         """Train and evaluate (or resume), holding the folder's lock: one writer per run folder."""
         if restart and self.out.exists():
             with FolderLock(self.out):
-                _move_aside(self.out)
+                move_aside(self.out)
         self.out.mkdir(parents=True, exist_ok=True)
         with FolderLock(self.out):
             return self._execute(progress)
@@ -275,11 +224,11 @@ class Run:
         is ``self.agent`` from the first yield on; checkpoints save the global torch generator's
         state, or a stack seed's own (:meth:`noise_generator`)."""
         spec, cfg, p = self.spec, self.cfg, self.spec.protocol
-        old = self._check_existing()
+        old = self.folder.check_existing()
         if old and old.get("status") == "diverged":  # finished, as diverged: reported, never resumed
             return {**folder_result(self.out, old), "status": "diverged", "reason": old.get("status_reason", "")}
         if old and not self.ckpt_path.exists():
-            done = self._records_without_checkpoint(p.steps)
+            done = self.folder.records_without_checkpoint(p.steps)
             if done:
                 return done
         torch.manual_seed(spec.seed)
@@ -299,7 +248,7 @@ class Run:
             try:
                 if not isinstance(ckpt, dict):
                     raise TypeError(f"it holds a {type(ckpt).__name__}, not a checkpoint's dict")
-                self._check_identity(ckpt)
+                self.folder.check_identity(ckpt)
                 agent.load_full_state(ckpt["agent"])
                 buffer.generator.set_state(ckpt["buffer_rng"])
                 torch.set_rng_state(ckpt["torch_rng"])
@@ -308,7 +257,7 @@ class Run:
                                f"Use --restart to move the folder aside and start again.") from None
             if self.device.type == "cuda" and ckpt.get("cuda_rng") is not None:
                 torch.cuda.set_rng_state(ckpt["cuda_rng"])
-            recs = self._records_to_resume()
+            recs = self.folder.records_to_resume()
             keep = [r for r in recs if r["update"] <= agent.num_updates]
             main_step = ckpt.get("main_step", 0)
             if main_step > 0 and not any(r["type"] == "eval" and r["step"] == main_step for r in keep):
@@ -445,16 +394,8 @@ class Run:
         """The checks that refuse a folder (other settings, damaged config, records or checkpoint
         pairing), made without writing anything: a seed stack makes them for every seed before it
         sets up any, so that one refused seed leaves the others' folders as they were."""
-        if self._check_existing() and self.ckpt_path.exists():
-            self._records_to_resume()
-
-    def _records_to_resume(self) -> list[dict]:
-        """The records of a run about to resume from its checkpoint; damaged ones refuse the resume."""
-        try:
-            return read_records(self.metrics_path, strict=True)
-        except DamagedRecords as e:
-            raise RunError(f"{e}. The records cannot be trusted, so the run is not resumed. Use --restart to "
-                           f"move the folder aside and start again.") from None
+        if self.folder.check_existing() and self.ckpt_path.exists():
+            self.folder.records_to_resume()
 
     def noise_generator(self) -> torch.Generator:
         """A generator that continues where this run's global torch generator stands now (the
@@ -466,25 +407,6 @@ class Run:
         g.set_state(torch.cuda.get_rng_state(self.device) if cuda else self._cpu_rng)
         self._noise_gen = g
         return g
-
-    def identity(self) -> dict:
-        """What a checkpoint says of the run it belongs to: run id, seed, and a digest of the
-        config.json fields a resume must match (so a checkpoint copied from another seed's or
-        another setting's folder is refused)."""
-        fields = {k: self.config.get(k) for k in _MUST_MATCH}
-        digest = hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()
-        return {"run_id": self.config["run_id"], "seed": self.spec.seed, "config_sha256": digest}
-
-    def _check_identity(self, ckpt: dict) -> None:
-        ident = ckpt.get("identity")
-        if ident is None:  # checkpoints written before they carried an identity: trusted as before
-            return
-        mine = self.identity()
-        if ident != mine:
-            what = [k for k in ("run_id", "seed", "config_sha256") if ident.get(k) != mine[k]]
-            raise RunError(f"{self.ckpt_path}: belongs to another run (run {ident.get('run_id')}, seed "
-                           f"{ident.get('seed')}; its {', '.join(what)} differ from this folder's config.json), so it "
-                           f"is not resumed. Use --restart to move the folder aside and start again.")
 
     def _checkpoint(self, agent, buffer, main_step: int) -> None:
         g, cuda = self._noise_gen, self.device.type == "cuda"
@@ -498,7 +420,7 @@ class Run:
             "torch_rng": torch_rng,
             "cuda_rng": cuda_rng,
             "main_step": main_step,
-            "identity": self.identity(),
+            "identity": self.folder.identity(),
         }
         atomic_torch_save(state, self.ckpt_path)
 
@@ -524,7 +446,7 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
                 for r in busy:
                     held.enter_context(FolderLock(r.out))
                 for r in busy:
-                    _move_aside(r.out)
+                    move_aside(r.out)
         for r in runs:
             r.out.mkdir(parents=True, exist_ok=True)
             locks.enter_context(FolderLock(r.out))
@@ -733,13 +655,6 @@ def training_data(ds: Dataset, cfg, algo: type, device: torch.device, seed: int)
     return normalizer, reward, buffer
 
 
-def _move_aside(out: Path) -> None:
-    """--restart: the run folder renamed ``<name>.old-<time>`` (never deleted); its lock is the caller's."""
-    aside = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.rename(aside)
-    print(f"--restart: moved {out} aside to {aside}", file=sys.stderr)
-
-
 class Clock:
     """Wall-clock of a run's updates: the start, and the time spent in evaluations, diagnostics
     and logging (left out of ``update_steps_per_s``). The seeds of a stack share one, started
@@ -748,77 +663,6 @@ class Clock:
     def __init__(self):
         self.t0 = time.perf_counter()
         self.other_s = 0.0
-
-
-class RecordLog:
-    """metrics.jsonl (appended, flushed, strict JSON), every record tagged with the run's algo,
-    task, seed and id, and copied to the extra loggers."""
-
-    def __init__(self, path: Path, config: dict, sinks):
-        self.f = open(path, "a")
-        self.tags = {"algo": config["algo"], "label": config["label"], "task": config["task"], "seed": config["seed"],
-                     "run": config["run_id"]}
-        self.sinks = sinks
-
-    def write(self, rec: dict) -> None:
-        rec = {**rec, **self.tags}
-        self.f.write(dumps(rec) + "\n")
-        self.f.flush()
-        self.sinks.log(rec)
-
-    def close(self) -> None:
-        self.f.close()
-        self.sinks.close()
-
-
-class FolderLock:
-    """An OS lock (``fcntl.flock``) on ``<run folder>/.lock`` for the whole run. The OS drops it
-    when the holder exits, however it exits, so a stale lock from a dead process never blocks.
-    A second writer gets a RunError naming the folder and the holder's pid."""
-
-    def __init__(self, folder: Path):
-        self.path = Path(folder) / ".lock"
-        self.f = None
-
-    def __enter__(self):
-        for _ in range(10):
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.f = open(self.path, "a+")
-            try:
-                fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                self.f.seek(0)
-                holder = self.f.read().strip() or "unknown"
-                self.f.close()
-                raise FolderLocked(f"{self.path.parent}: another process (pid {holder}) is writing this run folder; "
-                                   f"nothing was changed. Wait for it to finish, or stop it.") from None
-            try:  # the folder may have been moved aside (--restart) between open and lock: lock the new one
-                same = os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            fcntl.flock(self.f, fcntl.LOCK_UN)
-            self.f.close()
-        self.f.seek(0)
-        self.f.truncate()
-        self.f.write(str(os.getpid()))
-        self.f.flush()
-        return self
-
-    def __exit__(self, *exc):
-        # The file goes with the lock, so a finished folder holds no .lock. Removed while still
-        # locked: a process that opened it before then finds it gone once it holds the lock (the
-        # inode check in __enter__) and locks a new one. A folder moved aside (--restart) took
-        # this file with it: the path then names another file, or none, and is left alone.
-        try:
-            if os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino:
-                self.path.unlink()
-        except FileNotFoundError:
-            pass
-        fcntl.flock(self.f, fcntl.LOCK_UN)
-        self.f.close()
-        return False
 
 
 class FiniteWatch:

@@ -37,6 +37,8 @@ def test_every_shipped_manifest_names_each_replica_and_its_prefix():
         assert set(man["replicas"]) == {*KINDS, "medium-expert"}, env
         for kind, d in man["replicas"].items():
             assert len(d["sha256"]) == 64 and set(d["arrays"]) >= {"observations", "actions", "rewards"}
+            assert d["transitions"] == (man["size"] * (2 if kind == "medium-expert" else 1) if kind != "medium-replay"
+                                        else man["medium_replay"]["transitions"])
             assert ("prefix" in d) == (kind != "medium-expert")
             assert d["versions"]["mujoco"] == stack.pinned()["mujoco"]  # made on the pinned stack
 

@@ -470,10 +470,15 @@ def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:
     """Check a regenerated replica against the sha256 its policy folder's manifest ships: True when
     it matches, None when the manifest ships none. A mismatch moves the file aside (to
     ``<name>.unverified.hdf5``, so that no run trains on it as the task's data) and raises an error
-    naming the file, what differs, the installed stack against the pinned one, and the fix."""
+    naming the file, what differs, the installed stack against the pinned one, and the fix. A file
+    of another size than the shipped one (``--size``) is not checked (None)."""
     exp = man.get("replicas", {}).get(kind)
     if not exp:
         return None
+    with h5py.File(path, "r") as f:
+        rows = len(f["rewards"])
+    if exp.get("transitions") is not None and rows != exp["transitions"]:
+        return None  # a replica of another size (bench data make --size, a test): not the shipped one
     sha = file_sha256(path)
     if sha == exp["sha256"]:
         return True
@@ -501,7 +506,9 @@ def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:
 def replica_digests(env_id: str, kind: str, path: Path, pdir: Path) -> dict:
     """What a manifest ships for one replica: the file's sha256, its arrays' digests and (except
     medium-expert) the digests of its regenerated prefix."""
-    out = {"file": path.name, "sha256": file_sha256(path), "arrays": file_digests(path),
+    with h5py.File(path, "r") as f:
+        rows = len(f["rewards"])
+    out = {"file": path.name, "sha256": file_sha256(path), "transitions": rows, "arrays": file_digests(path),
            "made_on": stack.cpu_label(), "versions": stack.installed()}
     if kind != "medium-expert":
         out["prefix"] = array_digests(prefix_arrays(env_id, kind, pdir))

@@ -1,0 +1,205 @@
+"""A run folder and its rules, in one place: the lock (one writer), the record log, the
+checkpoint's identity, and what a folder may hold for a run to be resumed (or reported) rather
+than refused. The run loop (runner.py) asks; nothing here trains.
+
+A folder ``<runs-dir>/<task>/<algo or label>/seed<k>`` holds ``config.json`` (what the run is),
+``metrics.jsonl`` (its records), ``transforms.json`` and, while it can go on, ``checkpoint.pt``.
+Refused, with the folder named and nothing changed: records or a checkpoint without a config; a
+damaged config; a config of another run (:data:`MUST_MATCH`); a longer run onto a schedule that
+spans the run; a checkpoint of another run (:meth:`RunFolder.check_identity`); records that are
+damaged, duplicated or out of order; evaluations without the checkpoint to continue them.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from offline_rl_bench.errors import FolderLocked, RunError
+from offline_rl_bench.records import (
+    DamagedRecords,
+    config_differences,
+    dumps,
+    folder_result,
+    read_records,
+    recorded_precision,
+)
+
+#: Fields of config.json that must match for a folder to be resumed (steps may grow).
+MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
+               "eval_seed", "precision", "precision_detail")
+
+
+class RunFolder:
+    """The folder ``out`` of the run whose config.json would be ``config`` (the dict the run
+    writes, kept by reference), of training seed ``seed``; ``schedule``: whether its learning-rate
+    schedule spans the run's steps (its steps may then not change)."""
+
+    def __init__(self, out: Path, config: dict, seed: int, schedule: bool = False):
+        self.out, self.config, self.seed, self.schedule = Path(out), config, seed, schedule
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.out / "metrics.jsonl"
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def check_existing(self) -> dict | None:
+        """The folder's config.json when it holds this run (to resume or report), None when the
+        folder holds nothing yet; a RunError for anything else (records or a checkpoint without
+        a config, a damaged config, another run's config, a schedule the new steps would change)."""
+        path = self.out / "config.json"
+        fix = "Use --restart to move this folder aside and start the run again, or another --runs-dir."
+        if not path.exists():
+            if self.ckpt_path.exists():
+                raise RunError(f"{self.out}: checkpoint.pt without config.json: what it was trained with is unknown, "
+                               f"so it is not resumed. {fix}")
+            if read_records(self.metrics_path):
+                raise RunError(f"{self.metrics_path}: run records without config.json: what they were trained with "
+                               f"is unknown, so they are not replaced. {fix}")
+            return None
+        try:
+            old = json.loads(path.read_text())
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except (ValueError, OSError) as e:
+            raise RunError(f"{path}: damaged ({e}); the run is not resumed. {fix}") from None
+        diff = config_differences(recorded_precision(old), self.config, MUST_MATCH)
+        if diff:
+            raise RunError(f"{self.out}: this folder holds a run with a different {', '.join(diff)}; it is not "
+                           f"overwritten. Use another --runs-dir, or --restart to move the folder aside and start again.")
+        if old.get("steps") != self.config["steps"] and self.schedule:
+            raise RunError(f"{self.out}: this run's learning-rate schedule runs over its {old.get('steps'):,} steps; "
+                           f"a run of {self.config['steps']:,} steps would follow another schedule, so it is not "
+                           f"extended. Use another --runs-dir for the longer run.")
+        return old
+
+    def records_without_checkpoint(self, steps: int) -> dict | None:
+        """A folder with records but no checkpoint.pt (a committed run: records kept, checkpoint
+        not): finished at ``steps`` -> its result, read, not retrained; evaluations that stop
+        short -> an error, since nothing can continue them and retraining would overwrite them;
+        no evaluation yet -> None (the run starts again)."""
+        try:
+            evals = [r for r in read_records(self.metrics_path, strict=True) if r["type"] == "eval"]
+        except DamagedRecords as e:
+            raise RunError(f"{e}. The records cannot be trusted. Use --restart to move the folder aside and start "
+                           f"again.") from None
+        if not evals:
+            return None
+        if evals[-1]["step"] >= steps:
+            return folder_result(self.out, self.config)
+        raise RunError(f"{self.out}: evaluations up to step {evals[-1]['step']:,} of {steps:,} but no checkpoint.pt "
+                       f"to continue from (a run copied without its checkpoint); it is not retrained over its "
+                       f"records. Use --restart to move the folder aside and start again, or another --runs-dir.")
+
+    def records_to_resume(self) -> list[dict]:
+        """The records of a run about to resume from its checkpoint; damaged ones refuse the resume."""
+        try:
+            return read_records(self.metrics_path, strict=True)
+        except DamagedRecords as e:
+            raise RunError(f"{e}. The records cannot be trusted, so the run is not resumed. Use --restart to "
+                           f"move the folder aside and start again.") from None
+
+    def identity(self) -> dict:
+        """What a checkpoint says of the run it belongs to: run id, seed, and a digest of the
+        config.json fields a resume must match (so a checkpoint copied from another seed's or
+        another setting's folder is refused)."""
+        fields = {k: self.config.get(k) for k in MUST_MATCH}
+        digest = hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()
+        return {"run_id": self.config["run_id"], "seed": self.seed, "config_sha256": digest}
+
+    def check_identity(self, ckpt: dict) -> None:
+        ident = ckpt.get("identity")
+        if ident is None:  # checkpoints written before they carried an identity: trusted as before
+            return
+        mine = self.identity()
+        if ident != mine:
+            what = [k for k in ("run_id", "seed", "config_sha256") if ident.get(k) != mine[k]]
+            raise RunError(f"{self.ckpt_path}: belongs to another run (run {ident.get('run_id')}, seed "
+                           f"{ident.get('seed')}; its {', '.join(what)} differ from this folder's config.json), so it "
+                           f"is not resumed. Use --restart to move the folder aside and start again.")
+
+
+def move_aside(out: Path) -> None:
+    """--restart: the run folder renamed ``<name>.old-<time>`` (never deleted); its lock is the caller's."""
+    aside = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.rename(aside)
+    print(f"--restart: moved {out} aside to {aside}", file=sys.stderr)
+
+
+class RecordLog:
+    """metrics.jsonl (appended, flushed, strict JSON), every record tagged with the run's algo,
+    task, seed and id, and copied to the extra loggers."""
+
+    def __init__(self, path: Path, config: dict, sinks):
+        self.f = open(path, "a")
+        self.tags = {"algo": config["algo"], "label": config["label"], "task": config["task"], "seed": config["seed"],
+                     "run": config["run_id"]}
+        self.sinks = sinks
+
+    def write(self, rec: dict) -> None:
+        rec = {**rec, **self.tags}
+        self.f.write(dumps(rec) + "\n")
+        self.f.flush()
+        self.sinks.log(rec)
+
+    def close(self) -> None:
+        self.f.close()
+        self.sinks.close()
+
+
+class FolderLock:
+    """An OS lock (``fcntl.flock``) on ``<run folder>/.lock`` for the whole run. The OS drops it
+    when the holder exits, however it exits, so a stale lock from a dead process never blocks.
+    A second writer gets a RunError naming the folder and the holder's pid."""
+
+    def __init__(self, folder: Path):
+        self.path = Path(folder) / ".lock"
+        self.f = None
+
+    def __enter__(self):
+        for _ in range(10):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.f = open(self.path, "a+")
+            try:
+                fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                self.f.seek(0)
+                holder = self.f.read().strip() or "unknown"
+                self.f.close()
+                raise FolderLocked(f"{self.path.parent}: another process (pid {holder}) is writing this run folder; "
+                                   f"nothing was changed. Wait for it to finish, or stop it.") from None
+            try:  # the folder may have been moved aside (--restart) between open and lock: lock the new one
+                same = os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            fcntl.flock(self.f, fcntl.LOCK_UN)
+            self.f.close()
+        self.f.seek(0)
+        self.f.truncate()
+        self.f.write(str(os.getpid()))
+        self.f.flush()
+        return self
+
+    def __exit__(self, *exc):
+        # The file goes with the lock, so a finished folder holds no .lock. Removed while still
+        # locked: a process that opened it before then finds it gone once it holds the lock (the
+        # inode check in __enter__) and locks a new one. A folder moved aside (--restart) took
+        # this file with it: the path then names another file, or none, and is left alone.
+        try:
+            if os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino:
+                self.path.unlink()
+        except FileNotFoundError:
+            pass
+        fcntl.flock(self.f, fcntl.LOCK_UN)
+        self.f.close()
+        return False
