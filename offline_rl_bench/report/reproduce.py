@@ -204,6 +204,7 @@ class CellVerdict:
     committed_range: tuple[float, float]
     identical: int
     verdict: str
+    prediction: tuple[float, float] | None = None  # 95% prediction interval of one more committed seed
 
 
 def cell_verdicts(pairs: list[Pair], all_committed: list[RunData], seed: int = 0) -> list[CellVerdict]:
@@ -226,16 +227,36 @@ def cell_verdicts(pairs: list[Pair], all_committed: list[RunData], seed: int = 0
         everyone = [x for x in everyone if x is not None]
         ident = sum(bool(p.identical) for p in ps)
         inside = bool(f_lo <= cm <= f_hi)
+        pred = _prediction_interval(everyone)
+        elsewhere = not any(p.same_stack for p in ps)
         if ident == len(ps):
             verdict = "bit-identical"
+        elif elsewhere and pred is not None:
+            # another CPU: a re-run is one more draw of training; the question is whether it falls
+            # where another committed seed would (the evaluation-noise interval is far too narrow)
+            ok = all(pred[0] <= final_at(p.fresh, n) <= pred[1] for p in ps)
+            verdict = ("consistent: every re-run inside the committed seeds' 95% prediction interval" if ok else
+                       "differs: a re-run outside the committed seeds' 95% prediction interval")
         elif d_lo <= 0 <= d_hi:
             verdict = "consistent (0 inside the difference's interval)"
         else:
             verdict = "differs (0 outside the difference's interval)"
         out.append(CellVerdict(task, algo, sorted(p.committed.seed for p in ps), n, cm, fm, fm - cm, float(d_lo),
                                float(d_hi), float(f_lo), float(f_hi), inside,
-                               (float(min(everyone)), float(max(everyone))), ident, verdict))
+                               (float(min(everyone)), float(max(everyone))), ident, verdict, pred))
     return out
+
+
+def _prediction_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+    """Where one more seed of a cell would fall, from its committed seeds' finals (Student t,
+    mean +- t s sqrt(1 + 1/n)); None with fewer than two seeds."""
+    from scipy import stats as st
+
+    x = np.asarray(values, float)
+    if len(x) < 2:
+        return None
+    half = float(st.t.ppf((1 + level) / 2, len(x) - 1) * x.std(ddof=1) * np.sqrt(1 + 1 / len(x)))
+    return float(x.mean() - half), float(x.mean() + half)
 
 
 def to_markdown(pairs: list[Pair], cells: list[CellVerdict], command: str, runs_dir: str) -> str:
@@ -262,17 +283,20 @@ def to_markdown(pairs: list[Pair], cells: list[CellVerdict], command: str, runs_
         lines += ["", "Per cell (final score: the mean of the last 10 evaluations up to the step cap; intervals "
                   "95%, bootstrap over seeds and, within each seed, evaluation episodes):", "",
                   "| cell | seeds | steps | committed | re-run | difference [95% interval] | committed inside "
-                  "re-run's interval | committed range, all seeds | verdict |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "re-run's interval | committed range, all seeds | next seed's 95% prediction interval | verdict |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for v in cells:
             lines.append(f"| {v.task}/{v.algo} | {','.join(map(str, v.seeds))} | {v.steps:,} | {v.committed_mean:.1f} | "
                          f"{v.fresh_mean:.1f} [{v.fresh_lo:.1f}, {v.fresh_hi:.1f}] | {v.diff:+.1f} "
                          f"[{v.diff_lo:+.1f}, {v.diff_hi:+.1f}] | {'yes' if v.inside else 'no'} | "
-                         f"{v.committed_range[0]:.1f} to {v.committed_range[1]:.1f} | {v.verdict} |")
+                         f"{v.committed_range[0]:.1f} to {v.committed_range[1]:.1f} | "
+                         f"{'—' if v.prediction is None else f'[{v.prediction[0]:.1f}, {v.prediction[1]:.1f}]'} | "
+                         f"{v.verdict} |")
         if any(len(v.seeds) == 1 for v in cells):
-            lines += ["", "With one seed the interval holds the evaluation episodes' noise only, not the spread "
-                      "between training seeds: on another CPU a re-run is one more draw of training, and the "
-                      "committed range over all seeds is the yardstick for it."]
+            lines += ["", "With one seed the difference's interval holds the evaluation episodes' noise only, not "
+                      "the spread between training seeds. On another CPU a re-run is one more draw of training, so "
+                      "its verdict asks whether it falls where one more committed seed would: inside the 95% "
+                      "prediction interval of the cell's committed seeds (mean +- t s sqrt(1 + 1/n))."]
     return "\n".join(lines) + "\n"
 
 
