@@ -139,12 +139,22 @@ def test_a_mismatching_replica_is_moved_aside_with_a_clear_error(tmp_path):
     assert (tmp_path / "hopper_medium-replica.unverified.card.json").exists()  # nothing lost
 
 
-def test_a_stale_cached_replica_is_set_aside(tmp_path, monkeypatch):
+def test_a_stale_cached_replica_is_set_aside_and_one_of_another_size_is_left(tmp_path, monkeypatch):
     from offline_rl_bench.data.registry import get_task
+    from offline_rl_bench.replicas import generate as gen
 
     task = get_task("hopper-medium-replica")
     task.path.parent.mkdir(parents=True, exist_ok=True)
-    _fake_replica(task.path)
+    _fake_replica(task.path)  # 4 transitions: not a build of the shipped 1M replica
+    assert set_aside_if_stale(task) is None and task.path.exists()
+    real = gen.read_manifest
+
+    def four_rows(pdir):
+        man = real(pdir)
+        man["replicas"]["medium"] = {**man["replicas"]["medium"], "transitions": 4}
+        return man
+
+    monkeypatch.setattr(gen, "read_manifest", four_rows)  # now the same size as the shipped one
     aside = set_aside_if_stale(task)
     assert aside is not None and aside.exists() and not task.path.exists() and ".stale-" in aside.name
 

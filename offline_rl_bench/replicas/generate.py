@@ -336,14 +336,21 @@ def make_replica(task, path: Path, progress: bool = True, size: int | None = Non
 
 
 def set_aside_if_stale(task) -> Path | None:
-    """A cached replica file whose sha256 is not the one its shipped policy folder names (made by
-    an older version of the suite, or on another stack) is moved aside to
+    """A cached replica file of the shipped size whose sha256 is not the one its shipped policy
+    folder names (made by an older version of the suite, or on another stack) is moved aside to
     ``<name>.stale-<sha256[:8]>.hdf5``, with a note on stderr, so that it is regenerated rather
     than trained on. Returns where it went (None when the file is current or unchecked)."""
     pdir = policy_dir(task.env)
     exp = read_manifest(pdir).get("replicas", {}).get(task.dataset) if pdir is not None else None
     if not exp or not task.path.exists():
         return None
+    try:
+        with h5py.File(task.path, "r") as f:
+            rows = len(f["rewards"])
+    except (OSError, KeyError):
+        rows = None  # unreadable: the reader names the problem when the run loads it
+    if rows is None or (exp.get("transitions") is not None and rows != exp["transitions"]):
+        return None  # not a build of the shipped replica (bench data make --size, a tiny test replica)
     sha = file_sha256(task.path)
     if sha == exp["sha256"]:
         return None
