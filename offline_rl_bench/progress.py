@@ -29,9 +29,11 @@ def table_width() -> int | None:
 
 
 def summary_line(doc: str | None) -> str:
-    """A module docstring's first paragraph, whole, on one line."""
-    para = (doc or "").strip().split("\n\n")[0]
-    return " ".join(para.split())
+    """A module docstring's first paragraph, whole, on one line, as plain text: reST's ``code``
+    marks dropped, and a paragraph that introduces what follows it (ending in ':') ended as a
+    sentence."""
+    para = " ".join((doc or "").strip().split("\n\n")[0].split()).replace("``", "")
+    return para[:-1].rstrip() + "." if para.endswith(":") else para
 
 
 class RateColumn(ProgressColumn):

@@ -67,3 +67,13 @@ def test_a_reward_scale_or_shift_that_would_be_ignored_is_refused():
         resolve(get_algo("cql").Config, "cql", "hopper-medium-v2", {"reward_shift": -1.0})
     cfg, _ = resolve(TD3BCConfig, "td3bc", "hopper-medium-v2", {"reward_scale": 2.0, "reward_transform": "affine"})
     assert (cfg.reward_transform, cfg.reward_scale) == ("affine", 2.0)
+
+
+def test_bench_list_summaries_are_plain_whole_sentences():
+    from offline_rl_bench.algos import ALGORITHMS
+    from offline_rl_bench.progress import summary_line
+
+    for name, cls in ALGORITHMS.items():
+        line = summary_line(__import__(cls.__module__, fromlist=["x"]).__doc__)
+        assert line and not line.endswith(":") and "``" not in line, (name, line)
+    assert summary_line("A thing (sec. 3):\n\n    x = 1") == "A thing (sec. 3)."
