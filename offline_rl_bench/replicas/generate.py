@@ -335,6 +335,20 @@ def make_replica(task, path: Path, progress: bool = True, size: int | None = Non
     return make_kind(task.gym_id, task.dataset, path, pdir, progress=progress, size=size)
 
 
+def _rows(path: Path) -> int:
+    """How many transitions a replica file holds."""
+    with h5py.File(path, "r") as f:
+        return len(f["rewards"])
+
+
+def _move_with_cards(path: Path, aside: Path) -> None:
+    """A replica file and its cards, renamed to ``aside`` (and its cards' names)."""
+    path.replace(aside)
+    for card, card_aside in zip(card_paths(path), card_paths(aside), strict=True):
+        if card.exists():
+            card.replace(card_aside)
+
+
 def set_aside_if_stale(task) -> Path | None:
     """A cached replica file of the shipped size whose sha256 is not the one its shipped policy
     folder names (made by an older version of the suite, or on another stack) is moved aside to
@@ -345,8 +359,7 @@ def set_aside_if_stale(task) -> Path | None:
     if not exp or not task.path.exists():
         return None
     try:
-        with h5py.File(task.path, "r") as f:
-            rows = len(f["rewards"])
+        rows = _rows(task.path)
     except (OSError, KeyError):
         rows = None  # unreadable: the reader names the problem when the run loads it
     if rows is None or (exp.get("transitions") is not None and rows != exp["transitions"]):
@@ -355,10 +368,7 @@ def set_aside_if_stale(task) -> Path | None:
     if sha == exp["sha256"]:
         return None
     aside = task.path.with_name(task.path.name.removesuffix(".hdf5") + f".stale-{sha[:8]}.hdf5")
-    task.path.replace(aside)
-    for card, card_aside in zip(card_paths(task.path), card_paths(aside), strict=True):
-        if card.exists():
-            card.replace(card_aside)
+    _move_with_cards(task.path, aside)
     print(f"note: {task.path} is not the replica that {pdir / 'manifest.json'} names (sha256 {sha[:16]}..., "
           f"expected {exp['sha256'][:16]}...): made by an older version of the suite or on another stack. "
           f"Moved aside to {aside}; regenerating it.", file=sys.stderr)
@@ -368,13 +378,13 @@ def set_aside_if_stale(task) -> Path | None:
 def make_kind(env_id: str, kind: str, path: Path, pdir: Path, progress: bool = True, size: int | None = None,
               paths: dict | None = None, verify: bool = True) -> Path:
     """One replica of ``kind`` from the policy folder ``pdir`` (``paths``: where the other kinds are
-    or go, for medium-expert, which concatenates medium and expert). A full-size replica whose
-    folder ships its digest is checked against it (:func:`verify_replica`) unless ``verify`` is
+    or go, for medium-expert, which concatenates medium and expert). A replica of the shipped size
+    whose folder ships its digest is checked against it (:func:`verify_replica`) unless ``verify`` is
     False (``bench data digests --write``, which records new digests)."""
     man = read_manifest(pdir)
     stack.warn_if_unpinned("data")
     out = _make_kind(env_id, kind, path, pdir, man, progress, size, paths, verify)
-    if verify and (size or man["size"]) == man["size"]:
+    if verify:  # a replica of another size than the shipped one is left unchecked there
         verify_replica(out, man, kind, pdir)
     return out
 
@@ -482,9 +492,7 @@ def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:
     exp = man.get("replicas", {}).get(kind)
     if not exp:
         return None
-    with h5py.File(path, "r") as f:
-        rows = len(f["rewards"])
-    if exp.get("transitions") is not None and rows != exp["transitions"]:
+    if exp.get("transitions") is not None and _rows(path) != exp["transitions"]:
         return None  # a replica of another size (bench data make --size, a test): not the shipped one
     sha = file_sha256(path)
     if sha == exp["sha256"]:
@@ -492,10 +500,7 @@ def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:
     got = file_digests(path)
     differ = [k for k in DIGEST_KEYS if k in exp.get("arrays", {}) and got.get(k) != exp["arrays"][k]]
     aside = path.with_name(path.name.removesuffix(".hdf5") + ".unverified.hdf5")
-    path.replace(aside)
-    for card, card_aside in zip(card_paths(path), card_paths(aside), strict=True):
-        if card.exists():
-            card.replace(card_aside)
+    _move_with_cards(path, aside)
     what = (f"its arrays differ ({', '.join(differ)})" if differ else
             "its arrays are the shipped ones, so only the file's attributes or HDF5 layout differ")
     diffs = stack.differences()
@@ -513,9 +518,7 @@ def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:
 def replica_digests(env_id: str, kind: str, path: Path, pdir: Path) -> dict:
     """What a manifest ships for one replica: the file's sha256, its arrays' digests and (except
     medium-expert) the digests of its regenerated prefix."""
-    with h5py.File(path, "r") as f:
-        rows = len(f["rewards"])
-    out = {"file": path.name, "sha256": file_sha256(path), "transitions": rows, "arrays": file_digests(path),
+    out = {"file": path.name, "sha256": file_sha256(path), "transitions": _rows(path), "arrays": file_digests(path),
            "made_on": stack.cpu_label(), "versions": stack.installed()}
     if kind != "medium-expert":
         out["prefix"] = array_digests(prefix_arrays(env_id, kind, pdir))
