@@ -599,11 +599,12 @@ def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> 
         return done.value
 
 
-def load_trained(run: Path):
+def load_trained(run: Path, ckpt: dict | None = None):
     """A run folder's agent as its checkpoint left it, for scripts that study trained agents
     (``tests/benchmarks/precision_grads.py``, ``tests/benchmarks/denormals.py``): (config.json's
     dict, the agent's class, its config, the run's dataset as a ``TensorBuffer`` normalised as the
-    run trains, seeded 0, and the agent)."""
+    run trains, seeded 0, and the agent). ``ckpt``: the checkpoint's contents, when the caller has
+    read them already."""
     if not (run / "checkpoint.pt").exists() or not (run / "config.json").exists():
         raise ConfigError(f"{run}: no checkpoint.pt and config.json (a run folder of `bench run`, finished or partial)")
     config = json.loads((run / "config.json").read_text())
@@ -617,7 +618,7 @@ def load_trained(run: Path):
     agent = cls(cfg, ds.obs_dim, ds.act_dim)
     agent.horizon = config["steps"]  # as the run set them: its learning-rate schedules, its data
     agent.attach_data(buf)
-    agent.load_full_state(safe_load(run / "checkpoint.pt")["agent"])
+    agent.load_full_state((ckpt if ckpt is not None else safe_load(run / "checkpoint.pt"))["agent"])
     return config, cls, cfg, buf, agent
 
 
@@ -626,7 +627,8 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     state normaliser the run recorded (transforms.json): ``episodes`` (default: the run's) from
     evaluation seed ``seed`` (default: the run's own, so that an agent checkpointed at an
     evaluation reproduces that evaluation's record). ``frames``: the first episode rendered into it."""
-    config, _cls, _cfg, _buf, agent = load_trained(run)
+    ckpt = safe_load(run / "checkpoint.pt")  # read once: the agent's state and the step it was written at
+    config, _cls, _cfg, _buf, agent = load_trained(run, ckpt)
     try:
         norm = StateNormalizer(**json.loads((run / "transforms.json").read_text())["state_normalizer"])
     except (OSError, ValueError, KeyError, TypeError) as e:
@@ -636,7 +638,7 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     first = run_eval_seed(int(config["seed"])) if seed is None else seed
     ev = evaluate(agent.act, config["env_id"], n, seed=first, obs_transform=norm,
                   own_refs=tuple(own) if own else None, frames=frames)
-    step = int(safe_load(run / "checkpoint.pt").get("main_step", 0))
+    step = int(ckpt.get("main_step", 0))
     recorded = next((r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval" and r["step"] == step), None)
     same_protocol = seed is None and n == int(config["eval_episodes"])
     return {"run": config["run_id"], "step": step, "episodes": n, "eval_seed": first, **ev,
