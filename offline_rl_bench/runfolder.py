@@ -99,6 +99,20 @@ class RunFolder:
                        f"to continue from (a run copied without its checkpoint); it is not retrained over its "
                        f"records. Use --restart to move the folder aside and start again, or another --runs-dir.")
 
+    def finished_result(self, steps: int) -> dict | None:
+        """The result of a run that is already finished at ``steps`` (its config matches and its
+        evaluations reach ``steps``, or it diverged), read without writing anything; None otherwise."""
+        old = self.check_existing()
+        if old is None:
+            return None
+        try:
+            evals = [r for r in read_records(self.metrics_path, strict=True) if r["type"] == "eval"]
+        except DamagedRecords:
+            return None
+        if old.get("status") == "diverged" or (evals and evals[-1]["step"] >= steps):
+            return folder_result(self.out, old)
+        return None
+
     def records_to_resume(self) -> list[dict]:
         """The records of a run about to resume from its checkpoint; damaged ones refuse the resume."""
         try:

@@ -16,6 +16,7 @@ step are dropped first (they are recomputed identically), so no record is duplic
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import math
 import platform
@@ -203,8 +204,19 @@ class Run:
             with FolderLock(self.out):
                 move_aside(self.out)
         self.out.mkdir(parents=True, exist_ok=True)
-        with FolderLock(self.out):
+        try:
+            lock = FolderLock(self.out).__enter__()
+        except OSError as e:
+            # a folder that cannot be written (a read-only file system, another user's files):
+            # a finished run is still read and reported, since reading it writes nothing
+            done = e.errno in (errno.EROFS, errno.EACCES, errno.EPERM) and self.folder.finished_result(self.spec.protocol.steps)
+            if done:
+                return done
+            raise
+        try:
             return self._execute(progress)
+        finally:
+            lock.__exit__(None, None, None)
 
     def _execute(self, progress=None) -> dict:
         """Drive :meth:`steps` with the agent's own update (the single-run loop)."""

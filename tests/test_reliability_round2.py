@@ -291,3 +291,51 @@ def test_a_minari_dataset_recorded_on_v5_is_not_evaluated_on_v4(tmp_path, monkey
             "--no-progress", "--steps", "100", "--eval-every", "100", "--eval-episodes", "1", *TINY]
     assert main([*argv, "--env", "Hopper-v4"]) == 2
     assert "recorded on Hopper-v5" in capsys.readouterr().err and not (tmp_path / "runs").exists()
+
+
+def test_a_finished_run_on_a_read_only_folder_is_read_not_refused(tmp_path, data, monkeypatch, capsys):
+    import errno
+
+    from offline_rl_bench import runfolder
+
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    before = _files(_folder(runs))
+    real_open = open
+
+    def read_only(path, mode="r", *a, **k):  # what a read-only file system answers to a write
+        if any(c in mode for c in "wax+"):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real_open(path, mode, *a, **k)
+
+    monkeypatch.setattr(runfolder, "open", read_only, raising=False)
+    capsys.readouterr()
+    assert main(_argv(data, runs)) == 0  # finished: reported from its records
+    assert "td3bc" in capsys.readouterr().out
+    assert main(_argv(data, runs, 300)) == 2  # unfinished: it would have to write, and says so in one line
+    err = capsys.readouterr().err
+    assert "Read-only file system" in err and ".lock" in err and "Traceback" not in err
+    assert _files(_folder(runs)) == before
+
+
+def test_a_sweep_over_a_dataset_whose_name_cannot_be_a_folder_spawns_nothing(tmp_path, capsys):
+    bad = write_h5(tmp_path / "hopper_café-v2.hdf5", synthetic_arrays(n=400))
+    runs = tmp_path / "runs"
+    assert main(["sweep", "--algo", "td3bc", "--dataset", str(bad), "--env", "Hopper-v4", "--steps", "100",
+                 "--runs-dir", str(runs), "--no-progress", "--no-report", *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "the dataset's name 'hopper_café-v2'" in err and "--task NAME" in err
+    assert not runs.exists()
+
+
+@pytest.mark.parametrize("address, message", [("nonsense", "not a Ray address"),
+                                              ("127.0.0.1:1", "no Ray cluster answers there"),
+                                              ("ray://127.0.0.1:1", "no Ray cluster answers there"),
+                                              ("head:99999", "not a Ray address")])
+def test_a_ray_address_is_checked_before_ray_retries_it(address, message):
+    from offline_rl_bench.errors import ConfigError
+    from offline_rl_bench.sweep.executors import check_ray_address
+
+    with pytest.raises(ConfigError, match=message):
+        check_ray_address(address, timeout=2.0)
+    check_ray_address("auto")  # left to Ray, which names what it finds

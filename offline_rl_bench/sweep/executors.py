@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -128,6 +129,24 @@ class LocalExecutor:
         pass
 
 
+def check_ray_address(address: str | None, timeout: float = 5.0) -> None:
+    """``--address`` as Ray takes it (``auto``, ``local``, ``HOST:PORT`` or ``ray://HOST:PORT``),
+    and, for a host and port, something listening there: Ray itself retries an address that
+    does not answer for minutes before it gives up."""
+    if address is None or address in ("auto", "local"):
+        return
+    m = re.fullmatch(r"(ray://)?\[?([A-Za-z0-9._:-]+?)\]?:(\d{1,5})", address)
+    if not m or not 0 < int(m.group(3)) < 65536:
+        raise ConfigError(f"--address {address}: not a Ray address; give auto, HOST:PORT (the head node's GCS "
+                          f"port, 6379 by default) or ray://HOST:PORT (Ray Client, 10001 by default)")
+    host, port = m.group(2), int(m.group(3))
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError as e:
+        raise ConfigError(f"--address {address}: no Ray cluster answers there ({e.strerror or e}); start one with "
+                          f"`ray start --head` on the head node, or check the host and port") from None
+
+
 class RayExecutor:
     """Each cell a Ray task (``num_cpus`` = ``cpus_per_cell``, ``num_gpus`` = ``gpus_per_cell``).
     ``address``: an existing cluster (``auto``, or ``ray://host:10001``); none starts a local one
@@ -151,6 +170,7 @@ class RayExecutor:
             # a cell then gets a sliver of a core (measured here: a 20x slower run). A cluster
             # started by `ray start` takes the same variable (README, Sweeps).
             os.environ.setdefault("RAY_worker_niceness", "0")
+            check_ray_address(address)
             try:
                 ray.init(address=address, include_dashboard=False, log_to_driver=False,
                          runtime_env={"env_vars": self._env()})

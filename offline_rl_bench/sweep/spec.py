@@ -382,6 +382,8 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
             label, env_id = _dataset_task(spec)
             if g["task"]:
                 check_task_name_for_data(check_name(g["task"], "--task"), env_id, spec.dataset)
+            else:  # the file's name becomes the task folder: checked here, not by each spawned cell
+                check_name(label, f"{spec.dataset}: the dataset's name")
             tasks = [(g["task"] or label, env_id, dataset)]
         else:
             names = csv_list(g["task"]) if g["task"] is not None else [default_task()]
