@@ -24,7 +24,6 @@ from offline_rl_bench.errors import (
     FolderLocked,
     Terminated,
 )
-from offline_rl_bench.paths import ALGORITHMS_DIR
 from offline_rl_bench.stack import PRECISION_CHOICES
 
 
@@ -49,6 +48,7 @@ def cmd_run(args) -> int:
         load_preset,
         parse_algos,
         parse_seeds,
+        preset_budget,
         resolve_variant,
         split_overrides,
         sweep_field,
@@ -79,12 +79,11 @@ def cmd_run(args) -> int:
     loggers = parse_loggers(args.logger)
     if args.task:
         check_name(args.task, "--task")
-    budget = preset.get("overrides", {})
     variants = sweep_variants(args.sweep, algos, overrides)
 
     def check_settings(task_name: str) -> None:
         for a, label, over in variants:  # every variant's settings checked before anything runs
-            resolve_variant(a, task_name, over, args.preset, budget.get(a), sweep_field(args.sweep) if label else None)
+            resolve_variant(a, task_name, over, args.preset, preset_budget(preset, a), sweep_field(args.sweep) if label else None)
 
     # --set values checked before a dataset is read (or a replica made, which takes minutes)
     check_settings(args.task or (Path(args.dataset).name if args.dataset else default_task()))
@@ -129,7 +128,7 @@ def cmd_run(args) -> int:
     # still compares all algorithms.
     runs = [Run(RunSpec(algo=a, task=task_name, seed=s, dataset=ds, env_id=env_id, protocol=protocol,
                         runs_dir=Path(args.runs_dir), device=args.device, overrides=over,
-                        preset=args.preset, preset_overrides=budget.get(a, {}), label=label,
+                        preset=args.preset, preset_overrides=preset_budget(preset, a), label=label,
                         swept=sweep_field(args.sweep) if label else None,
                         precision=resolve_precision(args.precision, args.device, a, args.force_precision),
                         loggers=tuple(loggers), compile=args.compile), prov)
@@ -232,22 +231,34 @@ def cmd_sweep(args) -> int:
 
 def cmd_list(args) -> int:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     from offline_rl_bench.algos import ALGORITHMS, get_algo
-    from offline_rl_bench.core.config import describe
+    from offline_rl_bench.core.config import algo_toml, algo_variants, describe
     from offline_rl_bench.data.registry import all_tasks, default_task
     from offline_rl_bench.paths import cache_dir, d4rl_dir
     from offline_rl_bench.progress import summary_line, table_width
     from offline_rl_bench.replicas.policies import how_made
+    from offline_rl_bench.sweep.spec import load_presets, toml_literal
 
     out = Console(width=table_width())
     if args.fields:
-        t = Table(title=f"{args.fields} hyperparameters (algorithms/{args.fields}.toml)")
-        for col in ("field", "type", "meaning"):
-            t.add_column(col)
-        for name, typ, doc in describe(get_algo(args.fields).Config):
-            t.add_row(name, typ, doc)
+        cls = get_algo(args.fields)
+        path = algo_toml(args.fields)
+        data = tomllib.loads(path.read_text())
+        base, _, variant = args.fields.partition("+")
+        own = data.get("variants", {}).get(variant, {}) if variant else {}
+        t = Table(title=f"{args.fields} hyperparameters ({path.relative_to(path.parent.parent)}; a preset's "
+                        f"departures are in algorithms/presets.toml)")
+        for col in ("field", "type", "default", "per task", "meaning"):
+            t.add_column(col, overflow="fold")
+        for name, typ, doc in describe(cls.Config):
+            default = own.get(name, data.get("defaults", {}).get(name))
+            per_task = "; ".join(f"{pat}: {toml_literal(tab[name])}" for pat, tab in data.get("tasks", {}).items()
+                                 if name in tab)
+            t.add_row(name, typ, escape(toml_literal(default) + (f" [variants.{variant}]" if name in own else "")),
+                      escape(per_task), escape(doc))
         out.print(t)
         return 0
     t = Table(title="algorithms")
@@ -257,6 +268,9 @@ def cmd_list(args) -> int:
     for name, cls in ALGORITHMS.items():
         base = next((b.name for b in cls.__mro__[1:] if getattr(b, "name", "") in ("sac", "td3")), "-")
         t.add_row(name, base if name not in ("sac", "td3") else "(is the backbone)", summary_line(sys.modules[cls.__module__].__doc__))
+        for v, meta in algo_variants(name).items():
+            t.add_row(f"{name}+{v}", base, escape(f"{meta.get('label', v)}: {meta.get('follows', '')} "
+                                                  f"(algorithms/{name}.toml [variants.{v}])"))
     out.print(t)
     t = Table(title=f"tasks (default: {default_task()})")
     t.add_column("task", no_wrap=True)
@@ -275,8 +289,7 @@ def cmd_list(args) -> int:
     out.print(f"D4RL files are looked for in {d4rl_dir()} (set D4RL_DATASET_DIR), named like "
               f"hopper_medium_replay-v2.hdf5.\nReplicas are generated into {cache_dir() / 'replicas'} "
               f"(set OFFLINE_RL_BENCH_CACHE).")
-    with open(ALGORITHMS_DIR / "presets.toml", "rb") as f:
-        presets = tomllib.load(f)
+    presets = load_presets()
     t = Table(title="presets (algorithms/presets.toml)")
     for col in ("preset", "steps", "eval_every", "eval_episodes"):
         t.add_column(col)

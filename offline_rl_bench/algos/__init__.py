@@ -15,13 +15,38 @@ from offline_rl_bench.algos.sacn import SACN
 from offline_rl_bench.algos.td3bc import TD3BC
 from offline_rl_bench.algos.td3cvae import TD3CVAE
 from offline_rl_bench.algos.uwac import UWAC
+from offline_rl_bench.core.config import algo_variants
 from offline_rl_bench.errors import ConfigError
 
 ALGORITHMS = {cls.name: cls for cls in (BC, TD3BC, CQL, IQL, TD3CVAE, ReBRAC, SACN, EDAC, UWAC, MOPO, BRS, PBRS, SACAgent)}
 
 
+#: ``<algo>+<variant>`` names a variant of an algorithm: its ``[variants.<variant>]`` table in
+#: ``algorithms/<algo>.toml`` (settings, a ``label`` and the sentence of its source it ``follows``)
+#: applied over the algorithm's defaults. Its runs are their own column (``pbrs+cql``).
+VARIANT_SEP = "+"
+
+
+def split_variant(name: str) -> tuple[str, str | None]:
+    """``"pbrs+cql"`` -> ``("pbrs", "cql")``; ``"pbrs"`` -> ``("pbrs", None)``."""
+    base, sep, variant = name.partition(VARIANT_SEP)
+    return base, (variant if sep else None)
+
+
+def base_algo(name: str) -> str:
+    return split_variant(name)[0]
+
+
 def get_algo(name: str):
+    base, variant = split_variant(name)
     try:
-        return ALGORITHMS[name]
+        cls = ALGORITHMS[base]
     except KeyError:
         raise ConfigError(f"unknown algorithm '{name}'; known: {', '.join(ALGORITHMS)}") from None
+    if variant is not None:
+        known = algo_variants(base)
+        if variant not in known:
+            raise ConfigError(f"unknown variant '{variant}' of {base} (in --algo {name}); "
+                              + (f"{base}'s variants: {', '.join(f'{base}+{v}' for v in known)}" if known
+                                 else f"algorithms/{base}.toml defines none"))
+    return cls

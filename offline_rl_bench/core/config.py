@@ -7,6 +7,8 @@ Resolution order, later wins:
    id such as ``"hopper-medium-v2"`` or a glob such as ``"*-expert-v2"``), in file order. A
    replica (``hopper-medium-replica``) also matches the patterns of the D4RL task it is made
    to stand for (``hopper-medium-v2``), so per-task settings from the sources apply to it;
+   Then, for a variant ``<algo>+<name>``, the ``[variants.<name>]`` table (its ``label`` and
+   ``follows`` describe it);
 3. the preset's budget overrides for this algorithm (``[<preset>.overrides.<algo>]`` in
    ``algorithms/presets.toml``; only the short presets have any);
 4. command-line overrides, ``--set key=value`` (the value is a TOML literal).
@@ -44,7 +46,21 @@ class CommonConfig:
 
 
 def algo_toml(algo: str) -> Path:
-    return ALGORITHMS_DIR / f"{algo}.toml"
+    """The hyperparameter file of ``algo`` (of its base algorithm, for a variant ``algo+name``)."""
+    return ALGORITHMS_DIR / f"{algo.partition('+')[0]}.toml"
+
+
+#: Keys of a ``[variants.<name>]`` table that describe the variant rather than set a field.
+VARIANT_META = ("label", "follows")
+
+
+def algo_variants(algo: str) -> dict[str, dict]:
+    """The ``[variants]`` tables of ``algorithms/<algo>.toml`` (name -> table), {} if it has none."""
+    try:
+        with open(algo_toml(algo), "rb") as f:
+            return tomllib.load(f).get("variants", {})
+    except (FileNotFoundError, tomllib.TOMLDecodeError):
+        return {}  # resolve() names the file and the problem
 
 
 def parse_override(text: str) -> tuple[str, object]:
@@ -124,6 +140,12 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
     for pattern, table in data.get("tasks", {}).items():
         if any(fnmatch.fnmatchcase(i, pattern) for i in ids):
             apply(table, f'{path} [tasks."{pattern}"]')
+    _, _, variant = algo.partition("+")
+    if variant:
+        table = data.get("variants", {}).get(variant)
+        if table is None:
+            raise ConfigError(f"{path}: no [variants.{variant}] table (for --algo {algo})")
+        apply({k: v for k, v in table.items() if k not in VARIANT_META}, f"{path} [variants.{variant}]")
     for where, table in layers or []:
         apply(table, where)
     apply(overrides or {}, "--set")

@@ -98,8 +98,17 @@ _OTHER = ("#999999", "-", 1.2)
 
 
 def _style(algo: str) -> tuple[str, str, float]:
-    """(colour, line style, width) of an algorithm or a sweep member of it (``pbrs c=0.3``)."""
-    return STYLES.get(algo.split()[0], _OTHER)
+    """(colour, line style, width) of an algorithm or a sweep member of it (``pbrs c=0.3``). A
+    variant (``pbrs+cql``) takes its algorithm's colour, lightened, with another line style, so
+    that it sits beside its parent in every figure and is told apart from it."""
+    name = algo.split()[0]
+    base, _, variant = name.partition("+")
+    if not variant:
+        return STYLES.get(name, _OTHER)
+    c, ls, lw = STYLES.get(base, _OTHER)
+    rgb = [int(c[i:i + 2], 16) for i in (1, 3, 5)]
+    light = "#" + "".join(f"{round(v + (255 - v) * 0.45):02x}" for v in rgb)
+    return light, ("--" if ls == "-" else (0, (1, 1))), max(lw - 0.4, 1.2)
 
 
 def _color(algo: str) -> str:

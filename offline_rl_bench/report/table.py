@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from offline_rl_bench import stack
+from offline_rl_bench.core.config import algo_variants
 from offline_rl_bench.paths import DATASETS_DIR
 from offline_rl_bench.records import HPARAMS_ADDED
 from offline_rl_bench.report.runs import PAPER_STEPS, RunData
@@ -68,7 +69,7 @@ def _task_key(task: str):
 
 
 def _algo_key(a: str):
-    base = a.split()[0].split("[")[0]
+    base = a.split()[0].split("[")[0].split("+")[0]
     return (ALGO_ORDER.index(base) if base in ALGO_ORDER else 99, a)
 
 
@@ -170,6 +171,12 @@ def build_table(runs: list[RunData], published: bool = True, which: str = "last"
         mixed = mixed_settings(members)
         if mixed:
             tab.notes.append(f"{t} / {a} averages runs made with different settings: {'; '.join(mixed)}")
+    for a in algos:  # a variant column says what it is and which sentence of its source it follows
+        base, _, name = a.split()[0].partition("+")
+        meta = algo_variants(base).get(name) if name else None
+        if meta:
+            tab.notes.append(f"{a}: {meta.get('label', a)}, algorithms/{base}.toml [variants.{name}]"
+                             + (f"; follows {meta['follows']}" if meta.get("follows") else ""))
     unpinned = defaultdict(list)  # runs made on a stack other than the pinned one (constraints.txt)
     for r in runs:
         diffs = stack.differences(r.config.get("versions") or {}) if r.config else []

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
-from offline_rl_bench.algos import get_algo
+from offline_rl_bench.algos import base_algo, get_algo
 from offline_rl_bench.core.config import coerce_field, parse_override, preset_layers, resolve
 from offline_rl_bench.data.dataset import file_sha256
 from offline_rl_bench.data.registry import (
@@ -56,9 +56,32 @@ def csv_list(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
+def _merged(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def load_presets() -> dict:
-    with open(ALGORITHMS_DIR / "presets.toml", "rb") as f:
-        return tomllib.load(f)
+    """``algorithms/presets.toml``; a preset with ``inherits = "NAME"`` is NAME's tables with its
+    own keys over them (``cpu-long``: the cpu preset's departures, a longer run)."""
+    path = ALGORITHMS_DIR / "presets.toml"
+    with open(path, "rb") as f:
+        presets = tomllib.load(f)
+    for name, table in list(presets.items()):
+        base = table.get("inherits")
+        if base is None:
+            continue
+        if base not in presets or "inherits" in presets[base]:
+            raise ConfigError(f"{path}: [{name}] inherits '{base}', which is not a preset without inherits of its own")
+        presets[name] = _merged(presets[base], {k: v for k, v in table.items() if k != "inherits"})
+    return presets
+
+
+def preset_budget(preset: dict, algo: str) -> dict:
+    """A preset's overrides for ``algo`` (a variant ``algo+name`` takes its base algorithm's)."""
+    return preset.get("overrides", {}).get(base_algo(algo), {})
 
 
 def load_preset(name: str) -> dict:
@@ -361,7 +384,6 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
                         log_every=pick(spec.log_every, "log_every"))
     runs_dir = Path(spec.runs_dir).resolve() if absolute else Path(spec.runs_dir)
     dataset = str(Path(spec.dataset).resolve()) if (spec.dataset and absolute) else spec.dataset
-    budget = preset.get("overrides", {})
     common = ["--preset", spec.preset, "--runs-dir", str(runs_dir), "--device", spec.device, "--threads", "1",
               *(["--force-precision"] if spec.force_precision else []), *(["--clip-actions"] if spec.clip_actions else []),
               *(["--compile"] if spec.compile else []),
@@ -395,12 +417,12 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
             tasks = [(t.id, t.gym_id, str(t.path)) for t in found]
         for task, env_id, data_path in tasks:
             for a, label, over in variants:  # settings checked before anything runs
-                resolve_variant(a, task, over, spec.preset, budget.get(a), sweep_key if label else None)
+                resolve_variant(a, task, over, spec.preset, preset_budget(preset, a), sweep_key if label else None)
                 resolve_precision(spec.precision, spec.device, a, spec.force_precision)
             where = ["--dataset", dataset, "--task", task] if dataset else ["--task", task]
             for seed in seeds:
                 for algo, label, over in variants:
-                    cfg, _ = resolve_variant(algo, task, over, spec.preset, budget.get(algo),
+                    cfg, _ = resolve_variant(algo, task, over, spec.preset, preset_budget(preset, algo),
                                              sweep_key if label else None)
                     sets = [f"{algo}.{k}={toml_literal(v)}" for k, v in over.items() if k != sweep_key]
                     extra = ["--sweep", f"{sweep_key}={label.split('=', 1)[1]}"] if label else []
