@@ -149,7 +149,7 @@ def recorded_precision(config: dict) -> dict:
 #: Hyperparameters added to a config after runs were recorded without them, with the value that
 #: does what those runs did: a folder without the field is read as having that value (so it
 #: resumes, and a sweep counts it done), and a run asking for another value differs from it.
-HPARAMS_ADDED = {"behavior_model": "gaussian"}
+HPARAMS_ADDED = {"behavior_model": "gaussian", "bc_warmup_until": "steps"}
 
 
 def recorded_hparams(hparams: dict, like: dict) -> dict:

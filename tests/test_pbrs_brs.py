@@ -204,3 +204,33 @@ def test_an_unknown_behaviour_model_is_refused():
 
     with pytest.raises(ConfigError, match="behavior_model"):
         _agent(PBRS, PBRSConfig, "pbrs", behavior_model="mixture")
+
+
+def test_the_kl_rule_ends_the_warm_up_when_the_kl_falls_below_u_and_not_before():
+    # u far above any estimate: the warm-up ends at the first main-phase update, which is SAC's
+    agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0, bc_warmup_steps=50, bc_warmup_until="kl",
+                   kl_clip=1e9)
+    assert agent.in_bc_warmup
+    m = agent.update(batch(0))
+    assert "actor/q_pi" in m and int(m["actor/bc_warmup_ended_at"]) == 0
+    assert "actor/q_pi" in agent.update(batch(1)) and not agent.in_bc_warmup
+    # u below every estimate: the warm-up runs its full bc_warmup_steps, then stops
+    agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0, bc_warmup_steps=4, bc_warmup_until="kl",
+                   kl_clip=1e-9)
+    ms = [agent.update(batch(i)) for i in range(6)]
+    assert ["actor/bc_logp" in m for m in ms] == [True] * 4 + [False] * 2
+    assert all(int(m["actor/bc_warmup_ended_at"]) == -1 for m in ms)
+    # the step rule ignores the KL
+    agent = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0, bc_warmup_steps=3, kl_clip=1e9)
+    assert ["actor/bc_logp" in agent.update(batch(i)) for i in range(4)] == [True, True, True, False]
+
+
+def test_a_resumed_agent_knows_that_the_kl_rule_ended_its_warm_up():
+    a = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0, bc_warmup_steps=50, bc_warmup_until="kl", kl_clip=1e9)
+    a.update(batch(0))
+    state = a.full_state()
+    b = _agent(PBRS, PBRSConfig, "pbrs", pretrain_steps=0, bc_warmup_steps=50, bc_warmup_until="kl", kl_clip=1e9)
+    assert b.in_bc_warmup
+    b.load_full_state(state)
+    b.num_updates = a.num_updates
+    assert not b.in_bc_warmup and int(b.bc_warmup_ended_at) == 0

@@ -47,6 +47,7 @@ from offline_rl_bench.nets import GaussianPolicy, TanhGaussianActor
 from offline_rl_bench.nets.actors import gaussian_log_prob
 
 BEHAVIOR_MODELS = ("gaussian", "tanh_gaussian")
+WARMUP_RULES = ("steps", "kl")
 
 
 @dataclass
@@ -58,6 +59,8 @@ class PBRSConfig(BRSConfig):
     behavior_lr: float = doc("Learning rate of the behaviour policy (MLE, Eq. 11).")
     behavior_entropy: float = doc("tau of the optional entropy term added to Eq. 11 (0: plain MLE).")
     behavior_model: str = doc("pi_beta's family: gaussian (unsquashed, sec. 4.4) or tanh_gaussian (the actor's own).")
+    bc_warmup_until: str = doc("steps: the BC warm-up lasts bc_warmup_steps updates; kl: it lasts while the batch-mean KL "
+                               "estimate is at least kl_clip (u), and at most bc_warmup_steps updates.")
 
 
 G = {"softplus": F.softplus, "identity": lambda x: x}
@@ -101,7 +104,16 @@ class PBRS(BRS):
         if cfg.behavior_model not in BEHAVIOR_MODELS:
             raise ConfigError(f"pbrs: behavior_model = '{cfg.behavior_model}' is unknown; choose "
                               f"{' or '.join(BEHAVIOR_MODELS)}")
+        if cfg.bc_warmup_until not in WARMUP_RULES:
+            raise ConfigError(f"pbrs: bc_warmup_until = '{cfg.bc_warmup_until}' is unknown; choose "
+                              f"{' or '.join(WARMUP_RULES)}")
         super().__init__(cfg, obs_dim, act_dim)
+        if cfg.bc_warmup_until == "kl":
+            # the update at which the KL rule ended the warm-up (-1: not yet), saved with the
+            # agent's state so that a resumed run knows; mirrored in a Python flag so that no
+            # update after the warm-up reads a tensor
+            self.register_buffer("bc_warmup_ended_at", torch.tensor(-1, dtype=torch.long))
+        self._warmup_ended: bool | None = None
         self.behavior = (GaussianPolicy(obs_dim, act_dim, cfg.hidden) if cfg.behavior_model == "gaussian"
                          else TanhGaussianActor(obs_dim, act_dim, cfg.hidden))
 
@@ -121,7 +133,26 @@ class PBRS(BRS):
         """(1/N) sum_i log pi(a_i|s) - log pi_beta(a_i|s), a_i ~ pi(.|s): (B,)."""
         return mc_kl(self.actor, self.behavior, obs, self.cfg.kl_samples)
 
+    @property
+    def in_bc_warmup(self) -> bool:
+        """The step rule's window; under the KL rule, only until the KL estimate fell below u."""
+        if not super().in_bc_warmup or self.cfg.bc_warmup_until == "steps":
+            return super().in_bc_warmup
+        if self._warmup_ended is None:  # first asked (or after a resume): the saved state says
+            self._warmup_ended = int(self.bc_warmup_ended_at) >= 0
+        return not self._warmup_ended
+
+    def load_full_state(self, state: dict) -> None:
+        super().load_full_state(state)
+        self._warmup_ended = None
+
     def shift(self, batch):
         kl = self.kl_estimate(batch["obs"])
         b = adaptive_shift(kl, self.cfg.c, self.cfg.g, self.cfg.kl_clip)  # Eq. 5
-        return b, -b, {"shift/kl_mean": kl.mean()}  # Eq. 6
+        m = {"shift/kl_mean": kl.mean()}
+        if self.cfg.bc_warmup_until == "kl":
+            if self.in_bc_warmup and bool(kl.mean() < self.cfg.kl_clip):  # read during the warm-up only
+                self.bc_warmup_ended_at.fill_(self.num_updates)
+                self._warmup_ended = True
+            m["actor/bc_warmup_ended_at"] = self.bc_warmup_ended_at.float()
+        return b, -b, m  # Eq. 6

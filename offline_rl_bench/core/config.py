@@ -178,7 +178,7 @@ _UNIT_OPEN = {"expectile"}  # (0, 1)
 MAX_LAYER = 16_384
 
 #: Text fields and the values they take (checked when a config is resolved, not when training starts).
-CHOICES = {"g": ("softplus", "identity"), "ood_actions": ("policy", "cql"),
+CHOICES = {"g": ("softplus", "identity"), "ood_actions": ("policy", "cql"), "bc_warmup_until": ("steps", "kl"),
            "behavior_model": ("gaussian", "tanh_gaussian"), "actor_style": ("default", "corl"),
            "reward_transform": ("none", "affine", "return_range"), "actor_lr_schedule": ("constant", "cosine"),
            "weight_form": ("exp", "inverse"), "mmd_kernel": ("gaussian", "laplacian")}
