@@ -497,6 +497,7 @@ def cmd_data_export(args) -> int:
 
 def cmd_report(args) -> int:
     from offline_rl_bench.report.build import build_report
+    from offline_rl_bench.report.summary import print_table1
 
     missing = [r for r in args.runs if not Path(r).exists()]
     if missing:
@@ -514,8 +515,12 @@ def cmd_report(args) -> int:
         from offline_rl_bench.sweep.spec import csv_list
 
         draw = csv_list(args.algos)
-    res = build_report(args.runs, out, compare=compare, draw=draw)
-    print(res["markdown"])
+    res = build_report(args.runs, out, compare=compare, draw=draw, pdf_titles=not args.no_titles)
+    if args.markdown:
+        print(res["markdown"])
+    else:
+        print_table1(res["table"])
+        print(f"table: {res['out'] / 'table.md'} (markdown; also table.tex, table.csv, table_best.md, scores.csv)")
     for (x, a), (p, lo, hi) in res["prob_improvement"].items():
         print(f"P({x} > {a}) = {p:.2f} [{lo:.2f}, {hi:.2f}] (95% stratified bootstrap over seeds)")
     print(f"report: {res['out'] / 'index.html'} ({', '.join(res['figures']) or 'no figures'})")
@@ -782,6 +787,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "draw (default: all; the table keeps every one)")
     rp.add_argument("--compare", metavar="X,Y", help="report P(X > Y) for this pair (default: PBRS against each other "
                                                     "algorithm)")
+    rp.add_argument("--markdown", action="store_true", help="print table.md (all columns, notes) instead of the "
+                                                           "compact terminal table")
+    rp.add_argument("--no-titles", action="store_true", help="leave the figures' titles out of their PDFs (for a "
+                                                            "paper's own captions; the PNGs keep them)")
     rp.set_defaults(func=cmd_report)
 
     ex = sub.add_parser("export", help="every evaluation of run folders as one long table (csv or parquet)")

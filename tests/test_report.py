@@ -109,7 +109,11 @@ def test_bench_report_writes_the_folder(runs, tmp_path, capsys):
     html = (out / "index.html").read_text()
     assert "<b>70.0 ± 10.0</b>" in html and "P(pbrs &gt; cql)" in html
     printed = capsys.readouterr().out
-    assert "| hopper-medium-v2 |" in printed and "P(pbrs > cql)" in printed
+    # the terminal gets the compact table: one row per algorithm, the task as a column
+    assert "Table 1" in printed and "hopper-medium-v2" in printed and "70.0 ± 10.0 (2)" in printed
+    assert "| hopper-medium-v2 |" not in printed and "P(pbrs > cql)" in printed
+    assert main(["report", str(runs), "--out", str(out), "--markdown", "--no-titles"]) == 0
+    assert "| hopper-medium-v2 |" in capsys.readouterr().out  # the markdown, for piping
 
 
 def test_report_on_nothing_is_a_clear_error(tmp_path, capsys):
@@ -265,3 +269,25 @@ def test_a_run_off_the_pinned_stack_is_noted(runs, tmp_path):
     cfg.write_text(json.dumps(c))
     md = to_markdown(build_table(load_runs([runs])))
     assert "made on a stack other than the pinned one" in md and "mujoco 4.2.0 (pinned 4.0.1)" in md
+
+
+def test_no_titles_leaves_the_title_out_of_the_pdf_only(tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from offline_rl_bench.report import plots
+
+    seen = []
+    fig, ax = plt.subplots()
+    ax.set_title("panel")
+    fig.suptitle("Figure title")
+    real = type(fig).savefig
+    monkeypatch.setattr(type(fig), "savefig", lambda self, path, **kw: (
+        seen.append((str(path)[-3:], self._suptitle.get_visible(), self.axes[0].title.get_visible())),
+        real(self, path, **kw)))
+    monkeypatch.setitem(plots.PDF_TITLES, "on", False)
+    plots._save(fig, tmp_path / "f.png")
+    assert seen == [("png", True, True), ("pdf", False, False)]
+    plt.close(fig)

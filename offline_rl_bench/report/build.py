@@ -35,11 +35,20 @@ def per_algo_scores(runs) -> dict[str, dict[str, np.ndarray]]:
 
 
 def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | None = None,
-                 draw: list[str] | None = None) -> dict:
+                 draw: list[str] | None = None, pdf_titles: bool = True) -> dict:
     """Table 1, scores.csv, figures, aggregates and P(X > Y) into ``out``. ``compare``: the pair
     (X, Y) whose probability of improvement is reported (default: PBRS against every other
     algorithm). ``prob_improvement`` maps (X, Y) to (P, low, high). ``draw``: the algorithms the
-    learning curves, aggregates and performance profile show (default: all; the table keeps all)."""
+    learning curves, aggregates and performance profile show (default: all; the table keeps all).
+    ``pdf_titles``: False leaves the figures' titles out of their PDFs (the PNGs keep them)."""
+    plots.PDF_TITLES["on"] = pdf_titles
+    try:
+        return _build_report(roots, out, compare, draw)
+    finally:
+        plots.PDF_TITLES["on"] = True
+
+
+def _build_report(roots, out, compare, draw) -> dict:
     runs = load_runs(roots)
     if not runs:
         raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")

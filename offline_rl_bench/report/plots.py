@@ -115,9 +115,19 @@ def _color(algo: str) -> str:
     return _style(algo)[0]
 
 
+#: Whether the PDFs keep the figure's title (``bench report --no-titles``: a paper sets its own
+#: caption). The PNGs, which the HTML report shows, always keep it; panel titles (task names) stay.
+PDF_TITLES = {"on": True}
+
+
 def _save(fig, path: Path, **kw) -> None:
     """PNG at 300 dpi and a PDF beside it, for papers."""
     fig.savefig(path, dpi=300, **kw)
+    if not PDF_TITLES["on"]:
+        if fig._suptitle is not None:
+            fig._suptitle.set_visible(False)
+        if len(fig.axes) == 1:  # a one-panel figure: its axes title is the figure's title
+            fig.axes[0].title.set_visible(False)
     fig.savefig(path.with_suffix(".pdf"), **kw)
 
 
