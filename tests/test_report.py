@@ -108,6 +108,20 @@ def test_bench_report_writes_the_folder(runs, tmp_path, capsys):
         assert (out / f).exists() and (out / f).stat().st_size > 0, f
     html = (out / "index.html").read_text()
     assert "<b>70.0 ± 10.0</b>" in html and "P(pbrs &gt; cql)" in html
+    # a reader's page: contents, figures at one scale (300-dpi PNGs at 96 CSS px per inch), and a
+    # link to every run's config and records that resolves from the page
+    import re
+
+    for anchor in ("table1", "aggregates", "figures", "runs"):
+        assert f'href="#{anchor}"' in html and f'id="{anchor}"' in html
+    shown = re.findall(r'<figure id="([a-z_0-9]+)"><img src="([^"]+)" [^>]*style="width:(\d+)px"', html)
+    assert {f for f, _, _ in shown} >= {"learning_curves", "figure1", "figure2", "aggregates", "performance_profile"}
+    for _, src, width in shown:
+        png = (out / src).read_bytes()
+        assert int(width) == round(int.from_bytes(png[16:20], "big") * 96 / 300)
+    configs = re.findall(r'<a href="([^"]+/config.json)">', html)
+    assert len(configs) == 9 and all((out / c).is_file() for c in configs)  # the fixture's 7 runs and the sweep's 2
+    assert "position: sticky" in html  # Table 1's first column stays put when it scrolls sideways
     printed = capsys.readouterr().out
     # the terminal gets the compact table: one row per algorithm, the task as a column
     assert "Table 1" in printed and "hopper-medium-v2" in printed and "70.0 ± 10.0 (2)" in printed

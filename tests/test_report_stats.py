@@ -45,3 +45,18 @@ def test_bootstrap_ci_brackets_the_point_and_is_stratified():
 def test_performance_profile():
     prof = stats.performance_profile({"a": np.array([10.0, 20.0, 30.0, 40.0])}, np.array([0, 15, 35, 50]))
     np.testing.assert_allclose(prof, [1.0, 0.75, 0.25, 0.0])
+
+
+def test_median_and_the_profile_band():
+    from offline_rl_bench.report.stats import median, performance_profile, performance_profile_ci
+
+    scores = {"a": np.array([10.0, 20.0, 30.0]), "b": np.array([40.0, 50.0, 60.0, 70.0])}
+    assert median(scores) == 40.0
+    taus = np.linspace(0, 80, 17)
+    point = performance_profile(scores, taus)
+    lo, hi = performance_profile_ci(scores, taus, reps=300)
+    assert lo.shape == hi.shape == taus.shape and np.all(lo <= point + 1e-12) and np.all(point <= hi + 1e-12)
+    assert np.any(hi - lo > 0)  # runs that differ within a task give the band a width
+    one = {"a": np.array([10.0]), "b": np.array([50.0])}  # one run per task: nothing to resample
+    lo, hi = performance_profile_ci(one, taus, reps=50)
+    assert np.array_equal(lo, performance_profile(one, taus)) and np.array_equal(hi, lo)

@@ -83,9 +83,10 @@ def _build_report(roots, out, compare, draw) -> dict:
     if scores:
         agg = plots.aggregates(scores, out / "aggregates.png", out / "performance_profile.png",
                                label=protocol_label(main_runs))
-        figures.append(("aggregates.png", "IQM, mean and optimality gap over all tasks and seeds with 95% "
+        figures.append(("aggregates.png", "Median, IQM, mean and optimality gap over all tasks and seeds with 95% "
                                           "stratified-bootstrap confidence intervals (Agarwal et al. 2021)."))
-        figures.append(("performance_profile.png", "Performance profile: fraction of runs above each score."))
+        figures.append(("performance_profile.png", "Performance profile: fraction of runs above each score, with "
+                                                   "its pointwise 95% stratified-bootstrap band."))
         x, others = (compare[0], [compare[1]]) if compare else ("pbrs", [a for a in scores if a != "pbrs"])
         missing = [a for a in (x, *others) if a not in scores and compare]
         if missing:
@@ -111,8 +112,12 @@ def _build_report(roots, out, compare, draw) -> dict:
     if left_out:
         omitted.append("Aggregates and P(improvement) leave out " + ", ".join(left_out) +
                        ": aggregates need every algorithm on the same tasks")
+    links = [(f"{r.task} / {r.algo} / seed {r.seed}", os.path.relpath(r.path.resolve(), out.resolve()))
+             for r in sorted(runs, key=lambda r: (r.task, r.algo, r.seed)) if not r.damage]
+    figures = [(f, c, _png_width(out / f)) for f, c in figures]
     (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), rel, protocol_label(runs),
-                                          evals, seeds, omitted))
+                                          evals, seeds, omitted, links))
+    figures = [(f, c) for f, c, _ in figures]
     return {"table": tab, "aggregates": agg, "prob_improvement": pi, "figures": [f for f, _ in figures], "out": out,
             "markdown": (out / "table.md").read_text()}
 
@@ -133,8 +138,23 @@ def aggregate_selection(scores: dict) -> tuple[dict, set, list[str]]:
     return ({a: {t: v[t] for t in common} for a, v in scores.items()} if common else {}), common, []
 
 
+def _png_width(path: Path) -> int:
+    """A PNG's width in pixels (from its IHDR chunk)."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    return int.from_bytes(head[16:20], "big")
+
+
+_FIGURE_NAMES = {"learning_curves.png": "learning curves", "figure1.png": "Figure 1, CQL vs PBRS",
+                 "figure2.png": "Figure 2, PBRS over c", "aggregates.png": "aggregates",
+                 "performance_profile.png": "performance profile"}
+
+#: Figures are drawn at 300 dpi; shown at 96 CSS pixels per inch, every figure's text is one size.
+_CSS_PER_PX = 96 / 300
+
+
 def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_per_run: int = 10,
-          min_seeds: int = 0, omitted: list[str] | None = None) -> str:
+          min_seeds: int = 0, omitted: list[str] | None = None, runs: list[tuple[str, str]] | None = None) -> str:
     e = html.escape
     k = min(evals_per_run, 10)
     final_note = ("the mean of its last 10 evaluations" if k >= 10 else
@@ -164,32 +184,45 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
         for a, v in agg.items())
     pi_rows = "".join(f"<tr><td>P({e(x)} &gt; {e(a)})</td><td>{p:.2f} [{lo:.2f}, {hi:.2f}]</td></tr>"
                       for (x, a), (p, lo, hi) in pi.items())
-    figs = "".join(f'<figure><img src="{f}" alt="{e(c)}"><figcaption>{e(c)}</figcaption></figure>' for f, c in figures)
+    figs = "".join(f'<figure id="{e(f.rsplit(".", 1)[0])}"><img src="{f}" alt="{e(c)}" '
+                   f'style="width:{round(w * _CSS_PER_PX)}px"><figcaption>{e(c)}</figcaption></figure>'
+                   for f, c, w in figures)
+    toc = " · ".join(f'<a href="#{e(f.rsplit(".", 1)[0])}">{e(_FIGURE_NAMES.get(f, f))}</a>' for f, _, _ in figures)
+    run_rows = "".join(f'<li>{e(name)}: <a href="{e(path)}/config.json">config.json</a>, '
+                       f'<a href="{e(path)}/metrics.jsonl">metrics.jsonl</a></li>' for name, path in runs or [])
     return f"""<!doctype html><html><head><meta charset="utf-8"><title>offline-rl-bench report</title>
 <style>
 body {{ font-family: sans-serif; margin: 2em; max-width: 1400px; }}
 table {{ border-collapse: collapse; margin: 1em 0; font-size: 13px; }}
 th, td {{ border: 1px solid #ccc; padding: 4px 8px; text-align: right; }} td {{ white-space: nowrap; }}
 th {{ background: #f3f3f3; }} td:first-child {{ text-align: left; white-space: nowrap; }}
+td:first-child, th:first-child {{ position: sticky; left: 0; background: #fff; z-index: 1; }}
+th:first-child {{ background: #f3f3f3; }}
+nav {{ margin: 0 0 1em 0; line-height: 1.6; }}
 td.gap {{ color: #a33; font-style: italic; }} td.rep {{ color: #555; background: #fafafa; }}
 tr.total td {{ border-top: 2px solid #888; }}
 figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #eee; }}
 figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
 </style></head><body>
 <h1>offline-rl-bench report</h1>
+<nav><b>Contents:</b> <a href="#table1">Table 1</a> · <a href="#aggregates">Aggregates</a> ·
+<a href="#figures">Figures</a> ({toc}) · <a href="#runs">Runs</a> (each run's config and records)</nav>
 <p>Runs from: {e(', '.join(map(str, roots)))} (relative to this page; {e(protocol)}). A cell is the mean ± std over seeds of each seed's final score
 ({e(final_note)}), D4RL-normalised (x100). Bold: the best cell of its row.
 {e(reported_note)}</p>
-<h2>Table 1</h2>
+<h2 id="table1">Table 1</h2>
 <div style="overflow-x:auto"><table><tr>{head}</tr>{''.join(rows)}</table></div>
 <ul>{notes}</ul>
 <p>Files: <a href="table.md">table.md</a>, <a href="table.csv">table.csv</a>, <a href="table.tex">table.tex</a>,
 <a href="table_best.md">table_best.md</a> (CORL's "best": each seed's highest evaluation, beside this "last"),
 <a href="scores.csv">scores.csv</a> (one row per seed: last and best).</p>
-<h2>Aggregates</h2>
+<h2 id="aggregates">Aggregates</h2>
 <p>Over the tasks every algorithm kept has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.{e(ci_note)}</p>
-<table><tr><th>algorithm</th><th>IQM [95% CI]</th><th>mean [95% CI]</th><th>optimality gap [95% CI]</th></tr>{agg_rows}</table>
+<table><tr><th>algorithm</th>{"".join(f"<th>{e(n.lower())} [95% CI]</th>" for n, _ in plots.AGGREGATES)}</tr>{agg_rows}</table>
 {"<table><tr><th>probability of improvement</th><th>estimate [95% CI]</th></tr>" + pi_rows + "</table>" if pi_rows else ""}
-<h2>Figures</h2>{figs}{"<p>Not drawn:</p><ul>" + omitted_html + "</ul>" if omitted_html else ""}
+<h2 id="figures">Figures</h2>{figs}{"<p>Not drawn:</p><ul>" + omitted_html + "</ul>" if omitted_html else ""}
+<h2 id="runs">Runs</h2>
+<details><summary>{len(runs or [])} run folders: each one's config.json (every hyperparameter and where it came from, the
+dataset's sha256, the stack and CPU) and metrics.jsonl (every record)</summary><ul>{run_rows}</ul></details>
 </body></html>
 """

@@ -244,16 +244,20 @@ def figure2(runs: list[RunData], path: Path, algo: str = "pbrs", param: str = "c
     return True
 
 
+#: The aggregate statistics, in the order rliable draws them (Agarwal et al. 2021).
+AGGREGATES = (("Median", stats.median), ("IQM", stats.iqm), ("Mean", stats.mean),
+              ("Optimality gap", stats.optimality_gap))
+
+
 def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path_profile: Path,
                label: str = "") -> dict:
-    """IQM, mean and optimality gap with 95% stratified-bootstrap CIs; the performance profile."""
+    """Median, IQM, mean and optimality gap with 95% stratified-bootstrap CIs (rliable's four); the
+    performance profile with its pointwise 95% bootstrap band."""
     plt = _plt()
     algos = sorted(per_algo, key=_algo_key)
-    res = {a: {name: stats.stratified_bootstrap_ci(fn, per_algo[a]) for name, fn in
-               (("IQM", stats.iqm), ("Mean", stats.mean), ("Optimality gap", stats.optimality_gap))}
-           for a in algos}
-    fig, axes = plt.subplots(1, 3, figsize=(13, 0.5 * len(algos) + 1.8), squeeze=False)
-    for ax, name in zip(axes[0], ("IQM", "Mean", "Optimality gap"), strict=True):
+    res = {a: {name: stats.stratified_bootstrap_ci(fn, per_algo[a]) for name, fn in AGGREGATES} for a in algos}
+    fig, axes = plt.subplots(1, len(AGGREGATES), figsize=(16, 0.5 * len(algos) + 1.8), squeeze=False)
+    for ax, (name, _) in zip(axes[0], AGGREGATES, strict=True):
         for i, a in enumerate(algos):
             p, lo, hi = res[a][name]
             ax.plot([lo, hi], [i, i], color=_color(a), lw=6, alpha=0.6, solid_capstyle="butt")
@@ -273,10 +277,13 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
     fig, ax = plt.subplots(figsize=(6, 4))
     for a in algos:
         c, ls, lw = _style(a)
+        lo, hi = stats.performance_profile_ci(per_algo[a], taus)
+        ax.fill_between(taus, lo, hi, color=c, alpha=0.15, lw=0, step=None)
         ax.plot(taus, stats.performance_profile(per_algo[a], taus), label=a, color=c, ls=ls, lw=lw)
     ax.set_xlabel(r"D4RL-normalised score $\tau$")
     ax.set_ylabel(r"fraction of runs with score $> \tau$")
-    ax.set_title("Performance profile (all tasks and seeds)" + (f"\n{label}" if label else ""), fontsize=11)
+    ax.set_title("Performance profile (all tasks and seeds; 95% bootstrap band)" + (f"\n{label}" if label else ""),
+                 fontsize=11)
     ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
     fig.tight_layout()

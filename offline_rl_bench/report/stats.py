@@ -20,6 +20,10 @@ def _flat(scores: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([np.asarray(v, dtype=float) for v in scores.values()])
 
 
+def median(scores) -> float:
+    return float(np.median(_flat(scores)))
+
+
 def mean(scores) -> float:
     return float(_flat(scores).mean())
 
@@ -51,14 +55,22 @@ def stratified_bootstrap_ci(stat, *samples: dict, reps: int = 2000, seed: int = 
     """(point, low, high) of ``stat(*samples)`` with a stratified bootstrap over seeds per task."""
     rng = np.random.default_rng(seed)
     point = stat(*samples)
-    draws = []
-    for _ in range(reps):
-        res = []
-        for s in samples:
-            res.append({t: np.asarray(v, float)[rng.integers(0, len(v), len(v))] for t, v in s.items()})
-        draws.append(stat(*res))
+    draws = [stat(*[_resampled(rng, s) for s in samples]) for _ in range(reps)]
     lo, hi = np.percentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
     return float(point), float(lo), float(hi)
+
+
+def _resampled(rng, scores: dict) -> dict:
+    """One stratified bootstrap draw: each task's runs resampled with replacement."""
+    return {t: np.asarray(v, float)[rng.integers(0, len(v), len(v))] for t, v in scores.items()}
+
+
+def performance_profile_ci(scores, taus: np.ndarray, reps: int = 500, seed: int = 0, level: float = 0.95):
+    """(low, high) arrays: the pointwise 95% stratified-bootstrap band of the performance profile."""
+    rng = np.random.default_rng(seed)
+    draws = np.stack([performance_profile(_resampled(rng, scores), taus) for _ in range(reps)])
+    lo, hi = np.percentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2], axis=0)
+    return lo, hi
 
 
 def performance_profile(scores, taus: np.ndarray) -> np.ndarray:
