@@ -78,7 +78,7 @@ def cmd_run(args) -> int:
     overrides = split_overrides(args.set or [], algos)
     loggers = parse_loggers(args.logger)
     if args.task:
-        check_name(args.task, "--task")
+        check_name(args.task, "--task", hint="")
     variants = sweep_variants(args.sweep, algos, overrides)
 
     def check_settings(task_name: str) -> None:
@@ -924,6 +924,15 @@ def main(argv: list[str] | None = None) -> int:
                 FileExistsError: " (a file stands where a folder is needed)",
                 IsADirectoryError: " (a folder stands where a file is needed)"}.get(type(e), "")
         print(f"error: {where}: {e.strerror}{hint}", file=sys.stderr)
+        return 2
+    except (MemoryError, RuntimeError) as e:
+        # the allocator's refusal (networks or a dataset larger than memory): one line, not torch's
+        # traceback; any other RuntimeError is a bug and keeps its traceback
+        text = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if not isinstance(e, MemoryError) and "DefaultCPUAllocator" not in text and "out of memory" not in text:
+            raise
+        print(f"error: not enough memory ({text}); use smaller networks (--set hidden=[...]) or a smaller "
+              f"batch_size; a run folder that was still empty is removed", file=sys.stderr)
         return 2
     except OSError as e:
         # what the OS refuses (a full disk, a read-only file system, a name too long, a quota):

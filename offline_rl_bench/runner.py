@@ -203,6 +203,7 @@ class Run:
         if restart and self.out.exists():
             with FolderLock(self.out):
                 move_aside(self.out)
+        made = not self.out.exists()
         self.out.mkdir(parents=True, exist_ok=True)
         try:
             lock = FolderLock(self.out).__enter__()
@@ -217,6 +218,8 @@ class Run:
             return self._execute(progress)
         finally:
             lock.__exit__(None, None, None)
+            if made and self.out.is_dir() and not any(self.out.iterdir()):
+                self.out.rmdir()  # a run that failed before writing anything leaves no folder behind
 
     def _execute(self, progress=None) -> dict:
         """Drive :meth:`steps` with the agent's own update (the single-run loop)."""
@@ -308,7 +311,7 @@ class Run:
         def main_task():
             return progress.add_task(f"{spec.algo} {spec.task} s{spec.seed}", total=p.steps,
                                      completed=max(agent.num_updates - cfg.pretrain_steps, 0),
-                                     score=f"score {scores[-1]:.1f}" if scores else "score --")
+                                     score=_score_text(scores))
 
         if progress is not None:
             # the pretraining phase (extra models: MOPO's dynamics, PBRS's behaviour policy) has a bar of
@@ -381,7 +384,7 @@ class Run:
                     if task_id is None:
                         task_id = main_task()
                     progress.update(task_id, completed=main_step,
-                                    score=f"score {scores[-1]:.1f}" if scores else "score --")
+                                    score=_score_text(scores))
         finally:
             log.close()
         return self.result()
@@ -713,8 +716,19 @@ class FiniteWatch:
 
 
 def _shown_score(rec: dict) -> float:
-    """The progress bar's number: the normalised score, or the raw return without references."""
-    return rec["score_mean"] if rec["score_mean"] is not None else rec["return_mean"]
+    """The progress bar's number: the normalised score, or the raw return without references;
+    nan for what is not a finite number (a record's "inf", or null, as records.jsonable writes them)."""
+    v = rec.get("score_mean")
+    v = rec.get("return_mean") if v is None else v
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return math.nan
+    return v
+
+
+def _score_text(scores: list[float]) -> str:
+    return f"score {scores[-1]:.1f}" if scores and math.isfinite(scores[-1]) else "score --"
 
 
 def _lib_versions() -> dict:

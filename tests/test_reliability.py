@@ -119,8 +119,8 @@ def test_a_torn_last_line_is_repaired_silently(tmp_path, data):
     (["--seeds", "-1"], "'-1' is not a non-negative integer"),
     (["--seeds", "1,,2"], "an empty entry between commas"),
     (["--seeds", "0,0"], "a seed is repeated"),
-    (["--task", "../../etc/passwd"], "may hold only letters, digits"),
-    (["--task", "/abs/path"], "may hold only letters, digits"),
+    (["--task", "../../etc/passwd"], "may hold only ASCII letters, digits"),
+    (["--task", "/abs/path"], "may hold only ASCII letters, digits"),
 ])
 def test_flag_values_are_checked_before_anything_is_written(tmp_path, data, capsys, extra, message):
     runs = tmp_path / "runs"

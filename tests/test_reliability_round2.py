@@ -339,3 +339,71 @@ def test_a_ray_address_is_checked_before_ray_retries_it(address, message):
     with pytest.raises(ConfigError, match=message):
         check_ray_address(address, timeout=2.0)
     check_ray_address("auto")  # left to Ray, which names what it finds
+
+
+@pytest.mark.parametrize("value", ["inf", None])
+def test_a_run_whose_last_evaluation_is_not_finite_resumes_without_a_traceback(tmp_path, data, value, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    m = _folder(runs) / "metrics.jsonl"
+    recs = [json.loads(x) for x in m.read_text().splitlines()]
+    for r in recs:
+        if r["type"] == "eval" and r["step"] == 200:
+            r["return_mean"], r["score_mean"] = value, value
+    m.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    for argv in (_argv(data, runs), _argv(data, runs, 300)):
+        capsys.readouterr()
+        assert main([a for a in argv if a != "--no-progress"]) in (0, 3)
+        assert "Traceback" not in capsys.readouterr().err
+
+
+def test_networks_too_large_for_memory_are_one_line_and_leave_no_folder(tmp_path, data, monkeypatch, capsys):
+    from offline_rl_bench import runner
+
+    def refuse(*a, **k):  # what torch's CPU allocator raises when the machine's memory runs out
+        raise RuntimeError("DefaultCPUAllocator: not enough memory: you tried to allocate 1073741824 bytes.")
+
+    monkeypatch.setattr(runner, "training_data", refuse)
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 2
+    err = capsys.readouterr().err
+    assert "not enough memory" in err and "Traceback" not in err
+    assert not _folder(runs).exists()
+
+
+def test_layers_whose_weights_exceed_one_widest_pair_are_refused_before_any_folder(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs, 100, "--set", "hidden=[16384,16384,16384]")) == 2
+    assert "536,870,912" in capsys.readouterr().err and not runs.exists()
+
+
+def test_a_listener_that_is_not_ray_is_refused_after_a_bounded_wait(monkeypatch):
+    import socket
+    import time
+
+    ray = pytest.importorskip("ray")
+    from offline_rl_bench.errors import ConfigError
+    from offline_rl_bench.sweep import executors
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    monkeypatch.setattr(executors, "RAY_ANSWER_S", 0.5)
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **kw: time.sleep(30))  # what Ray does at a port that is not its GCS
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match="no Ray cluster answered within 0.5 s"):
+        executors.RayExecutor(address=f"127.0.0.1:{server.getsockname()[1]}")
+    assert time.monotonic() - t0 < 10
+    server.close()
+
+
+def test_a_finished_grid_is_read_without_write_access(tmp_path, data, monkeypatch, capsys):
+    from offline_rl_bench.sweep import executors
+
+    runs = tmp_path / "runs"
+    assert main([*_sweep(data, runs), "--no-report"]) == 0
+    monkeypatch.setattr(executors, "probe_write", lambda d: ("here", "Read-only file system"))
+    assert main([*_sweep(data, runs), "--no-report"]) == 0  # every cell done: nothing to write
+    assert main([*_sweep(data, runs, "--seeds", "0,1,2"), "--no-report"]) == 2  # a new cell would need it
+    assert "not writable" in capsys.readouterr().err

@@ -197,7 +197,13 @@ def _violated(name: str, v) -> str | None:
         if not ok:
             return "a non-empty list of positive layer sizes"
         # a 200,000-unit layer would ask for 160 GB of weights: refused here, not by the allocator
-        return None if all(h <= MAX_LAYER for h in v) else f"a list of layer sizes of at most {MAX_LAYER:,}"
+        if not all(h <= MAX_LAYER for h in v):
+            return f"a list of layer sizes of at most {MAX_LAYER:,}"
+        # and in all: the hidden-to-hidden weights of one network at most one widest pair's (1 GB)
+        weights = sum(a * b for a, b in zip(v, v[1:], strict=False))
+        return None if weights <= MAX_LAYER ** 2 else (
+            f"layers whose hidden-to-hidden weights number at most {MAX_LAYER ** 2:,} in all (1 GB of float32 per "
+            f"network; these have {weights:,})")
     rules = [(name in _POSITIVE_INT, v >= 1 if name in _POSITIVE_INT else True, ">= 1"),
              (name in _NONNEG_INT, v >= 0 if name in _NONNEG_INT else True, ">= 0"),
              (name.endswith("_lr"), name.endswith("_lr") and v > 0, "> 0"),

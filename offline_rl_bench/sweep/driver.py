@@ -111,8 +111,9 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
     if dry_run:
         print_plan(cells, rates, executor.slots, retry_failed, executor.name, spec.preset)
         return 0
-    executor.check(runs_dir / "logs")  # the logs and failure records go there; run folders beside it
     todo = [c for c in cells if restart or will_run(c, retry_failed)]
+    if todo:  # a finished grid is only read: it needs no write access
+        executor.check(runs_dir / "logs")  # the logs and failure records go there; run folders beside it
     for c in todo:
         if restart or c.state == "diverged":
             c.argv = [*c.argv, "--restart"]

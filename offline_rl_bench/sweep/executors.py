@@ -21,6 +21,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -129,6 +130,10 @@ class LocalExecutor:
         pass
 
 
+#: Seconds a Ray cluster at ``--address`` has to answer ``ray.init`` before the sweep gives up.
+RAY_ANSWER_S = 60.0
+
+
 def check_ray_address(address: str | None, timeout: float = 5.0) -> None:
     """``--address`` as Ray takes it (``auto``, ``local``, ``HOST:PORT`` or ``ray://HOST:PORT``),
     and, for a host and port, something listening there: Ray itself retries an address that
@@ -171,11 +176,28 @@ class RayExecutor:
             # started by `ray start` takes the same variable (README, Sweeps).
             os.environ.setdefault("RAY_worker_niceness", "0")
             check_ray_address(address)
-            try:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                         runtime_env={"env_vars": self._env()})
-            except ConnectionError as e:
+            box: dict = {}
+
+            def start():
+                try:
+                    ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                             runtime_env={"env_vars": self._env()})
+                except Exception as e:  # handed to the caller's thread
+                    box["error"] = e
+
+            # something that listens at --address but is not Ray's GCS: ray.init retries it for
+            # minutes; a start that does not answer in RAY_ANSWER_S is refused instead
+            t = threading.Thread(target=start, daemon=True)
+            t.start()
+            t.join(RAY_ANSWER_S if address not in (None, "local") else None)
+            if t.is_alive():
+                raise ConfigError(f"--address {address}: something listens there, but no Ray cluster answered within "
+                                  f"{RAY_ANSWER_S:g} s; give the head node's GCS address (`ray status` on it)")
+            e = box.get("error")
+            if isinstance(e, ConnectionError):
                 raise ConfigError(f"--address {address}: no Ray cluster there ({e})") from None
+            if e is not None:
+                raise e
             self.started = True
         res = ray.cluster_resources()
         if res.get("CPU", 0) < self.cpus or res.get("GPU", 0) < self.gpus:

@@ -110,7 +110,7 @@ def parse_seeds(text: str) -> list[int]:
 def check_name(name: str, what: str, hint: str = "; pass --task NAME to choose one") -> str:
     """A label that becomes (part of) a folder name: no path separators, no '..', nothing absolute."""
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._+-]*", name) or ".." in name:
-        raise ConfigError(f"{what} '{name}': it may hold only letters, digits and . _ + - (no path separators "
+        raise ConfigError(f"{what} '{name}': it may hold only ASCII letters, digits and . _ + - (no path separators "
                           f"or '..'), since it names a run folder{hint}")
     if len(name) > MAX_NAME:
         raise ConfigError(f"{what} '{name[:40]}...': {len(name)} characters, more than the {MAX_NAME} a run folder's "
@@ -403,7 +403,7 @@ def build_cells(spec: GridSpec, absolute: bool = False) -> tuple[list[Cell], Pro
                 raise ConfigError("--dataset: give one task name (the label of the dataset's runs), not several")
             label, env_id = _dataset_task(spec)
             if g["task"]:
-                check_task_name_for_data(check_name(g["task"], "--task"), env_id, spec.dataset)
+                check_task_name_for_data(check_name(g["task"], "--task", hint=""), env_id, spec.dataset)
             else:  # the file's name becomes the task folder: checked here, not by each spawned cell
                 check_name(label, f"{spec.dataset}: the dataset's name")
             tasks = [(g["task"] or label, env_id, dataset)]
