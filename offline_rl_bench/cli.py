@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -27,7 +28,23 @@ from offline_rl_bench.errors import (
 from offline_rl_bench.stack import PRECISION_CHOICES
 
 
+def _wandb_flags(p) -> None:
+    p.add_argument("--wandb-project", metavar="NAME", help="W&B project (default: $WANDB_PROJECT, else offline-rl-bench)")
+    p.add_argument("--wandb-group", metavar="NAME", help="W&B group (default: $WANDB_RUN_GROUP, else <task>.<algo>)")
+
+
+def _apply_wandb_flags(args) -> None:
+    """--wandb-project/--wandb-group as W&B's own variables, which every cell a run or sweep spawns inherits."""
+    for flag, var in (("wandb_project", "WANDB_PROJECT"), ("wandb_group", "WANDB_RUN_GROUP")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            if not value.strip():
+                raise ConfigError(f"--{flag.replace('_', '-')}: give a name")
+            os.environ[var] = value
+
+
 def cmd_run(args) -> int:
+    _apply_wandb_flags(args)
     from offline_rl_bench.algos import get_algo
     from offline_rl_bench.data.registry import (
         check_env_for_task,
@@ -175,6 +192,7 @@ def _run_parallel(args, task_name: str) -> int:
 
 
 def cmd_sweep(args) -> int:
+    _apply_wandb_flags(args)
     from offline_rl_bench.sweep.driver import run_grid
     from offline_rl_bench.sweep.executors import make_executor
     from offline_rl_bench.sweep.spec import GridSpec, read_grid_file
@@ -725,6 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--report", action="store_true", help="write `bench report` of --runs-dir at the end")
     r.add_argument("--logger", default="jsonl",
                    help="record sinks, comma-separated: jsonl (always), tensorboard, wandb (offline unless WANDB_MODE)")
+    _wandb_flags(r)
     r.add_argument("--clip-actions", action="store_true",
                    help="clip dataset actions outside the env's action space (default: such a dataset is an error)")
     r.add_argument("--restart", action="store_true",
@@ -761,6 +780,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--force-precision", action="store_true", help="bf16 even where the CPU emulates it")
     sw.add_argument("--compile", action="store_true", help="torch.compile every cell's update (as bench run --compile)")
     sw.add_argument("--logger", help="record sinks: jsonl (always), tensorboard, wandb")
+    _wandb_flags(sw)
     sw.add_argument("--clip-actions", action="store_true", help="clip dataset actions into the env's action space")
     sw.add_argument("--runs-dir", help="where run folders go (default: runs); on a cluster, storage every node sees")
     sw.add_argument("--executor", choices=["local", "ray"], help="local (default: a process pool) or ray")

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -48,12 +49,19 @@ def _scalars(rec: dict) -> dict[str, float]:
 class TensorBoardLogger:
     def __init__(self, folder: Path, resume_update: int | None, run_id: str = "", config: dict | None = None):
         from torch.utils.tensorboard import SummaryWriter
+        from torch.utils.tensorboard.summary import hparams
 
         self.w = SummaryWriter(log_dir=str(folder / "tensorboard"), purge_step=resume_update)
         cfg = config or {}
         who = {"run": run_id, "algo": cfg.get("label") or cfg.get("algo"), "task": cfg.get("task"),
                "seed": cfg.get("seed"), "preset": cfg.get("preset")}
         self.w.add_text("run", "  \n".join(f"**{k}**: {v}" for k, v in who.items()), resume_update or 0)
+        # the config in the HParams plugin, in this run's own event file (add_hparams would make a
+        # second run folder): who it is and every hyperparameter, against its evaluation scores
+        hp = {**{k: v for k, v in who.items() if v is not None}, **{f"hp/{k}": v for k, v in cfg.get("hparams", {}).items()}}
+        hp = {k: v if isinstance(v, bool | int | float | str) else str(v) for k, v in hp.items()}
+        for summary in hparams(hp, {"eval/score": 0.0, "eval/return": 0.0}):
+            self.w.file_writer.add_summary(summary)
 
     def log(self, rec: dict) -> None:
         for k, v in _scalars(rec).items():
@@ -69,8 +77,13 @@ class WandbLogger:
 
         os.environ.setdefault("WANDB_MODE", "offline")
         os.environ.setdefault("WANDB_SILENT", "true")
-        self.run = wandb.init(project=os.environ.get("WANDB_PROJECT", "offline-rl-bench"), name=run_id, id=run_id,
-                              config=config, dir=str(folder), resume="allow", reinit=True)
+        # the id is unique to this run folder's run (its run_uid, kept across resumes), so a resume
+        # continues its W&B run while another experiment's run of the same task, algorithm and seed
+        # (another runs dir, or after --restart) is a run of its own
+        uid = config.get("run_uid") or hashlib.sha256(str(Path(folder).resolve()).encode()).hexdigest()[:12]
+        group = os.environ.get("WANDB_RUN_GROUP") or f"{config.get('task')}.{config.get('label') or config.get('algo')}"
+        self.run = wandb.init(project=os.environ.get("WANDB_PROJECT", "offline-rl-bench"), group=group, name=run_id,
+                              id=f"{run_id}-{uid}", config=config, dir=str(folder), resume="allow", reinit=True)
 
     def log(self, rec: dict) -> None:
         self.run.log(_scalars(rec), step=rec["update"])

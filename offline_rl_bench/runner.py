@@ -25,6 +25,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -290,6 +291,8 @@ class Run:
             self.metrics_path.unlink()  # records without a checkpoint cannot be continued
         if agent.num_updates < total:  # a finished run's records describe how it was made: left as they are
             self.config["seed_stack"] = self.stack_seeds  # how this start trains it (train records: each update)
+            # one id per run, kept across its resumes (a W&B run's id; --restart starts a new one)
+            self.config["run_uid"] = (old or {}).get("run_uid") or uuid.uuid4().hex[:12]
             atomic_write_json(self.out / "config.json", self.config, indent=2, sort_keys=True)
             atomic_write_json(self.out / "transforms.json",
                               {"state_normalizer": normalizer.to_dict(), "reward_transform": reward.to_dict()},

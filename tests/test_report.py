@@ -159,7 +159,7 @@ def test_compare_reports_any_pair(runs, tmp_path, capsys):
 def test_per_seed_scores_and_long_export(tmp_path, capsys):
     import csv
 
-    import pandas as pd
+    pd = pytest.importorskip("pandas")  # the export extra (CI installs it: .[dev,all])
 
     from offline_rl_bench.cli import main
 

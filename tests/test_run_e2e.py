@@ -238,13 +238,19 @@ def test_version_and_python_dash_m():
 
 
 def test_tensorboard_and_offline_wandb_loggers(tmp_path, tiny_file, monkeypatch):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    pytest.importorskip("wandb")  # the wandb and tensorboard extras (CI installs them: .[dev,all])
+    EventAccumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator").EventAccumulator
 
     monkeypatch.setenv("WANDB_MODE", "offline")
+    for var in ("WANDB_PROJECT", "WANDB_RUN_GROUP"):  # the flags set them: monkeypatch restores their absence
+        monkeypatch.delenv(var, raising=False)
     runs = tmp_path / "runs"
     assert main(["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--steps", "200", "--eval-every", "100",
                  "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress",
-                 "--logger", "tensorboard,wandb", *TINY]) == 0
+                 "--logger", "tensorboard,wandb", "--wandb-project", "probe", "--wandb-group", "g1", *TINY]) == 0
+    import os
+
+    assert (os.environ["WANDB_PROJECT"], os.environ["WANDB_RUN_GROUP"]) == ("probe", "g1")  # unset again at teardown
     folder = runs / "hopper_tiny-v2/td3bc/seed0"
     ea = EventAccumulator(str(folder / "tensorboard"))
     ea.Reload()
@@ -253,7 +259,14 @@ def test_tensorboard_and_offline_wandb_loggers(tmp_path, tiny_file, monkeypatch)
     assert [e.step for e in ea.Scalars("eval/score")] == [100, 200]
     text = ea.Tensors("run/text_summary")[0].tensor_proto.string_val[0].decode()
     assert "**algo**: td3bc" in text and "**seed**: 0" in text and "hopper_tiny-v2/td3bc/seed0" in text
-    assert list((folder / "wandb").glob("offline-run-*/*.wandb"))
+    # the config in TensorBoard's HParams plugin, in the run's own event file
+    plugins = ea.PluginTagToContent("hparams") if hasattr(ea, "PluginTagToContent") else {}
+    assert "_hparams_/session_start_info" in plugins
+    assert b"hp/alpha" in plugins["_hparams_/experiment"] or b"hp/alpha" in plugins["_hparams_/session_start_info"]
+    # W&B: the group and project flags, and an id unique to this run folder's run
+    uid = json.loads((folder / "config.json").read_text())["run_uid"]
+    wb = list((folder / "wandb").glob("offline-run-*/*.wandb"))
+    assert wb and wb[0].parent.name.endswith(f"hopper_tiny-v2.td3bc.seed0-{uid}")
     rec = read_records(folder / "metrics.jsonl")[0]  # every record names its run
     assert (rec["algo"], rec["task"], rec["seed"], rec["run"]) == ("td3bc", "hopper_tiny-v2", 0,
                                                                    "hopper_tiny-v2/td3bc/seed0")
@@ -349,14 +362,16 @@ def test_compile_flag_trains_compiled_and_falls_back_to_eager(tmp_path, tiny_fil
         raise RuntimeError("out of memory")
 
     monkeypatch.setattr(torch, "compile", lambda fn, **k: failing)
-    with pytest.raises(RuntimeError, match="out of memory"):  # as the same error in an eager update would
-        main([*base, "--runs-dir", str(tmp_path / "failing"), "--compile"])
-    assert "continuing eager" not in capsys.readouterr().err
+    # as the same error in an eager update would: the run fails, in one line
+    assert main([*base, "--runs-dir", str(tmp_path / "failing"), "--compile"]) == 2
+    err = capsys.readouterr().err
+    assert "not enough memory (out of memory)" in err and "continuing eager" not in err
 
 
 def test_rerunning_a_finished_run_leaves_its_records_and_resuming_says_so(tmp_path, tiny_file, capsys):
     base = ["run", "--algo", "td3bc", "--dataset", str(tiny_file), "--eval-every", "50", "--eval-episodes", "1",
             "--log-every", "50", "--no-progress", "--runs-dir", str(tmp_path), *TINY]
+    pytest.importorskip("tensorboard")  # a first run with another logger: config.json records it, and keeps it
     assert main([*base, "--steps", "100", "--logger", "jsonl,tensorboard"]) == 0
     cfg_path = tmp_path / "hopper_tiny-v2/td3bc/seed0/config.json"
     before = cfg_path.read_text()

@@ -32,7 +32,8 @@ from offline_rl_bench.sweep.spec import Cell
 
 #: env variables a cell's process gets: one torch thread, and the data paths the driver sees
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-FORWARDED = ("OFFLINE_RL_BENCH_CACHE", "D4RL_DATASET_DIR", "MINARI_DATASETS_PATH")
+FORWARDED = ("OFFLINE_RL_BENCH_CACHE", "D4RL_DATASET_DIR", "MINARI_DATASETS_PATH", "WANDB_PROJECT", "WANDB_RUN_GROUP",
+             "WANDB_MODE")
 
 #: on_done(cell, exit status, wall seconds, host)
 OnDone = Callable[[Cell, int, float, str], None]
