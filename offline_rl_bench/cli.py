@@ -533,7 +533,7 @@ def cmd_report(args) -> int:
         from offline_rl_bench.sweep.spec import csv_list
 
         draw = csv_list(args.algos)
-    res = build_report(args.runs, out, compare=compare, draw=draw, pdf_titles=not args.no_titles)
+    res = build_report(args.runs, out, compare=compare, draw=draw, pdf_titles=not args.no_titles, curves=args.curves)
     if args.markdown:
         print(res["markdown"])
     else:
@@ -809,6 +809,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "algorithm)")
     rp.add_argument("--markdown", action="store_true", help="print table.md (all columns, notes) instead of the "
                                                            "compact terminal table")
+    rp.add_argument("--curves", choices=["band", "iqm"], default="band",
+                    help="learning curves over seeds: band (mean ± std, default) or iqm (IQM with its 95%% "
+                         "bootstrap CI)")
     rp.add_argument("--no-titles", action="store_true", help="leave the figures' titles out of their PDFs (for a "
                                                             "paper's own captions; the PNGs keep them)")
     rp.set_defaults(func=cmd_report)

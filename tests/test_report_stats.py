@@ -60,3 +60,13 @@ def test_median_and_the_profile_band():
     one = {"a": np.array([10.0]), "b": np.array([50.0])}  # one run per task: nothing to resample
     lo, hi = performance_profile_ci(one, taus, reps=50)
     assert np.array_equal(lo, performance_profile(one, taus)) and np.array_equal(hi, lo)
+
+
+def test_the_iqm_curve_and_its_band():
+    from offline_rl_bench.report.plots import _iqm_band
+
+    m = np.array([[0.0, 1.0], [10.0, 1.0], [20.0, 1.0], [100.0, 1.0]])  # 4 seeds x 2 steps
+    point, lo, hi = _iqm_band(m, reps=400)
+    assert point[0] == pytest.approx(15.0) and point[1] == pytest.approx(1.0)  # trims one seed at each end
+    assert lo[0] <= point[0] <= hi[0] and hi[0] > lo[0]
+    assert lo[1] == hi[1] == 1.0  # seeds that agree: no width

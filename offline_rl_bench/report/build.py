@@ -35,20 +35,21 @@ def per_algo_scores(runs) -> dict[str, dict[str, np.ndarray]]:
 
 
 def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | None = None,
-                 draw: list[str] | None = None, pdf_titles: bool = True) -> dict:
+                 draw: list[str] | None = None, pdf_titles: bool = True, curves: str = "band") -> dict:
     """Table 1, scores.csv, figures, aggregates and P(X > Y) into ``out``. ``compare``: the pair
     (X, Y) whose probability of improvement is reported (default: PBRS against every other
     algorithm). ``prob_improvement`` maps (X, Y) to (P, low, high). ``draw``: the algorithms the
     learning curves, aggregates and performance profile show (default: all; the table keeps all).
-    ``pdf_titles``: False leaves the figures' titles out of their PDFs (the PNGs keep them)."""
+    ``pdf_titles``: False leaves the figures' titles out of their PDFs (the PNGs keep them).
+    ``curves``: the learning curves' band, ``band`` (mean ± std) or ``iqm`` (IQM with a 95% CI)."""
     plots.PDF_TITLES["on"] = pdf_titles
     try:
-        return _build_report(roots, out, compare, draw)
+        return _build_report(roots, out, compare, draw, curves)
     finally:
         plots.PDF_TITLES["on"] = True
 
 
-def _build_report(roots, out, compare, draw) -> dict:
+def _build_report(roots, out, compare, draw, curves="band") -> dict:
     runs = load_runs(roots)
     if not runs:
         raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")
@@ -67,9 +68,11 @@ def _build_report(roots, out, compare, draw) -> dict:
             raise BenchError(f"--algos: no runs of {', '.join(unknown)}; algorithms here: "
                              f"{', '.join(sorted({r.algo for r in main_runs}))}")
     drawn_runs = [r for r in main_runs if not draw or r.algo in draw]
-    if plots.learning_curves(drawn_runs, out / "learning_curves.png"):
+    if plots.learning_curves(drawn_runs, out / "learning_curves.png", curves):
         figures.append(("learning_curves.png", "Learning curves: D4RL-normalised score against gradient steps, "
-                                               "one panel per task, mean ± std band over seeds."))
+                                               "one panel per task, " + ("IQM over seeds with its 95% bootstrap "
+                                                                         "interval." if curves == "iqm" else
+                                                                         "mean ± std band over seeds.")))
     if plots.figure1(main_runs, out / "figure1.png"):
         figures.append(("figure1.png", "Figure 1 (PBRS paper): CQL vs PBRS on the same task. Top rows: mean and "
                                        "std of the shift b_k(s) over training (CQL: its equivalent constant alpha/2). "

@@ -34,20 +34,42 @@ def _grid(n: int, ncols: int = 3):
     return (n + ncols - 1) // ncols, ncols
 
 
-def _series(runs: list[RunData], key: str, source: str = "evals"):
-    """(steps, mean, std) over seeds of a per-step metric, on the steps all seeds have."""
+def _matrix(runs: list[RunData], key: str, source: str = "evals"):
+    """(steps, values: seeds x steps) of a per-step metric, on the steps all seeds have."""
     per = []
     for r in runs:
         recs = r.evals if source == "evals" else [x for x in r.train if x.get("phase") == "main"]
         per.append({x["step"]: x[key] for x in recs if isinstance(x.get(key), (int, float))})
     common = sorted(set.intersection(*(set(p) for p in per))) if per else []
-    if not common:
+    return np.array(common), np.array([[p[s] for s in common] for p in per], dtype=float).reshape(len(per), len(common))
+
+
+def _series(runs: list[RunData], key: str, source: str = "evals"):
+    """(steps, mean, std) over seeds of a per-step metric, on the steps all seeds have."""
+    x, m = _matrix(runs, key, source)
+    if not len(x):
         return np.array([]), np.array([]), np.array([])
-    m = np.array([[p[s] for s in common] for p in per], dtype=float)
-    return np.array(common), m.mean(0), m.std(0)
+    return x, m.mean(0), m.std(0)
 
 
-def learning_curves(runs: list[RunData], path: Path) -> bool:
+def _iqm_band(m: np.ndarray, reps: int = 500, seed: int = 0):
+    """(IQM, low, high) over seeds at each step: rliable's interquartile mean and its 95%
+    percentile-bootstrap interval, resampling seeds."""
+    from scipy.stats import trim_mean
+
+    rng = np.random.default_rng(seed)
+    point = trim_mean(m, 0.25, axis=0)
+    draws = np.stack([trim_mean(m[rng.integers(0, len(m), len(m))], 0.25, axis=0) for _ in range(reps)])
+    lo, hi = np.percentile(draws, [2.5, 97.5], axis=0)
+    return point, lo, hi
+
+
+#: What the learning curves draw over seeds: the mean with a ± std band, or the IQM with its
+#: 95% bootstrap interval (``bench report --curves iqm``).
+CURVES = ("band", "iqm")
+
+
+def learning_curves(runs: list[RunData], path: Path, curves: str = "band") -> bool:
     plt = _plt()
     by_task = defaultdict(lambda: defaultdict(list))
     for r in runs:
@@ -59,12 +81,17 @@ def learning_curves(runs: list[RunData], path: Path) -> bool:
     fig, axes = plt.subplots(nr, nc, figsize=(5.2 * nc, 3.6 * nr), squeeze=False)
     for ax, task in zip(axes.flat, tasks, strict=False):
         for algo in sorted(by_task[task], key=_algo_key):
-            x, m, s = _series(by_task[task][algo], "score_mean")
+            x, vals = _matrix(by_task[task][algo], "score_mean")
             if len(x):
                 n = len(by_task[task][algo])
                 c, ls, lw = _style(algo)
-                ax.plot(x, m, label=f"{algo} ({n} seed{'s' if n > 1 else ''})", color=c, ls=ls, lw=lw)
-                ax.fill_between(x, m - s, m + s, alpha=0.12, color=c, lw=0)
+                if curves == "iqm":
+                    mid, lo, hi = _iqm_band(vals)
+                else:
+                    mid, sd = vals.mean(0), vals.std(0)
+                    lo, hi = mid - sd, mid + sd
+                ax.plot(x, mid, label=f"{algo} ({n} seed{'s' if n > 1 else ''})", color=c, ls=ls, lw=lw)
+                ax.fill_between(x, lo, hi, alpha=0.12, color=c, lw=0)
         ax.set_title(task, fontsize=10)
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("D4RL-normalised score")
@@ -77,7 +104,8 @@ def learning_curves(runs: list[RunData], path: Path) -> bool:
             seen.setdefault(lab.split(" (")[0], h)
     fig.legend(list(seen.values()), list(seen), loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False,
                title="algorithm")
-    fig.suptitle(_fit(fig, f"Learning curves: mean ± std over seeds ({protocol_label(runs)})", 11), fontsize=11)
+    what = "IQM over seeds, 95% bootstrap CI" if curves == "iqm" else "mean ± std over seeds"
+    fig.suptitle(_fit(fig, f"Learning curves: {what} ({protocol_label(runs)})", 11), fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     _save(fig, path, bbox_inches="tight")
     plt.close(fig)
