@@ -22,6 +22,7 @@ from pathlib import Path
 
 from offline_rl_bench.errors import FolderLocked, RunError
 from offline_rl_bench.records import (
+    HPARAMS_ADDED,
     DamagedRecords,
     config_differences,
     dumps,
@@ -125,16 +126,32 @@ class RunFolder:
         """What a checkpoint says of the run it belongs to: run id, seed, and a digest of the
         config.json fields a resume must match (so a checkpoint copied from another seed's or
         another setting's folder is refused)."""
-        fields = {k: self.config.get(k) for k in MUST_MATCH}
-        digest = hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()
-        return {"run_id": self.config["run_id"], "seed": self.seed, "config_sha256": digest}
+        return {"run_id": self.config["run_id"], "seed": self.seed, "config_sha256": self._digest(self.config)}
+
+    @staticmethod
+    def _digest(config: dict) -> str:
+        fields = {k: config.get(k) for k in MUST_MATCH}
+        return hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()
+
+    def _older_digests(self) -> set[str]:
+        """The digests this config had before the hyperparameters of HPARAMS_ADDED existed (each
+        later one dropped in turn while it holds its old value), so that a checkpoint written then
+        still resumes."""
+        out, hp = set(), dict(self.config.get("hparams") or {})
+        for k in reversed(list(HPARAMS_ADDED)):
+            if k not in hp or hp[k] != HPARAMS_ADDED[k]:
+                break
+            hp.pop(k)
+            out.add(self._digest({**self.config, "hparams": hp}))
+        return out
 
     def check_identity(self, ckpt: dict) -> None:
         ident = ckpt.get("identity")
         if ident is None:  # checkpoints written before they carried an identity: trusted as before
             return
         mine = self.identity()
-        if ident != mine:
+        if ident != mine and not (ident.get("config_sha256") in self._older_digests()
+                                  and {k: ident.get(k) for k in ("run_id", "seed")} == {k: mine[k] for k in ("run_id", "seed")}):
             what = [k for k in ("run_id", "seed", "config_sha256") if ident.get(k) != mine[k]]
             raise RunError(f"{self.ckpt_path}: belongs to another run (run {ident.get('run_id')}, seed "
                            f"{ident.get('seed')}; its {', '.join(what)} differ from this folder's config.json), so it "

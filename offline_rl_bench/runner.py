@@ -47,6 +47,7 @@ from offline_rl_bench.eval import evaluate, run_eval_seed
 from offline_rl_bench.fsutil import atomic_torch_save, atomic_write_json, atomic_write_text, safe_load
 from offline_rl_bench.loggers import Loggers
 from offline_rl_bench.records import (
+    HPARAMS_ADDED,
     PRECISIONS,
     check_precision,
     dumps,
@@ -219,8 +220,11 @@ class Run:
             return self._execute(progress)
         finally:
             lock.__exit__(None, None, None)
-            if made and self.out.is_dir() and not any(self.out.iterdir()):
-                self.out.rmdir()  # a run that failed before writing anything leaves no folder behind
+            try:
+                if made and self.out.is_dir() and not any(self.out.iterdir()):
+                    self.out.rmdir()  # a run that failed before writing anything leaves no folder behind
+            except OSError:
+                pass  # another process's folder by now, or one that cannot be removed: left as it is
 
     def _execute(self, progress=None) -> dict:
         """Drive :meth:`steps` with the agent's own update (the single-run loop)."""
@@ -324,9 +328,11 @@ class Run:
                                            total=cfg.pretrain_steps, completed=agent.num_updates, score="")
             else:
                 task_id = main_task()
+        # the extra sinks only for a run that will train: a finished one has nothing to log (and
+        # a W&B run opened for it would be an empty one)
         log = RecordLog(self.metrics_path, self.config,
-                        Loggers(list(spec.loggers), self.out, self.config["run_id"], self.config,
-                                agent.num_updates if agent.num_updates else None))
+                        Loggers(list(spec.loggers) if agent.num_updates < total else [], self.out,
+                                self.config["run_id"], self.config, agent.num_updates if agent.num_updates else None))
         clock, n0 = self.clock or Clock(), agent.num_updates
         # Every update's losses are checked for non-finite values without a host sync: a flag per
         # loss, accumulated on the device and read at records and evaluations. An inf loss
@@ -627,7 +633,8 @@ def load_trained(run: Path, ckpt: dict | None = None):
         raise ConfigError(f"{run}: no checkpoint.pt and config.json (a run folder of `bench run`, finished or partial)")
     config = json.loads((run / "config.json").read_text())
     cls = get_algo(config["algo"])
-    cfg = cls.Config(**config["hparams"])
+    fields = {f.name for f in dataclasses.fields(cls.Config)}  # a run recorded before a field existed
+    cfg = cls.Config(**{**{k: v for k, v in HPARAMS_ADDED.items() if k in fields}, **config["hparams"]})
     try:
         ds = load_task(get_task(config["task"]), progress=False)
     except ConfigError:  # a --dataset run: the file it recorded

@@ -407,3 +407,29 @@ def test_a_finished_grid_is_read_without_write_access(tmp_path, data, monkeypatc
     assert main([*_sweep(data, runs), "--no-report"]) == 0  # every cell done: nothing to write
     assert main([*_sweep(data, runs, "--seeds", "0,1,2"), "--no-report"]) == 2  # a new cell would need it
     assert "not writable" in capsys.readouterr().err
+
+
+def test_a_run_recorded_before_a_field_existed_resumes_and_evaluates(tmp_path, data, capsys):
+    """A PBRS folder written before bc_warmup_until existed: its config.json lacks the field and its
+    checkpoint's identity was hashed without it. It resumes, and bench eval reads it."""
+    import hashlib
+
+    import torch
+
+    from offline_rl_bench.runfolder import MUST_MATCH
+
+    runs = tmp_path / "runs"
+    argv = [a if a != "td3bc" else "pbrs" for a in _argv(data, runs)] + ["--set", "pretrain_steps=20"]
+    assert main(argv) == 0
+    folder = runs / "hopper_tiny-v2" / "pbrs" / "seed0"
+    cfg = json.loads((folder / "config.json").read_text())
+    del cfg["hparams"]["bc_warmup_until"]
+    (folder / "config.json").write_text(json.dumps(cfg))
+    ckpt = torch.load(folder / "checkpoint.pt", weights_only=True)
+    fields = {k: cfg.get(k) for k in MUST_MATCH}
+    ckpt["identity"]["config_sha256"] = hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()
+    torch.save(ckpt, folder / "checkpoint.pt")
+    assert main(["eval", str(folder), "--episodes", "1"]) == 0
+    capsys.readouterr()
+    assert main([*argv[:argv.index("--steps") + 1], "300", *argv[argv.index("--steps") + 2:]]) == 0
+    assert "resuming from update" in capsys.readouterr().err

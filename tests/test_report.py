@@ -111,16 +111,18 @@ def test_bench_report_writes_the_folder(runs, tmp_path, capsys):
     # a reader's page: contents, figures at one scale (300-dpi PNGs at 96 CSS px per inch), and a
     # link to every run's config and records that resolves from the page
     import re
+    from urllib.parse import unquote
 
     for anchor in ("table1", "aggregates", "figures", "runs"):
         assert f'href="#{anchor}"' in html and f'id="{anchor}"' in html
-    shown = re.findall(r'<figure id="([a-z_0-9]+)"><img src="([^"]+)" [^>]*style="width:(\d+)px"', html)
+    shown = re.findall(r'<figure id="fig-([a-z_0-9]+)"><img src="([^"]+)" [^>]*style="width:(\d+)px"', html)
     assert {f for f, _, _ in shown} >= {"learning_curves", "figure1", "figure2", "aggregates", "performance_profile"}
     for _, src, width in shown:
         png = (out / src).read_bytes()
         assert int(width) == round(int.from_bytes(png[16:20], "big") * 96 / 300)
     configs = re.findall(r'<a href="([^"]+/config.json)">', html)
-    assert len(configs) == 9 and all((out / c).is_file() for c in configs)  # the fixture's 7 runs and the sweep's 2
+    assert len(configs) == 9 and all((out / unquote(c)).is_file() for c in configs)
+    assert len(re.findall(r'id="([^"]+)"', html)) == len(set(re.findall(r'id="([^"]+)"', html)))  # ids unique  # the fixture's 7 runs and the sweep's 2
     assert "position: sticky" in html  # Table 1's first column stays put when it scrolls sideways
     printed = capsys.readouterr().out
     # the terminal gets the compact table: one row per algorithm, the task as a column
@@ -299,9 +301,16 @@ def test_no_titles_leaves_the_title_out_of_the_pdf_only(tmp_path, monkeypatch):
     fig.suptitle("Figure title")
     real = type(fig).savefig
     monkeypatch.setattr(type(fig), "savefig", lambda self, path, **kw: (
-        seen.append((str(path)[-3:], self._suptitle.get_visible(), self.axes[0].title.get_visible())),
+        seen.append((str(path)[-3:], self._suptitle is not None and self._suptitle.get_visible(),
+                     self.axes[0].title.get_visible())),
         real(self, path, **kw)))
     monkeypatch.setitem(plots.PDF_TITLES, "on", False)
     plots._save(fig, tmp_path / "f.png")
-    assert seen == [("png", True, True), ("pdf", False, False)]
+    assert seen == [("png", True, True), ("pdf", False, True)]  # the panel's own title (a task) stays
+    plt.close(fig)
+    seen.clear()
+    fig, ax = plt.subplots()
+    ax.set_title("Performance profile")  # a one-panel figure whose axes title is its title
+    plots._save(fig, tmp_path / "g.png")
+    assert [v[2] for v in seen] == [True, False]
     plt.close(fig)

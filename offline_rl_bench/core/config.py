@@ -7,11 +7,11 @@ Resolution order, later wins:
    id such as ``"hopper-medium-v2"`` or a glob such as ``"*-expert-v2"``), in file order. A
    replica (``hopper-medium-replica``) also matches the patterns of the D4RL task it is made
    to stand for (``hopper-medium-v2``), so per-task settings from the sources apply to it;
-   Then, for a variant ``<algo>+<name>``, the ``[variants.<name>]`` table (its ``label`` and
-   ``follows`` describe it);
 3. the preset's budget overrides for this algorithm (``[<preset>.overrides.<algo>]`` in
    ``algorithms/presets.toml``; only the short presets have any);
-4. command-line overrides, ``--set key=value`` (the value is a TOML literal).
+4. for a variant ``<algo>+<name>``, the ``[variants.<name>]`` table (its ``label`` and
+   ``follows`` describe it), over the preset: a preset shortens a method, never changes it;
+5. command-line overrides, ``--set key=value`` (the value is a TOML literal).
 
 Every field must be given by the TOML file: there are no hidden code defaults.
 """
@@ -140,14 +140,14 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
     for pattern, table in data.get("tasks", {}).items():
         if any(fnmatch.fnmatchcase(i, pattern) for i in ids):
             apply(table, f'{path} [tasks."{pattern}"]')
+    for where, table in layers or []:
+        apply(table, where)
     _, _, variant = algo.partition("+")
-    if variant:
+    if variant:  # after the preset's budget: a preset shortens a method, it never changes which one it is
         table = data.get("variants", {}).get(variant)
         if table is None:
             raise ConfigError(f"{path}: no [variants.{variant}] table (for --algo {algo})")
         apply({k: v for k, v in table.items() if k not in VARIANT_META}, f"{path} [variants.{variant}]")
-    for where, table in layers or []:
-        apply(table, where)
     apply(overrides or {}, "--set")
     missing = sorted(names - values.keys())
     if missing:

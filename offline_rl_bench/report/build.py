@@ -5,6 +5,7 @@ from __future__ import annotations
 import html
 import os
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 
@@ -187,12 +188,12 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
         for a, v in agg.items())
     pi_rows = "".join(f"<tr><td>P({e(x)} &gt; {e(a)})</td><td>{p:.2f} [{lo:.2f}, {hi:.2f}]</td></tr>"
                       for (x, a), (p, lo, hi) in pi.items())
-    figs = "".join(f'<figure id="{e(f.rsplit(".", 1)[0])}"><img src="{f}" alt="{e(c)}" '
+    figs = "".join(f'<figure id="fig-{e(f.rsplit(".", 1)[0])}"><img src="{f}" alt="{e(c)}" '
                    f'style="width:{round(w * _CSS_PER_PX)}px"><figcaption>{e(c)}</figcaption></figure>'
                    for f, c, w in figures)
-    toc = " · ".join(f'<a href="#{e(f.rsplit(".", 1)[0])}">{e(_FIGURE_NAMES.get(f, f))}</a>' for f, _, _ in figures)
-    run_rows = "".join(f'<li>{e(name)}: <a href="{e(path)}/config.json">config.json</a>, '
-                       f'<a href="{e(path)}/metrics.jsonl">metrics.jsonl</a></li>' for name, path in runs or [])
+    toc = " · ".join(f'<a href="#fig-{e(f.rsplit(".", 1)[0])}">{e(_FIGURE_NAMES.get(f, f))}</a>' for f, _, _ in figures)
+    run_rows = "".join(f'<li>{e(name)}: <a href="{e(quote(path))}/config.json">config.json</a>, '
+                       f'<a href="{e(quote(path))}/metrics.jsonl">metrics.jsonl</a></li>' for name, path in runs or [])
     return f"""<!doctype html><html><head><meta charset="utf-8"><title>offline-rl-bench report</title>
 <style>
 body {{ font-family: sans-serif; margin: 2em; max-width: 1400px; }}

@@ -154,7 +154,7 @@ def _save(fig, path: Path, **kw) -> None:
     if not PDF_TITLES["on"]:
         if fig._suptitle is not None:
             fig._suptitle.set_visible(False)
-        if len(fig.axes) == 1:  # a one-panel figure: its axes title is the figure's title
+        elif len(fig.axes) == 1:  # a one-panel figure without a suptitle: its axes title is the figure's
             fig.axes[0].title.set_visible(False)
     fig.savefig(path.with_suffix(".pdf"), **kw)
 

@@ -74,20 +74,22 @@ def print_table1(tab, console: Console | None = None) -> None:
     """Table 1 for a terminal: one row per algorithm (columns outnumber tasks), one column per
     task, each cell the mean ± std of the seeds' final scores and their count; the best of each
     task in bold. The full table (own-reference scores, published columns, notes) is table.md."""
+    from rich.markup import escape
+
     from offline_rl_bench.report.table import row_label
 
     console = console or Console(width=table_width())
     t = Table(title="Table 1: final score, mean ± std (seeds)", title_justify="left")
     t.add_column("algorithm", no_wrap=True)
     for task in tab.tasks:
-        t.add_column(row_label(tab, task), justify="right")
+        t.add_column(escape(row_label(tab, task)), justify="right")
     t.add_column("total", justify="right")
     for a in tab.algos:
-        row = [a]
+        row = [escape(a)]
         for task in tab.tasks:
             c = tab.cells[(task, a)]
             if c.status != "ok":
-                row.append(f"[dim]{c.detail or c.status}[/dim]")
+                row.append(f"[dim]{escape(c.detail or c.status)}[/dim]")
                 continue
             s = f"{c.mean:.1f} ± {c.std:.1f} ({c.seeds}){' †' if c.short else ''}"
             row.append(f"[bold]{s}[/bold]" if c.best else s)

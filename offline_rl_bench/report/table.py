@@ -177,6 +177,13 @@ def build_table(runs: list[RunData], published: bool = True, which: str = "last"
         if meta:
             tab.notes.append(f"{a}: {meta.get('label', a)}, algorithms/{base}.toml [variants.{name}]"
                              + (f"; follows {meta['follows']}" if meta.get("follows") else ""))
+    precisions = defaultdict(set)  # columns compared across precisions (--precision auto picks per algorithm)
+    for r in runs:
+        if r.config:
+            precisions[r.config.get("precision") or "fp32"].add(r.algo)
+    if len(precisions) > 1:
+        tab.notes.append("columns differ in precision: " + "; ".join(
+            f"{p}: {', '.join(sorted(a, key=_algo_key))}" for p, a in sorted(precisions.items())))
     unpinned = defaultdict(list)  # runs made on a stack other than the pinned one (constraints.txt)
     for r in runs:
         diffs = stack.differences(r.config.get("versions") or {}) if r.config else []

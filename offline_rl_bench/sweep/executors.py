@@ -192,8 +192,9 @@ class RayExecutor:
             t.start()
             t.join(RAY_ANSWER_S if address not in (None, "local") else None)
             if t.is_alive():
-                raise ConfigError(f"--address {address}: something listens there, but no Ray cluster answered within "
-                                  f"{RAY_ANSWER_S:g} s; give the head node's GCS address (`ray status` on it)")
+                where = "something listens there, but " if address not in (None, "auto") else ""
+                raise ConfigError(f"--address {address}: {where}no Ray cluster answered within {RAY_ANSWER_S:g} s; "
+                                  f"give the head node's GCS address (`ray status` on it)")
             e = box.get("error")
             if isinstance(e, ConnectionError):
                 raise ConfigError(f"--address {address}: no Ray cluster there ({e})") from None
