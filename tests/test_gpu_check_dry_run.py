@@ -8,9 +8,12 @@ import os
 import subprocess
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # over 20 s: run by .ci/run's second pytest, not the README's
 def test_gpu_check_dry_runs_on_the_cpu(tmp_path):
     env = {**os.environ, "BENCH_DEVICE": "cpu", "BENCH_STEPS": "1", "BENCH_THREADS": "1", "OMP_NUM_THREADS": "1",
            "OUT": str(tmp_path)}

@@ -183,6 +183,7 @@ def test_report_does_not_import_torch():
     assert out.strip() == "False"
 
 
+@pytest.mark.slow  # over 20 s: run by .ci/run's second pytest, not the README's
 def test_fault_injection_sigkill_at_random_points_then_resume_equals_uninterrupted(tmp_path, data):
     """SIGKILL a real `bench run` process at random moments (mid-update, mid-evaluation,
     mid-checkpoint write), resume each time, and compare with an uninterrupted run record for

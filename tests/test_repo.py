@@ -5,7 +5,7 @@ import re
 from offline_rl_bench.paths import ROOT
 
 README_INSTALL = 'pip install torch==2.13.0 && pip install -e ".[dev]" -c constraints.txt && bench run --algo bc,td3bc --preset quick'
-README_TEST = "python3 -m pytest tests"
+README_TEST = 'python3 -m pytest tests -n 2 -m "not slow"'
 
 
 def test_ci_runs_the_readme_test_command():

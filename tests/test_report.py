@@ -98,7 +98,8 @@ def test_different_step_counts_are_noted_and_replicas_labelled(tmp_path):
     assert "hopper-medium-replica (replica)" in md and "(own 15.0 ± 0.0)" in md and "n/c" in md
 
 
-def test_bench_report_writes_the_folder(runs, tmp_path, capsys):
+def test_bench_report_writes_the_folder(runs, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")  # the terminal table's width, whatever runs the tests
     write_run(runs, "hopper-medium-v2", "pbrs", 0, [50.0] * 10, label="pbrs c=0.3")
     write_run(runs, "hopper-medium-v2", "pbrs", 0, [55.0] * 10, label="pbrs c=0.9")
     out = tmp_path / "rep"

@@ -36,6 +36,7 @@ def evals_of(runs):
                      if e["type"] == "eval"] for a, s in CELLS}
 
 
+@pytest.mark.slow  # over 20 s: run by .ci/run's second pytest, not the README's
 def test_local_grid_runs_every_cell_reports_and_a_rerun_skips_them(tmp_path, tiny_file, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     runs = tmp_path / "runs"
@@ -117,6 +118,7 @@ def test_runs_dir_that_cannot_be_written_stops_the_grid_before_it_starts(tmp_pat
     assert not list(tmp_path.glob("**/config.json"))
 
 
+@pytest.mark.slow  # over 20 s: run by .ci/run's second pytest, not the README's
 def test_ray_grid_matches_the_local_grid(tmp_path, tiny_file, capsys, monkeypatch):
     ray = pytest.importorskip("ray")  # in the dev extra: CI runs this
     monkeypatch.chdir(tmp_path)
@@ -139,6 +141,7 @@ def test_ray_grid_matches_the_local_grid(tmp_path, tiny_file, capsys, monkeypatc
     assert cfg["hparams"]["hidden"] == [32, 32]
 
 
+@pytest.mark.slow  # over 20 s: run by .ci/run's second pytest, not the README's
 def test_killed_driver_rerun_runs_no_cell_twice_and_loses_none(tmp_path, tiny_file):
     runs = tmp_path / "runs"
     argv = [sys.executable, "-m", "offline_rl_bench.cli", *grid_argv(tiny_file, runs, "--jobs", "1", "--no-report",

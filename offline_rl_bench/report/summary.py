@@ -7,9 +7,11 @@ from collections import defaultdict
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from offline_rl_bench.progress import table_width
+from offline_rl_bench.report.table import row_label
 
 
 def aggregate(results: list[dict]) -> list[dict]:
@@ -74,15 +76,11 @@ def print_table1(tab, console: Console | None = None) -> None:
     """Table 1 for a terminal: one row per algorithm (columns outnumber tasks), one column per
     task, each cell the mean ± std of the seeds' final scores and their count; the best of each
     task in bold. The full table (own-reference scores, published columns, notes) is table.md."""
-    from rich.markup import escape
-
-    from offline_rl_bench.report.table import row_label
-
     console = console or Console(width=table_width())
     t = Table(title="Table 1: final score, mean ± std (seeds)", title_justify="left")
     t.add_column("algorithm", no_wrap=True)
     for task in tab.tasks:
-        t.add_column(escape(row_label(tab, task)), justify="right")
+        t.add_column(escape(row_label(tab, task)), justify="right", overflow="fold")
     t.add_column("total", justify="right")
     for a in tab.algos:
         row = [escape(a)]

@@ -8,7 +8,8 @@ D4RL-layout file (by default the hopper-medium replica from the suite's cache), 
 run and then for a longer one. Each rate is the step difference over the wall-clock difference,
 so start-up (imports, data loading, one evaluation for the suite) cancels. The suite runs at the
 paper's settings (preset ``paper``: CQL 3x256 with 10 + 10 + 10 actions, as CORL's defaults),
-fp32, eager unless ``--compile``. Needs the peers' venv (``../shared/peers/make_peer_venv.sh``)
+fp32, eager unless ``--compile`` (then after one untimed run, so that both timed runs find a warm
+compile cache). Needs the peers' venv (``../shared/peers/make_peer_venv.sh``)
 and idle cores: anything else running skews both sides.
 
 Prints a table headed by the CPU (model, matmul flags, torch's kernels) and writes it as JSON
@@ -68,6 +69,12 @@ def main() -> int:
     for algo in a.algos.split(","):
         script, n1, n2 = PAIRS[algo]
         times = {}
+        if a.compile:  # compile once first, so that both timed runs start from a warm compile cache
+            with tempfile.TemporaryDirectory() as runs:
+                subprocess.run([sys.executable, "-m", "offline_rl_bench.cli", "run", "--algo", algo, "--task", a.task,
+                                "--preset", "paper", "--steps", str(n1), "--eval-every", str(n1), "--eval-episodes",
+                                "1", "--threads", "1", "--no-progress", "--runs-dir", runs, "--compile"], env=env,
+                               check=True, capture_output=True)
         for n in (n1, n2):
             with tempfile.TemporaryDirectory() as runs:
                 suite = [sys.executable, "-m", "offline_rl_bench.cli", "run", "--algo", algo, "--task", a.task,
