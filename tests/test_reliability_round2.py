@@ -100,15 +100,20 @@ def test_a_terminated_driver_exits_143(tmp_path, data, monkeypatch, capsys):
     assert "terminated (SIGTERM)" in capsys.readouterr().err
 
 
-def test_report_reads_non_finite_records_as_a_labelled_cell(tmp_path, data, capsys):
-    runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 0
+def _set_step_200_eval(runs, **fields):
+    """Overwrite fields of the step-200 evaluation record of a finished 200-step run."""
     m = _folder(runs) / "metrics.jsonl"
     recs = [json.loads(x) for x in m.read_text().splitlines()]
     for r in recs:
         if r["type"] == "eval" and r["step"] == 200:
-            r["return_mean"], r["score_mean"], r["returns"] = "inf", "inf", ["inf"]
+            r.update(fields)
     m.write_text("".join(json.dumps(r) + "\n" for r in recs))
+
+
+def test_report_reads_non_finite_records_as_a_labelled_cell(tmp_path, data, capsys):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs)) == 0
+    _set_step_200_eval(runs, return_mean="inf", score_mean="inf", returns=["inf"])
     assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
     out = capsys.readouterr().out
     assert "diverged" in out
@@ -345,12 +350,7 @@ def test_a_ray_address_is_checked_before_ray_retries_it(address, message):
 def test_a_run_whose_last_evaluation_is_not_finite_resumes_without_a_traceback(tmp_path, data, value, capsys):
     runs = tmp_path / "runs"
     assert main(_argv(data, runs)) == 0
-    m = _folder(runs) / "metrics.jsonl"
-    recs = [json.loads(x) for x in m.read_text().splitlines()]
-    for r in recs:
-        if r["type"] == "eval" and r["step"] == 200:
-            r["return_mean"], r["score_mean"] = value, value
-    m.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    _set_step_200_eval(runs, return_mean=value, score_mean=value)
     for argv in (_argv(data, runs), _argv(data, runs, 300)):
         capsys.readouterr()
         assert main([a for a in argv if a != "--no-progress"]) in (0, 3)
