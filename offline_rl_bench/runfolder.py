@@ -12,12 +12,14 @@ damaged, duplicated or out of order; evaluations without the checkpoint to conti
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import json
 import os
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from offline_rl_bench.errors import FolderLocked, RunError
@@ -113,6 +115,34 @@ class RunFolder:
         if old.get("status") == "diverged" or (evals and evals[-1]["step"] >= steps):
             return folder_result(self.out, old)
         return None
+
+    @contextmanager
+    def opened(self, steps: int):
+        """The folder, made if missing and locked for the run's one writer, for the block's length.
+        Yields None, or, where the folder cannot be written (a read-only file system, another
+        user's files) but holds the run finished at ``steps``, that run's result (reading it
+        writes nothing). A folder made here that is still empty when the block ends (a run that
+        failed before writing anything) is removed."""
+        made = not self.out.exists()
+        self.out.mkdir(parents=True, exist_ok=True)
+        lock = FolderLock(self.out)
+        try:
+            lock.__enter__()
+        except OSError as e:
+            done = e.errno in (errno.EROFS, errno.EACCES, errno.EPERM) and self.finished_result(steps)
+            if not done:
+                raise
+            yield done
+            return
+        try:
+            yield None
+        finally:
+            lock.__exit__(None, None, None)
+            try:
+                if made and self.out.is_dir() and not any(self.out.iterdir()):
+                    self.out.rmdir()
+            except OSError:
+                pass  # another process's folder by now, or one that cannot be removed: left as it is
 
     def records_to_resume(self) -> list[dict]:
         """The records of a run about to resume from its checkpoint; damaged ones refuse the resume."""

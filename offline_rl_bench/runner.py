@@ -16,7 +16,6 @@ step are dropped first (they are recomputed identically), so no record is duplic
 from __future__ import annotations
 
 import dataclasses
-import errno
 import json
 import math
 import platform
@@ -205,26 +204,8 @@ class Run:
         if restart and self.out.exists():
             with FolderLock(self.out):
                 move_aside(self.out)
-        made = not self.out.exists()
-        self.out.mkdir(parents=True, exist_ok=True)
-        try:
-            lock = FolderLock(self.out).__enter__()
-        except OSError as e:
-            # a folder that cannot be written (a read-only file system, another user's files):
-            # a finished run is still read and reported, since reading it writes nothing
-            done = e.errno in (errno.EROFS, errno.EACCES, errno.EPERM) and self.folder.finished_result(self.spec.protocol.steps)
-            if done:
-                return done
-            raise
-        try:
-            return self._execute(progress)
-        finally:
-            lock.__exit__(None, None, None)
-            try:
-                if made and self.out.is_dir() and not any(self.out.iterdir()):
-                    self.out.rmdir()  # a run that failed before writing anything leaves no folder behind
-            except OSError:
-                pass  # another process's folder by now, or one that cannot be removed: left as it is
+        with self.folder.opened(self.spec.protocol.steps) as finished:
+            return finished or self._execute(progress)
 
     def _execute(self, progress=None) -> dict:
         """Drive :meth:`steps` with the agent's own update (the single-run loop)."""
@@ -471,17 +452,21 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
                     held.enter_context(FolderLock(r.out))
                 for r in busy:
                     move_aside(r.out)
-        for r in runs:
-            r.out.mkdir(parents=True, exist_ok=True)
-            locks.enter_context(FolderLock(r.out))
-        for r in runs:  # every seed's folder checked before any is set up (and written)
-            r.preflight()
+        for i, r in enumerate(runs):  # a finished run in a read-only folder is read, not locked
+            finished = locks.enter_context(r.folder.opened(r.spec.protocol.steps))
+            if finished:
+                results[i] = finished
+        for i, r in enumerate(runs):  # every seed's folder checked before any is set up (and written)
+            if i not in results:
+                r.preflight()
         clock, seeds = Clock(), [r.spec.seed for r in runs]
         for r in runs:
             r.clock, r.stack_seeds = clock, seeds
         live = []  # [index, run, its steps generator, its next batch, its noise generator]
         try:
             for i, r in enumerate(runs):
+                if i in results:
+                    continue
                 steps = r.steps(progress)
                 try:
                     batch = next(steps)

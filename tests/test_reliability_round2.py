@@ -298,14 +298,18 @@ def test_a_minari_dataset_recorded_on_v5_is_not_evaluated_on_v4(tmp_path, monkey
     assert "recorded on Hopper-v5" in capsys.readouterr().err and not (tmp_path / "runs").exists()
 
 
-def test_a_finished_run_on_a_read_only_folder_is_read_not_refused(tmp_path, data, monkeypatch, capsys):
+STACK = ["--seeds", "0,1", "--vectorize-seeds"]  # the seed-stack path (runner.execute_seed_stack)
+
+
+@pytest.mark.parametrize("extra", [[], STACK], ids=["alone", "seed-stack"])
+def test_a_finished_run_on_a_read_only_folder_is_read_not_refused(tmp_path, data, monkeypatch, capsys, extra):
     import errno
 
     from offline_rl_bench import runfolder
 
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 0
-    before = _files(_folder(runs))
+    assert main(_argv(data, runs, 200, *extra)) == 0
+    before = [_files(_folder(runs, k)) for k in (0, 1) if _folder(runs, k).exists()]
     real_open = open
 
     def read_only(path, mode="r", *a, **k):  # what a read-only file system answers to a write
@@ -315,12 +319,12 @@ def test_a_finished_run_on_a_read_only_folder_is_read_not_refused(tmp_path, data
 
     monkeypatch.setattr(runfolder, "open", read_only, raising=False)
     capsys.readouterr()
-    assert main(_argv(data, runs)) == 0  # finished: reported from its records
+    assert main(_argv(data, runs, 200, *extra)) == 0  # finished: reported from its records
     assert "td3bc" in capsys.readouterr().out
-    assert main(_argv(data, runs, 300)) == 2  # unfinished: it would have to write, and says so in one line
+    assert main(_argv(data, runs, 300, *extra)) == 2  # unfinished: it would have to write, and says so in one line
     err = capsys.readouterr().err
     assert "Read-only file system" in err and ".lock" in err and "Traceback" not in err
-    assert _files(_folder(runs)) == before
+    assert [_files(_folder(runs, k)) for k in (0, 1) if _folder(runs, k).exists()] == before
 
 
 def test_a_sweep_over_a_dataset_whose_name_cannot_be_a_folder_spawns_nothing(tmp_path, capsys):
@@ -357,7 +361,8 @@ def test_a_run_whose_last_evaluation_is_not_finite_resumes_without_a_traceback(t
         assert "Traceback" not in capsys.readouterr().err
 
 
-def test_networks_too_large_for_memory_are_one_line_and_leave_no_folder(tmp_path, data, monkeypatch, capsys):
+@pytest.mark.parametrize("extra", [[], STACK], ids=["alone", "seed-stack"])
+def test_networks_too_large_for_memory_are_one_line_and_leave_no_folder(tmp_path, data, monkeypatch, capsys, extra):
     from offline_rl_bench import runner
 
     def refuse(*a, **k):  # what torch's CPU allocator raises when the machine's memory runs out
@@ -365,10 +370,10 @@ def test_networks_too_large_for_memory_are_one_line_and_leave_no_folder(tmp_path
 
     monkeypatch.setattr(runner, "training_data", refuse)
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 2
+    assert main(_argv(data, runs, 200, *extra)) == 2
     err = capsys.readouterr().err
     assert "not enough memory" in err and "Traceback" not in err
-    assert not _folder(runs).exists()
+    assert not _folder(runs).exists() and not _folder(runs, 1).exists()
 
 
 def test_layers_whose_weights_exceed_one_widest_pair_are_refused_before_any_folder(tmp_path, data, capsys):
