@@ -11,6 +11,8 @@ from offline_rl_bench.sweep.spec import load_preset, split_overrides
 def test_every_algorithm_toml_gives_every_field(algo):
     cfg, sources = resolve(get_algo(algo).Config, algo, "hopper-medium-v2")
     assert all(src.endswith("[defaults]") or "[tasks." in src for src in sources.values())
+    # the suite's own file by its place in the checkout, so records from two checkouts read the same
+    assert all(src.startswith(f"algorithms/{algo}.toml [") for src in sources.values())
 
 
 def test_td3bc_defaults_are_the_papers():

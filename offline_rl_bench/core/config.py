@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from offline_rl_bench.errors import ConfigError
-from offline_rl_bench.paths import ALGORITHMS_DIR
+from offline_rl_bench.paths import ALGORITHMS_DIR, ROOT
 
 
 def doc(text: str, **kw):
@@ -104,6 +104,16 @@ def match_ids(task_id: str) -> list[str]:
     return [task_id]
 
 
+def _shown_path(path: Path) -> str:
+    """A hyperparameter file as config.json's ``hparam_sources`` names it: the suite's own
+    (``algorithms/cql.toml``) relative to the checkout, so that records made from two checkouts
+    read the same; any other file by its full path."""
+    try:
+        return Path(path).resolve().relative_to(ROOT).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def preset_layers(preset: str, overrides: dict | None) -> list[tuple[str, dict]]:
     """A preset's departures for one algorithm as :func:`resolve`'s ``layers`` (none if it has none)."""
     return [(f"preset {preset}", overrides)] if overrides else []
@@ -125,6 +135,7 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
     names = {f.name for f in dataclasses.fields(cls)}
     values: dict = {}
     sources: dict = {}
+    shown = _shown_path(path)
 
     def apply(table: dict, where: str):
         for k, v in table.items():
@@ -135,11 +146,11 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
             values[k] = coerce_field(cls, k, v, where)
             sources[k] = where
 
-    apply(data.get("defaults", {}), f"{path} [defaults]")
+    apply(data.get("defaults", {}), f"{shown} [defaults]")
     ids = match_ids(task_id)
     for pattern, table in data.get("tasks", {}).items():
         if any(fnmatch.fnmatchcase(i, pattern) for i in ids):
-            apply(table, f'{path} [tasks."{pattern}"]')
+            apply(table, f'{shown} [tasks."{pattern}"]')
     for where, table in layers or []:
         apply(table, where)
     _, _, variant = algo.partition("+")
@@ -147,7 +158,7 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
         table = data.get("variants", {}).get(variant)
         if table is None:
             raise ConfigError(f"{path}: no [variants.{variant}] table (for --algo {algo})")
-        apply({k: v for k, v in table.items() if k not in VARIANT_META}, f"{path} [variants.{variant}]")
+        apply({k: v for k, v in table.items() if k not in VARIANT_META}, f"{shown} [variants.{variant}]")
     apply(overrides or {}, "--set")
     missing = sorted(names - values.keys())
     if missing:
