@@ -533,7 +533,8 @@ def cmd_report(args) -> int:
         from offline_rl_bench.sweep.spec import csv_list
 
         draw = csv_list(args.algos)
-    res = build_report(args.runs, out, compare=compare, draw=draw, pdf_titles=not args.no_titles, curves=args.curves)
+    res = build_report(args.runs, out, compare=compare, draw=draw, pdf_titles=not args.no_titles, curves=args.curves,
+                       baseline=args.baseline)
     if args.markdown:
         print(res["markdown"])
     else:
@@ -541,6 +542,16 @@ def cmd_report(args) -> int:
         print(f"table: {res['out'] / 'table.md'} (markdown; also table.tex, table.csv, table_best.md, scores.csv)")
     for (x, a), (p, lo, hi) in res["prob_improvement"].items():
         print(f"P({x} > {a}) = {p:.2f} [{lo:.2f}, {hi:.2f}] (95% stratified bootstrap over seeds)")
+    if res["vs_baseline"]:
+        base = res["vs_baseline"][0]["base"]
+        print(f"P(X > {base}) [95% CI] (seeds of X vs {base}), task by task; IQMs in {res['out'] / f'vs_{base}.md'}:")
+        by_algo: dict = {}
+        for r in res["vs_baseline"]:
+            p, lo, hi = r["p"]
+            by_algo.setdefault(r["algo"], []).append(f"{r['task']} {p:.2f} [{lo:.2f}, {hi:.2f}] ({r['seeds']} vs "
+                                                     f"{r['base_seeds']})")
+        for algo, cells in by_algo.items():
+            print(f"  {algo}: " + "; ".join(cells))
     print(f"report: {res['out'] / 'index.html'} ({', '.join(res['figures']) or 'no figures'})")
     return 0
 
@@ -807,6 +818,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "draw (default: all; the table keeps every one)")
     rp.add_argument("--compare", metavar="X,Y", help="report P(X > Y) for this pair (default: PBRS against each other "
                                                     "algorithm)")
+    rp.add_argument("--baseline", metavar="ALGO", help="compare every algorithm with this one, task by task: IQM and "
+                                                       "P(X > ALGO) with 95%% CIs, in vs_ALGO.md (default: cql, "
+                                                       "where it has complete runs)")
     rp.add_argument("--markdown", action="store_true", help="print table.md (all columns, notes) instead of the "
                                                            "compact terminal table")
     rp.add_argument("--curves", choices=["band", "iqm"], default="band",

@@ -159,6 +159,47 @@ def test_compare_reports_any_pair(runs, tmp_path, capsys):
     assert main(["report", str(runs), "--out", str(tmp_path / "r4"), "--compare", "cql"]) == 2
 
 
+def test_each_algorithm_against_the_baseline_task_by_task(tmp_path, capsys):
+    r = tmp_path / "runs"
+    for seed, (c_h, c_w) in enumerate([(50.0, 20.0), (70.0, 40.0)]):
+        write_run(r, "hopper-medium-v2", "cql", seed, [c_h] * 10)
+        write_run(r, "walker2d-medium-v2", "cql", seed, [c_w] * 10)
+    for seed, s in enumerate([80.0, 60.0, 10.0]):  # on both tasks: compared per task and over both
+        write_run(r, "hopper-medium-v2", "pbrs", seed, [s] * 10)
+        write_run(r, "walker2d-medium-v2", "pbrs", seed, [s] * 10)
+    for seed, s in enumerate([90.0, 95.0]):  # a grid still filling: hopper only
+        write_run(r, "hopper-medium-v2", "pbrs+cql", seed, [s] * 10, label="pbrs+cql")
+    write_run(r, "walker2d-medium-v2", "pbrs+cql", 0, [5.0] * 4, steps=10000, label="pbrs+cql")  # running
+    res = build_report([r], tmp_path / "rep")
+    rows = {(x["algo"], x["task"]): x for x in res["vs_baseline"]}
+    assert set(rows) == {("pbrs", "hopper-medium-v2"), ("pbrs", "walker2d-medium-v2"), ("pbrs", "all tasks"),
+                         ("pbrs+cql", "hopper-medium-v2")}  # no row over both tasks for a one-task algorithm
+    # hopper: pbrs {80, 60, 10} vs cql {50, 70}: 80 beats both, 60 beats 50, 10 none: 3 of 6 pairs
+    assert rows["pbrs", "hopper-medium-v2"]["p"][0] == pytest.approx(0.5)
+    # walker2d: {80, 60, 10} vs {20, 40}: 2 + 2 + 0 of 6
+    assert rows["pbrs", "walker2d-medium-v2"]["p"][0] == pytest.approx(4 / 6)
+    assert rows["pbrs", "all tasks"]["p"][0] == pytest.approx((0.5 + 4 / 6) / 2)  # the mean over the tasks
+    assert rows["pbrs+cql", "hopper-medium-v2"]["p"][0] == pytest.approx(1.0)
+    assert rows["pbrs+cql", "hopper-medium-v2"]["seeds"] == 2 and rows["pbrs", "all tasks"]["base_seeds"] == 2
+    # IQM with 3 seeds trims none (int(0.75) = 0): the mean; CQL's on hopper: 60
+    assert rows["pbrs", "hopper-medium-v2"]["iqm"][0] == pytest.approx(50.0)
+    assert rows["pbrs", "hopper-medium-v2"]["base_iqm"][0] == pytest.approx(60.0)
+    for _, (p, lo, hi) in ((k, v["p"]) for k, v in rows.items()):
+        assert 0.0 <= lo <= p <= hi <= 1.0
+    md = (tmp_path / "rep" / "vs_cql.md").read_text()
+    assert "| pbrs+cql | hopper-medium-v2 | 2 vs 2 | 92.5 [" in md and "| 1.00 [1.00, 1.00] |" in md
+    page = (tmp_path / "rep" / "index.html").read_text()
+    assert 'id="vs-baseline"' in page and 'href="vs_cql.md"' in page
+    assert main(["report", str(r), "--out", str(tmp_path / "rep3"), "--baseline", "nope"]) == 2
+    assert "--baseline nope: no complete runs of it" in capsys.readouterr().err
+    assert not (tmp_path / "rep3").exists()  # refused before anything is written
+    # another baseline, into the same folder: the file is named for it, and the earlier vs_cql.md is gone
+    assert main(["report", str(r), "--out", str(tmp_path / "rep"), "--baseline", "pbrs"]) == 0
+    out = capsys.readouterr().out
+    assert "P(X > pbrs)" in out and "pbrs+cql: hopper-medium-v2 1.00 [1.00, 1.00] (2 vs 3)" in out
+    assert (tmp_path / "rep" / "vs_pbrs.md").exists() and not (tmp_path / "rep" / "vs_cql.md").exists()
+
+
 def test_per_seed_scores_and_long_export(tmp_path, capsys):
     import csv
 

@@ -36,28 +36,36 @@ def per_algo_scores(runs) -> dict[str, dict[str, np.ndarray]]:
 
 
 def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | None = None,
-                 draw: list[str] | None = None, pdf_titles: bool = True, curves: str = "band") -> dict:
+                 draw: list[str] | None = None, pdf_titles: bool = True, curves: str = "band",
+                 baseline: str | None = None) -> dict:
     """Table 1, scores.csv, figures, aggregates and P(X > Y) into ``out``. ``compare``: the pair
     (X, Y) whose probability of improvement is reported (default: PBRS against every other
     algorithm). ``prob_improvement`` maps (X, Y) to (P, low, high). ``draw``: the algorithms the
     learning curves, aggregates and performance profile show (default: all; the table keeps all).
     ``pdf_titles``: False leaves the figures' titles out of their PDFs (the PNGs keep them).
-    ``curves``: the learning curves' band, ``band`` (mean ± std) or ``iqm`` (IQM with a 95% CI)."""
+    ``curves``: the learning curves' band, ``band`` (mean ± std) or ``iqm`` (IQM with a 95% CI).
+    ``baseline``: every algorithm's IQM and P(X > baseline), task by task, into ``vs_<baseline>.md``
+    (default: CQL where it has complete runs; one named here must have them)."""
     plots.PDF_TITLES["on"] = pdf_titles
     try:
-        return _build_report(roots, out, compare, draw, curves)
+        return _build_report(roots, out, compare, draw, curves, baseline)
     finally:
         plots.PDF_TITLES["on"] = True
 
 
-def _build_report(roots, out, compare, draw, curves="band") -> dict:
+def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> dict:
     runs = load_runs(roots)
     if not runs:
         raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")
     check_unique(runs)
+    main_runs = [r for r in runs if " " not in r.algo]  # sweeps ("pbrs c=0.3") go to Figure 2 only
+    if baseline is not None:  # checked before anything is written
+        complete = per_algo_scores([r for r in main_runs if not draw or r.algo in draw])
+        if baseline not in complete:
+            raise BenchError(f"--baseline {baseline}: no complete runs of it; algorithms with complete runs: "
+                             f"{', '.join(sorted(complete)) or 'none'}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    main_runs = [r for r in runs if " " not in r.algo]  # sweeps ("pbrs c=0.3") go to Figure 2 only
     tab = build_table(main_runs)
     write_tables(tab, out)
     (out / "table_best.md").write_text(to_markdown(build_table(main_runs, which="best")))
@@ -99,6 +107,11 @@ def _build_report(roots, out, compare, draw, curves="band") -> dict:
         if x in scores:
             for a in others:
                 pi[(x, a)] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores[x], scores[a])
+    vs_base = baseline_comparison(per_algo_scores(drawn_runs), baseline or "cql")
+    for a in {r.algo for r in main_runs}:  # an earlier report's comparison, against this or another baseline
+        (out / f"vs_{a}.md").unlink(missing_ok=True)
+    if vs_base:
+        (out / f"vs_{baseline or 'cql'}.md").write_text(baseline_markdown(vs_base))
     rel = [os.path.relpath(Path(r).resolve(), out.resolve()) for r in roots]  # no machine-specific paths
     evals = min((len(r.evals) for r in main_runs if r.evals), default=10)
     seeds = min((c.seeds for (_, a), c in tab.cells.items() if c.status == "ok" and (a in scores or not scores)),
@@ -120,10 +133,53 @@ def _build_report(roots, out, compare, draw, curves="band") -> dict:
              for r in sorted(runs, key=lambda r: (r.task, r.algo, r.seed)) if not r.damage]
     figures = [(f, c, _png_width(out / f)) for f, c in figures]
     (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), rel, protocol_label(runs),
-                                          evals, seeds, omitted, links))
+                                          evals, seeds, omitted, links, vs_base))
     figures = [(f, c) for f, c, _ in figures]
-    return {"table": tab, "aggregates": agg, "prob_improvement": pi, "figures": [f for f, _ in figures], "out": out,
+    return {"table": tab, "aggregates": agg, "prob_improvement": pi, "vs_baseline": vs_base,
+            "figures": [f for f, _ in figures], "out": out,
             "markdown": (out / "table.md").read_text()}
+
+
+def baseline_comparison(scores: dict, base: str) -> list[dict]:
+    """Each algorithm against ``base`` (CQL by default), task by task and over the tasks both
+    cover when an algorithm covers all of ``base``'s: its seeds, its IQM and P(X > base), each with
+    a 95% stratified-bootstrap interval over seeds. Per task, so that an algorithm whose grid is
+    still filling (runs on one task of two) is compared where it has runs, not left out."""
+    if base not in scores:
+        return []
+    rows = []
+    base_tasks = sorted(scores[base])
+    for algo in sorted(a for a in scores if a != base):
+        have = [t for t in base_tasks if t in scores[algo]]
+        groups = [([t], t) for t in have]
+        if len(base_tasks) > 1 and len(have) == len(base_tasks):
+            groups.append((have, "all tasks"))
+        for tasks, name in groups:
+            x = {t: scores[algo][t] for t in tasks}
+            y = {t: scores[base][t] for t in tasks}
+            rows.append({"algo": algo, "base": base, "task": name, "seeds": min(len(v) for v in x.values()),
+                         "base_seeds": min(len(v) for v in y.values()),
+                         "iqm": stats.stratified_bootstrap_ci(stats.iqm, x),
+                         "base_iqm": stats.stratified_bootstrap_ci(stats.iqm, y),
+                         "p": stats.stratified_bootstrap_ci(stats.probability_of_improvement, x, y)})
+    return rows
+
+
+def baseline_markdown(rows: list[dict]) -> str:
+    """The rows of :func:`baseline_comparison` as a markdown table (``vs_<base>.md``)."""
+    if not rows:
+        return ""
+    base = rows[0]["base"]
+    lines = [f"| algorithm | task | seeds | IQM [95% CI] | {base} IQM [95% CI] | P(X > {base}) [95% CI] |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        (i, il, ih), (b, bl, bh), (p, pl, ph) = r["iqm"], r["base_iqm"], r["p"]
+        lines.append(f"| {r['algo']} | {r['task']} | {r['seeds']} vs {r['base_seeds']} | {i:.1f} [{il:.1f}, {ih:.1f}] | "
+                     f"{b:.1f} [{bl:.1f}, {bh:.1f}] | {p:.2f} [{pl:.2f}, {ph:.2f}] |")
+    return "\n".join(lines) + ("\n\nComplete runs only; D4RL-normalised final scores (the mean of each seed's last 10 "
+                               "evaluations); IQM: interquartile mean over seeds (all seeds while there are fewer than "
+                               "4); P(X > Y): the probability that a run of X beats a run of Y (Mann-Whitney, averaged "
+                               "over the tasks); intervals: 2,000 stratified bootstrap draws over seeds.\n")
 
 
 def aggregate_selection(scores: dict) -> tuple[dict, set, list[str]]:
@@ -158,7 +214,8 @@ _CSS_PER_PX = 96 / 300
 
 
 def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_per_run: int = 10,
-          min_seeds: int = 0, omitted: list[str] | None = None, runs: list[tuple[str, str]] | None = None) -> str:
+          min_seeds: int = 0, omitted: list[str] | None = None, runs: list[tuple[str, str]] | None = None,
+          vs_base: list[dict] | None = None) -> str:
     e = html.escape
     k = min(evals_per_run, 10)
     final_note = ("the mean of its last 10 evaluations" if k >= 10 else
@@ -188,6 +245,16 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
         for a, v in agg.items())
     pi_rows = "".join(f"<tr><td>P({e(x)} &gt; {e(a)})</td><td>{p:.2f} [{lo:.2f}, {hi:.2f}]</td></tr>"
                       for (x, a), (p, lo, hi) in pi.items())
+    base = vs_base[0]["base"] if vs_base else ""
+    base_rows = "".join(
+        f"<tr><td>{e(r['algo'])}</td><td>{e(r['task'])}</td><td>{r['seeds']} vs {r['base_seeds']}</td>"
+        + "".join(f"<td>{v:.{d}f} [{lo:.{d}f}, {hi:.{d}f}]</td>" for (v, lo, hi), d in
+                  ((r["iqm"], 1), (r["base_iqm"], 1), (r["p"], 2))) + "</tr>" for r in vs_base or [])
+    base_table = (f'<h3 id="vs-baseline">Against {e(base)}, task by task</h3><table><tr><th>algorithm</th><th>task</th>'
+                  f'<th>seeds</th><th>IQM [95% CI]</th><th>{e(base)} IQM [95% CI]</th><th>P(X &gt; {e(base)}) [95% CI]'
+                  f'</th></tr>{base_rows}</table><p>Also as <a href="vs_{e(quote(base))}.md">vs_{e(base)}.md</a>. '
+                  f'Complete runs only, each task on its own and, for an algorithm with runs on all of them, over all '
+                  f'tasks.</p>' if base_rows else "")
     figs = "".join(f'<figure id="fig-{e(f.rsplit(".", 1)[0])}"><img src="{f}" alt="{e(c)}" '
                    f'style="width:{round(w * _CSS_PER_PX)}px"><figcaption>{e(c)}</figcaption></figure>'
                    for f, c, w in figures)
@@ -224,6 +291,7 @@ figcaption {{ color: #444; font-size: 13px; max-width: 900px; }}
 <p>Over the tasks every algorithm kept has ({e(', '.join(common_tasks)) or 'none'}), complete runs only.{e(ci_note)}</p>
 <table><tr><th>algorithm</th>{"".join(f"<th>{e(n.lower())} [95% CI]</th>" for n, _ in plots.AGGREGATES)}</tr>{agg_rows}</table>
 {"<table><tr><th>probability of improvement</th><th>estimate [95% CI]</th></tr>" + pi_rows + "</table>" if pi_rows else ""}
+{base_table}
 <h2 id="figures">Figures</h2>{figs}{"<p>Not drawn:</p><ul>" + omitted_html + "</ul>" if omitted_html else ""}
 <h2 id="runs">Runs</h2>
 <details><summary>{len(runs or [])} run folders: each one's config.json (every hyperparameter and where it came from, the
