@@ -548,8 +548,9 @@ def cmd_report(args) -> int:
         by_algo: dict = {}
         for r in res["vs_baseline"]:
             p, lo, hi = r["p"]
+            one = ", no interval" if min(r["seeds"], r["base_seeds"]) < 2 else ""
             by_algo.setdefault(r["algo"], []).append(f"{r['task']} {p:.2f} [{lo:.2f}, {hi:.2f}] ({r['seeds']} vs "
-                                                     f"{r['base_seeds']})")
+                                                     f"{r['base_seeds']}{one})")
         for algo, cells in by_algo.items():
             print(f"  {algo}: " + "; ".join(cells))
     print(f"report: {res['out'] / 'index.html'} ({', '.join(res['figures']) or 'no figures'})")

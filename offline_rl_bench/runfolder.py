@@ -125,24 +125,33 @@ class RunFolder:
         failed before writing anything) is removed."""
         made = not self.out.exists()
         self.out.mkdir(parents=True, exist_ok=True)
-        lock = FolderLock(self.out)
+        lock, done = FolderLock(self.out), None
         try:
             lock.__enter__()
         except OSError as e:
-            done = e.errno in (errno.EROFS, errno.EACCES, errno.EPERM) and self.finished_result(steps)
+            if e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+                done = self.finished_result(steps)
             if not done:
+                self._remove_if_empty(made)
                 raise
+        if done:  # yielded outside the except: the block's own errors do not carry this one
             yield done
             return
         try:
             yield None
         finally:
-            lock.__exit__(None, None, None)
             try:
-                if made and self.out.is_dir() and not any(self.out.iterdir()):
-                    self.out.rmdir()
-            except OSError:
-                pass  # another process's folder by now, or one that cannot be removed: left as it is
+                lock.__exit__(None, None, None)
+            finally:
+                self._remove_if_empty(made)
+
+    def _remove_if_empty(self, made: bool) -> None:
+        """The folder, if made by this process and still empty (a run that failed before writing)."""
+        try:
+            if made and self.out.is_dir() and not any(self.out.iterdir()):
+                self.out.rmdir()
+        except OSError:
+            pass  # another process's folder by now, or one that cannot be removed: left as it is
 
     def records_to_resume(self) -> list[dict]:
         """The records of a run about to resume from its checkpoint; damaged ones refuse the resume."""

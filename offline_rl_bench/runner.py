@@ -459,9 +459,10 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
         for i, r in enumerate(runs):  # every seed's folder checked before any is set up (and written)
             if i not in results:
                 r.preflight()
-        clock, seeds = Clock(), [r.spec.seed for r in runs]
-        for r in runs:
-            r.clock, r.stack_seeds = clock, seeds
+        clock, seeds = Clock(), [r.spec.seed for i, r in enumerate(runs) if i not in results]
+        for i, r in enumerate(runs):
+            if i not in results:  # the seeds this stack trains (a finished one only read is not among them)
+                r.clock, r.stack_seeds = clock, seeds
         live = []  # [index, run, its steps generator, its next batch, its noise generator]
         try:
             for i, r in enumerate(runs):

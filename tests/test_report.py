@@ -186,8 +186,11 @@ def test_each_algorithm_against_the_baseline_task_by_task(tmp_path, capsys):
     assert rows["pbrs", "hopper-medium-v2"]["base_iqm"][0] == pytest.approx(60.0)
     for _, (p, lo, hi) in ((k, v["p"]) for k, v in rows.items()):
         assert 0.0 <= lo <= p <= hi <= 1.0
+    # over both tasks the runs pool: pbrs {80, 60, 10} twice, trimmed by 1 of 6 at each end; cql {50, 70, 20, 40}
+    assert rows["pbrs", "all tasks"]["iqm"][0] == pytest.approx(52.5)
+    assert rows["pbrs", "all tasks"]["base_iqm"][0] == pytest.approx(45.0)
     md = (tmp_path / "rep" / "vs_cql.md").read_text()
-    assert "| pbrs+cql | hopper-medium-v2 | 2 vs 2 | 92.5 [" in md and "| 1.00 [1.00, 1.00] |" in md
+    assert "| pbrs+cql | hopper-medium-v2 | 2 vs 2 | 92.5 [90.0, 95.0] | 60.0 [50.0, 70.0] | 1.00 [1.00, 1.00] |" in md
     page = (tmp_path / "rep" / "index.html").read_text()
     assert 'id="vs-baseline"' in page and 'href="vs_cql.md"' in page
     assert main(["report", str(r), "--out", str(tmp_path / "rep3"), "--baseline", "nope"]) == 2

@@ -138,19 +138,21 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
     shown = _shown_path(path)
 
     def apply(table: dict, where: str):
+        # errors name the file in full; config.json's sources name the suite's own by its place in the checkout
+        source = where.replace(str(path), shown, 1)
         for k, v in table.items():
             if k not in names:
                 raise ConfigError(
                     f"{where}: unknown field '{k}' for {algo}; fields are: {', '.join(sorted(names))}"
                 )
             values[k] = coerce_field(cls, k, v, where)
-            sources[k] = where
+            sources[k] = source
 
-    apply(data.get("defaults", {}), f"{shown} [defaults]")
+    apply(data.get("defaults", {}), f"{path} [defaults]")
     ids = match_ids(task_id)
     for pattern, table in data.get("tasks", {}).items():
         if any(fnmatch.fnmatchcase(i, pattern) for i in ids):
-            apply(table, f'{shown} [tasks."{pattern}"]')
+            apply(table, f'{path} [tasks."{pattern}"]')
     for where, table in layers or []:
         apply(table, where)
     _, _, variant = algo.partition("+")
@@ -158,7 +160,7 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
         table = data.get("variants", {}).get(variant)
         if table is None:
             raise ConfigError(f"{path}: no [variants.{variant}] table (for --algo {algo})")
-        apply({k: v for k, v in table.items() if k not in VARIANT_META}, f"{shown} [variants.{variant}]")
+        apply({k: v for k, v in table.items() if k not in VARIANT_META}, f"{path} [variants.{variant}]")
     apply(overrides or {}, "--set")
     missing = sorted(names - values.keys())
     if missing:

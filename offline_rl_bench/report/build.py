@@ -62,7 +62,8 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
     if baseline is not None:  # checked before anything is written
         complete = per_algo_scores([r for r in main_runs if not draw or r.algo in draw])
         if baseline not in complete:
-            raise BenchError(f"--baseline {baseline}: no complete runs of it; algorithms with complete runs: "
+            raise BenchError(f"--baseline {baseline}: no complete runs of it{' among --algos' if draw else ''}; "
+                             f"algorithms with complete runs{' there' if draw else ''}: "
                              f"{', '.join(sorted(complete)) or 'none'}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -108,8 +109,8 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
             for a in others:
                 pi[(x, a)] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores[x], scores[a])
     vs_base = baseline_comparison(per_algo_scores(drawn_runs), baseline or "cql")
-    for a in {r.algo for r in main_runs}:  # an earlier report's comparison, against this or another baseline
-        (out / f"vs_{a}.md").unlink(missing_ok=True)
+    for stale in out.glob("vs_*.md"):  # an earlier report's comparison, against this or another baseline
+        stale.unlink()
     if vs_base:
         (out / f"vs_{baseline or 'cql'}.md").write_text(baseline_markdown(vs_base))
     rel = [os.path.relpath(Path(r).resolve(), out.resolve()) for r in roots]  # no machine-specific paths
@@ -174,12 +175,15 @@ def baseline_markdown(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|"]
     for r in rows:
         (i, il, ih), (b, bl, bh), (p, pl, ph) = r["iqm"], r["base_iqm"], r["p"]
-        lines.append(f"| {r['algo']} | {r['task']} | {r['seeds']} vs {r['base_seeds']} | {i:.1f} [{il:.1f}, {ih:.1f}] | "
-                     f"{b:.1f} [{bl:.1f}, {bh:.1f}] | {p:.2f} [{pl:.2f}, {ph:.2f}] |")
-    return "\n".join(lines) + ("\n\nComplete runs only; D4RL-normalised final scores (the mean of each seed's last 10 "
-                               "evaluations); IQM: interquartile mean over seeds (all seeds while there are fewer than "
-                               "4); P(X > Y): the probability that a run of X beats a run of Y (Mann-Whitney, averaged "
-                               "over the tasks); intervals: 2,000 stratified bootstrap draws over seeds.\n")
+        one = " (1 seed: no interval)" if min(r["seeds"], r["base_seeds"]) < 2 else ""
+        lines.append(f"| {r['algo']} | {r['task']} | {r['seeds']} vs {r['base_seeds']}{one} | "
+                     f"{i:.1f} [{il:.1f}, {ih:.1f}] | {b:.1f} [{bl:.1f}, {bh:.1f}] | {p:.2f} [{pl:.2f}, {ph:.2f}] |")
+    return "\n".join(lines) + ("\n\nComplete runs only; each seed's D4RL-normalised final score (as in Table 1); "
+                               "seeds: the fewest over the row's tasks. IQM: interquartile mean over the row's runs "
+                               "(all runs while there are fewer than 4; over all tasks, the runs of every task "
+                               "pooled); P(X > Y): the probability that a run of X beats a run of Y (Mann-Whitney, "
+                               "averaged over the tasks); intervals: 2,000 stratified bootstrap draws over seeds, "
+                               "which have no width where a side has one seed.\n")
 
 
 def aggregate_selection(scores: dict) -> tuple[dict, set, list[str]]:
@@ -247,7 +251,8 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
                       for (x, a), (p, lo, hi) in pi.items())
     base = vs_base[0]["base"] if vs_base else ""
     base_rows = "".join(
-        f"<tr><td>{e(r['algo'])}</td><td>{e(r['task'])}</td><td>{r['seeds']} vs {r['base_seeds']}</td>"
+        f"<tr><td>{e(r['algo'])}</td><td>{e(r['task'])}</td><td>{r['seeds']} vs {r['base_seeds']}"
+        f"{' (1 seed: no interval)' if min(r['seeds'], r['base_seeds']) < 2 else ''}</td>"
         + "".join(f"<td>{v:.{d}f} [{lo:.{d}f}, {hi:.{d}f}]</td>" for (v, lo, hi), d in
                   ((r["iqm"], 1), (r["base_iqm"], 1), (r["p"], 2))) + "</tr>" for r in vs_base or [])
     base_table = (f'<h3 id="vs-baseline">Against {e(base)}, task by task</h3><table><tr><th>algorithm</th><th>task</th>'
