@@ -42,6 +42,6 @@ def test_committed_report_is_rebuilt_from_the_committed_runs(name, tmp_path):
     out = tmp_path / "out"
     res = build_report([runs], out)
     committed = ROOT / "reports" / name
-    for table in ("table.md", "table.csv", "scores.csv"):
+    for table in ("table.md", "table.csv", "scores.csv", "vs_cql.md"):
         assert (out / table).read_text() == (committed / table).read_text(), table
     assert set(res["figures"]) <= {p.name for p in committed.glob("*.png")}
