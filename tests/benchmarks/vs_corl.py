@@ -1,13 +1,15 @@
 """The suite against CORL's single-file scripts, side by side, on the CPU at hand (issue 29).
 
-    python tests/benchmarks/vs_corl.py --peer-venv /tmp/peer-venv [--algos cql,td3bc,iql]
+    python tests/benchmarks/vs_corl.py --peer-venv /tmp/peer-venv [--algos cql,td3bc,iql] [--repeats 3]
 
 For each pair (the suite's ``bench run --algo cql`` and CORL's ``cql.py``; td3bc and ``td3_bc.py``;
 iql and ``iql.py``) it starts both at the same moment, one torch thread each, on the same
 D4RL-layout file (by default the hopper-medium replica from the suite's cache), first for a short
 run and then for a longer one. Each rate is the step difference over the wall-clock difference,
-so start-up (imports, data loading, one evaluation for the suite) cancels. The suite runs at the
-paper's settings (preset ``paper``: CQL 3x256 with 10 + 10 + 10 actions, as CORL's defaults),
+so start-up (imports, data loading, one evaluation for the suite) cancels. With ``--repeats N``
+each pair of runs is made N times; the table gives the median rate and ratio with their range. The suite runs at the
+paper's settings (preset ``paper``: CQL 3x256 with 10 + 10 + 10 actions, as CORL's defaults; IQL
+with CORL's script's Gaussian actor, :data:`AS_CORL_SCRIPT`),
 fp32, eager unless ``--compile`` (then after one untimed run, so that both timed runs find a warm
 compile cache). Needs the peers' venv (``../shared/peers/make_peer_venv.sh``)
 and idle cores: anything else running skews both sides.
@@ -21,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -33,6 +36,15 @@ from offline_rl_bench.paths import cache_dir
 PEERS = Path(__file__).resolve().parents[3] / "shared" / "peers"
 #: suite algorithm -> (CORL script, short steps, long steps)
 PAIRS = {"cql": ("cql", 20, 220), "td3bc": ("td3_bc", 200, 2200), "iql": ("iql", 200, 2200)}
+#: The suite's settings that make its update the one CORL's script runs with its own defaults
+#: (``corl.sh`` passes only --env): the suite's iql.toml follows CORL's per-task configs, which
+#: set ``iql_deterministic`` on hopper, while the script's default is a Gaussian actor.
+AS_CORL_SCRIPT = {"iql": {"deterministic_actor": False}}
+
+
+def as_corl_script(algo: str) -> list[str]:
+    """``--set`` arguments for :data:`AS_CORL_SCRIPT`."""
+    return [x for k, v in AS_CORL_SCRIPT.get(algo, {}).items() for x in ("--set", f"{k}={str(v).lower()}")]
 
 
 def timed_pair(suite_cmd: list[str], corl_cmd: list[str], env: dict) -> tuple[float, float]:
@@ -59,8 +71,11 @@ def main() -> int:
     p.add_argument("--task", default="hopper-medium-replica", help="the suite's task for --dataset")
     p.add_argument("--corl-env", default="hopper-medium-v2", help="CORL's --env (picks its reference scores)")
     p.add_argument("--compile", action="store_true", help="the suite with --compile")
+    p.add_argument("--repeats", type=int, default=1, help="pairs of timed runs per algorithm (median and range)")
     p.add_argument("--out", help="write the rows as JSON here")
     a = p.parse_args()
+    if a.repeats < 1:
+        raise SystemExit(f"--repeats {a.repeats}: must be at least 1")
     if not Path(a.dataset).is_file():
         raise SystemExit(f"{a.dataset}: no such file (bench data make, or run the task once)")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -68,27 +83,35 @@ def main() -> int:
     print(f"CPU: {stack.cpu_label()}; one torch thread each, side by side; fp32", flush=True)
     for algo in a.algos.split(","):
         script, n1, n2 = PAIRS[algo]
-        times = {}
         if a.compile:  # compile once first, so that both timed runs start from a warm compile cache
             with tempfile.TemporaryDirectory() as runs:
                 subprocess.run([sys.executable, "-m", "offline_rl_bench.cli", "run", "--algo", algo, "--task", a.task,
                                 "--preset", "paper", "--steps", str(n1), "--eval-every", str(n1), "--eval-episodes",
-                                "1", "--threads", "1", "--no-progress", "--runs-dir", runs, "--compile"], env=env,
+                                "1", "--threads", "1", "--no-progress", "--runs-dir", runs, "--compile",
+                                *as_corl_script(algo)], env=env,
                                check=True, capture_output=True)
-        for n in (n1, n2):
-            with tempfile.TemporaryDirectory() as runs:
-                suite = [sys.executable, "-m", "offline_rl_bench.cli", "run", "--algo", algo, "--task", a.task,
-                         "--preset", "paper", "--steps", str(n), "--eval-every", str(n), "--eval-episodes", "1",
-                         "--threads", "1", "--no-progress", "--runs-dir", runs, *(["--compile"] if a.compile else [])]
-                corl = ["bash", str(PEERS / "corl.sh"), a.peer_venv, script, a.dataset, str(n), a.corl_env]
-                times[n] = timed_pair(suite, corl, env)
-        rate_suite = (n2 - n1) / (times[n2][0] - times[n1][0])
-        rate_corl = (n2 - n1) / (times[n2][1] - times[n1][1])
-        rows.append({"algo": algo, "corl": f"{script}.py", "suite_steps_per_s": rate_suite,
-                     "corl_steps_per_s": rate_corl, "ratio": rate_suite / rate_corl, "compile": a.compile,
-                     "steps": [n1, n2]})
-        print(f"{algo:6s} suite {rate_suite:8.2f} steps/s   CORL {script}.py {rate_corl:8.2f} steps/s   "
-              f"ratio {rate_suite / rate_corl:5.2f}x", flush=True)
+        suite_rates, corl_rates = [], []
+        for _ in range(a.repeats):
+            times = {}
+            for n in (n1, n2):
+                with tempfile.TemporaryDirectory() as runs:
+                    suite = [sys.executable, "-m", "offline_rl_bench.cli", "run", "--algo", algo, "--task", a.task,
+                             "--preset", "paper", "--steps", str(n), "--eval-every", str(n), "--eval-episodes", "1",
+                             "--threads", "1", "--no-progress", "--runs-dir", runs, *as_corl_script(algo),
+                             *(["--compile"] if a.compile else [])]
+                    corl = ["bash", str(PEERS / "corl.sh"), a.peer_venv, script, a.dataset, str(n), a.corl_env]
+                    times[n] = timed_pair(suite, corl, env)
+            suite_rates.append((n2 - n1) / (times[n2][0] - times[n1][0]))
+            corl_rates.append((n2 - n1) / (times[n2][1] - times[n1][1]))
+        ratios = [s / c for s, c in zip(suite_rates, corl_rates, strict=True)]
+        row = {"algo": algo, "corl": f"{script}.py", "suite_steps_per_s": statistics.median(suite_rates),
+               "corl_steps_per_s": statistics.median(corl_rates), "ratio": statistics.median(ratios),
+               "suite_rates": suite_rates, "corl_rates": corl_rates, "ratios": ratios, "compile": a.compile,
+               "steps": [n1, n2]}
+        rows.append(row)
+        spread = (f"   (range {min(ratios):.2f}-{max(ratios):.2f}x over {a.repeats} pairs)" if a.repeats > 1 else "")
+        print(f"{algo:6s} suite {row['suite_steps_per_s']:8.2f} steps/s   CORL {script}.py "
+              f"{row['corl_steps_per_s']:8.2f} steps/s   ratio {row['ratio']:5.2f}x{spread}", flush=True)
     if a.out:
         Path(a.out).write_text(json.dumps({"cpu": stack.cpu(), "rows": rows}, indent=2))
     return 0
