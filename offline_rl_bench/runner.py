@@ -456,18 +456,15 @@ def execute_seed_stack(runs: list[Run], progress=None, restart: bool = False) ->
             finished = locks.enter_context(r.folder.opened(r.spec.protocol.steps))
             if finished:
                 results[i] = finished
-        for i, r in enumerate(runs):  # every seed's folder checked before any is set up (and written)
-            if i not in results:
-                r.preflight()
-        clock, seeds = Clock(), [r.spec.seed for i, r in enumerate(runs) if i not in results]
-        for i, r in enumerate(runs):
-            if i not in results:  # the seeds this stack trains (a finished one only read is not among them)
-                r.clock, r.stack_seeds = clock, seeds
+        todo = [(i, r) for i, r in enumerate(runs) if i not in results]  # the seeds this stack trains
+        for _, r in todo:  # every seed's folder checked before any is set up (and written)
+            r.preflight()
+        clock, seeds = Clock(), [r.spec.seed for _, r in todo]
+        for _, r in todo:
+            r.clock, r.stack_seeds = clock, seeds
         live = []  # [index, run, its steps generator, its next batch, its noise generator]
         try:
-            for i, r in enumerate(runs):
-                if i in results:
-                    continue
+            for i, r in todo:
                 steps = r.steps(progress)
                 try:
                     batch = next(steps)

@@ -301,23 +301,28 @@ def test_a_minari_dataset_recorded_on_v5_is_not_evaluated_on_v4(tmp_path, monkey
 STACK = ["--seeds", "0,1", "--vectorize-seeds"]  # the seed-stack path (runner.execute_seed_stack)
 
 
-@pytest.mark.parametrize("extra", [[], STACK], ids=["alone", "seed-stack"])
-def test_a_finished_run_on_a_read_only_folder_is_read_not_refused(tmp_path, data, monkeypatch, capsys, extra):
+def _read_only(monkeypatch, under: str = ""):
+    """What a read-only file system answers to runfolder's writes (under ``under`` only, if given)."""
     import errno
 
     from offline_rl_bench import runfolder
 
-    runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200, *extra)) == 0
-    before = [_files(_folder(runs, k)) for k in (0, 1) if _folder(runs, k).exists()]
     real_open = open
 
-    def read_only(path, mode="r", *a, **k):  # what a read-only file system answers to a write
-        if any(c in mode for c in "wax+"):
+    def refuse(path, mode="r", *a, **k):
+        if str(path).startswith(under) and any(c in mode for c in "wax+"):
             raise OSError(errno.EROFS, "Read-only file system", str(path))
         return real_open(path, mode, *a, **k)
 
-    monkeypatch.setattr(runfolder, "open", read_only, raising=False)
+    monkeypatch.setattr(runfolder, "open", refuse, raising=False)
+
+
+@pytest.mark.parametrize("extra", [[], STACK], ids=["alone", "seed-stack"])
+def test_a_finished_run_on_a_read_only_folder_is_read_not_refused(tmp_path, data, monkeypatch, capsys, extra):
+    runs = tmp_path / "runs"
+    assert main(_argv(data, runs, 200, *extra)) == 0
+    before = [_files(_folder(runs, k)) for k in (0, 1) if _folder(runs, k).exists()]
+    _read_only(monkeypatch)
     capsys.readouterr()
     assert main(_argv(data, runs, 200, *extra)) == 0  # finished: reported from its records
     assert "td3bc" in capsys.readouterr().out
@@ -328,27 +333,16 @@ def test_a_finished_run_on_a_read_only_folder_is_read_not_refused(tmp_path, data
 
 
 def test_a_seed_stack_reads_its_finished_read_only_seed_and_trains_the_others(tmp_path, data, monkeypatch):
-    import errno
-
-    from offline_rl_bench import runfolder
-
     runs = tmp_path / "runs"
     assert main(_argv(data, runs)) == 0  # seed 0 finished
     before = _files(_folder(runs, 0))
-    real_open, frozen = open, str(_folder(runs, 0))
-
-    def read_only_seed0(path, mode="r", *a, **k):  # only seed 0's folder is on a read-only file system
-        if str(path).startswith(frozen) and any(c in mode for c in "wax+"):
-            raise OSError(errno.EROFS, "Read-only file system", str(path))
-        return real_open(path, mode, *a, **k)
-
-    monkeypatch.setattr(runfolder, "open", read_only_seed0, raising=False)
+    _read_only(monkeypatch, under=str(_folder(runs, 0)))  # only seed 0's folder is on a read-only file system
     assert main(_argv(data, runs, 200, *STACK)) == 0
     assert _files(_folder(runs, 0)) == before  # read, not written
     cfg = json.loads((_folder(runs, 1) / "config.json").read_text())
     evals = [json.loads(x) for x in (_folder(runs, 1) / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in evals if r["type"] == "eval"] == [100, 200]  # seed 1 trained to the end
-    assert cfg.get("seed_stack", [1]) == [1]  # the stack trained seed 1 alone
+    assert cfg["seed_stack"] == [1]  # the stack trained seed 1 alone
 
 
 def test_a_sweep_over_a_dataset_whose_name_cannot_be_a_folder_spawns_nothing(tmp_path, capsys):

@@ -137,9 +137,10 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
     sources: dict = {}
     shown = _shown_path(path)
 
-    def apply(table: dict, where: str):
-        # errors name the file in full; config.json's sources name the suite's own by its place in the checkout
-        source = where.replace(str(path), shown, 1)
+    def apply(table: dict, where: str, source: str | None = None):
+        """``where`` names the table in errors (the file in full); ``source`` in config.json's
+        sources (the suite's own file by its place in the checkout; default ``where``)."""
+        source = source or where
         for k, v in table.items():
             if k not in names:
                 raise ConfigError(
@@ -148,11 +149,11 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
             values[k] = coerce_field(cls, k, v, where)
             sources[k] = source
 
-    apply(data.get("defaults", {}), f"{path} [defaults]")
+    apply(data.get("defaults", {}), f"{path} [defaults]", f"{shown} [defaults]")
     ids = match_ids(task_id)
     for pattern, table in data.get("tasks", {}).items():
         if any(fnmatch.fnmatchcase(i, pattern) for i in ids):
-            apply(table, f'{path} [tasks."{pattern}"]')
+            apply(table, f'{path} [tasks."{pattern}"]', f'{shown} [tasks."{pattern}"]')
     for where, table in layers or []:
         apply(table, where)
     _, _, variant = algo.partition("+")
@@ -160,7 +161,8 @@ def resolve(cls, algo: str, task_id: str, overrides: dict | None = None, toml_pa
         table = data.get("variants", {}).get(variant)
         if table is None:
             raise ConfigError(f"{path}: no [variants.{variant}] table (for --algo {algo})")
-        apply({k: v for k, v in table.items() if k not in VARIANT_META}, f"{path} [variants.{variant}]")
+        apply({k: v for k, v in table.items() if k not in VARIANT_META}, f"{path} [variants.{variant}]",
+              f"{shown} [variants.{variant}]")
     apply(overrides or {}, "--set")
     missing = sorted(names - values.keys())
     if missing:

@@ -59,12 +59,12 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
         raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")
     check_unique(runs)
     main_runs = [r for r in runs if " " not in r.algo]  # sweeps ("pbrs c=0.3") go to Figure 2 only
-    if baseline is not None:  # checked before anything is written
-        complete = per_algo_scores([r for r in main_runs if not draw or r.algo in draw])
-        if baseline not in complete:
-            raise BenchError(f"--baseline {baseline}: no complete runs of it{' among --algos' if draw else ''}; "
-                             f"algorithms with complete runs{' there' if draw else ''}: "
-                             f"{', '.join(sorted(complete)) or 'none'}")
+    drawn_runs = [r for r in main_runs if not draw or r.algo in draw]
+    complete = per_algo_scores(drawn_runs)  # the aggregates' and the baseline comparison's input
+    if baseline is not None and baseline not in complete:  # checked before anything is written
+        raise BenchError(f"--baseline {baseline}: no complete runs of it{' among --algos' if draw else ''}; "
+                         f"algorithms with complete runs{' there' if draw else ''}: "
+                         f"{', '.join(sorted(complete)) or 'none'}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tab = build_table(main_runs)
@@ -77,7 +77,6 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
         if unknown:
             raise BenchError(f"--algos: no runs of {', '.join(unknown)}; algorithms here: "
                              f"{', '.join(sorted({r.algo for r in main_runs}))}")
-    drawn_runs = [r for r in main_runs if not draw or r.algo in draw]
     if plots.learning_curves(drawn_runs, out / "learning_curves.png", curves):
         figures.append(("learning_curves.png", "Learning curves: D4RL-normalised score against gradient steps, "
                                                "one panel per task, " + ("IQM over seeds with its 95% bootstrap "
@@ -92,7 +91,7 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
         figures.append(("figure2.png", "Figure 2 (PBRS paper): PBRS's final score for each c of the sweep, per task."))
     agg = {}
     pi = {}
-    scores, common, left_out = aggregate_selection(per_algo_scores(drawn_runs))
+    scores, common, left_out = aggregate_selection(complete)
     if scores:
         agg = plots.aggregates(scores, out / "aggregates.png", out / "performance_profile.png",
                                label=protocol_label(main_runs))
@@ -108,11 +107,11 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
         if x in scores:
             for a in others:
                 pi[(x, a)] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores[x], scores[a])
-    vs_base = baseline_comparison(per_algo_scores(drawn_runs), baseline or "cql")
+    vs_base = baseline_comparison(complete, baseline or "cql")
     for stale in out.glob("vs_*.md"):  # an earlier report's comparison, against this or another baseline
         stale.unlink()
     if vs_base:
-        (out / f"vs_{baseline or 'cql'}.md").write_text(baseline_markdown(vs_base))
+        (out / f"vs_{vs_base[0]['base']}.md").write_text(baseline_markdown(vs_base))
     rel = [os.path.relpath(Path(r).resolve(), out.resolve()) for r in roots]  # no machine-specific paths
     evals = min((len(r.evals) for r in main_runs if r.evals), default=10)
     seeds = min((c.seeds for (_, a), c in tab.cells.items() if c.status == "ok" and (a in scores or not scores)),
@@ -158,8 +157,9 @@ def baseline_comparison(scores: dict, base: str) -> list[dict]:
         for tasks, name in groups:
             x = {t: scores[algo][t] for t in tasks}
             y = {t: scores[base][t] for t in tasks}
-            rows.append({"algo": algo, "base": base, "task": name, "seeds": min(len(v) for v in x.values()),
-                         "base_seeds": min(len(v) for v in y.values()),
+            seeds, base_seeds = min(len(v) for v in x.values()), min(len(v) for v in y.values())
+            rows.append({"algo": algo, "base": base, "task": name, "seeds": seeds, "base_seeds": base_seeds,
+                         "no_interval": min(seeds, base_seeds) < 2,  # a one-seed side: intervals of no width
                          "iqm": stats.stratified_bootstrap_ci(stats.iqm, x),
                          "base_iqm": stats.stratified_bootstrap_ci(stats.iqm, y),
                          "p": stats.stratified_bootstrap_ci(stats.probability_of_improvement, x, y)})
@@ -175,7 +175,7 @@ def baseline_markdown(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|"]
     for r in rows:
         (i, il, ih), (b, bl, bh), (p, pl, ph) = r["iqm"], r["base_iqm"], r["p"]
-        one = " (1 seed: no interval)" if min(r["seeds"], r["base_seeds"]) < 2 else ""
+        one = " (1 seed: no interval)" if r["no_interval"] else ""
         lines.append(f"| {r['algo']} | {r['task']} | {r['seeds']} vs {r['base_seeds']}{one} | "
                      f"{i:.1f} [{il:.1f}, {ih:.1f}] | {b:.1f} [{bl:.1f}, {bh:.1f}] | {p:.2f} [{pl:.2f}, {ph:.2f}] |")
     return "\n".join(lines) + ("\n\nComplete runs only; each seed's D4RL-normalised final score (as in Table 1); "
@@ -252,7 +252,7 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
     base = vs_base[0]["base"] if vs_base else ""
     base_rows = "".join(
         f"<tr><td>{e(r['algo'])}</td><td>{e(r['task'])}</td><td>{r['seeds']} vs {r['base_seeds']}"
-        f"{' (1 seed: no interval)' if min(r['seeds'], r['base_seeds']) < 2 else ''}</td>"
+        f"{' (1 seed: no interval)' if r['no_interval'] else ''}</td>"
         + "".join(f"<td>{v:.{d}f} [{lo:.{d}f}, {hi:.{d}f}]</td>" for (v, lo, hi), d in
                   ((r["iqm"], 1), (r["base_iqm"], 1), (r["p"], 2))) + "</tr>" for r in vs_base or [])
     base_table = (f'<h3 id="vs-baseline">Against {e(base)}, task by task</h3><table><tr><th>algorithm</th><th>task</th>'
