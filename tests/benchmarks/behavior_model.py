@@ -1,86 +1,122 @@
 """PBRS's behaviour model: the unsquashed Gaussian against the actor's own family (tanh-Gaussian).
 
-    python tests/benchmarks/behavior_model.py [--task T ...] [--preset cpu] [--states 20000]
+    python tests/benchmarks/behavior_model.py [--task T ...] [--preset cpu] [--run RUN_DIR ...]
 
-For each task, three behaviour models are fitted by PBRS's own pretraining (``PBRS.update`` in
-its pretraining phase, Eq. 11, with the preset's ``pretrain_steps`` and settings): a Gaussian
-pi_beta (``behavior_model = "gaussian"``, seed 0), a tanh-Gaussian pi_beta (``tanh_gaussian``,
-seed 0), and a second tanh-Gaussian from seed 1 that stands in for a policy pi that has learned
-the data's behaviour in the actor's family. Printed, on ``--states`` states drawn from the
-dataset (normalised as a run normalises them):
+For each task, four behaviour models are fitted by PBRS's own pretraining (``PBRS.update`` in its
+pretraining phase, Eq. 11, with the preset's ``pretrain_steps`` and settings), on nine in ten of
+the dataset's episodes: a Gaussian pi_beta (``behavior_model = "gaussian"``) and a tanh-Gaussian
+one (``tanh_gaussian``) from seed 0, and the same two from seed 1. States are normalised as a run
+normalises them (over the whole dataset). Printed, on the held-out tenth of the episodes (every
+tenth episode):
 
-- the negative log-likelihood of the dataset's actions under each pi_beta (in-sample: the
-  states the models were fitted on; mean and median, nats per action vector);
-- PBRS's KL estimate D_KL[pi || pi_beta] for that data-matching pi, with the same estimator a
-  run uses (``pbrs.mc_kl``, N = ``kl_samples``), and the shift b_k(s) = c g(clip(KL, 0, u)) it
-  gives (Eq. 5): mean, median, and the share of states at the clip u.
+- the negative log-likelihood of the data's actions under each seed-0 pi_beta (nats per action
+  vector; median, mean, and the mean over the actions with every component inside
+  [-0.999, 0.999], since a tanh-Gaussian's density grows without bound at the action bounds);
+- PBRS's KL estimate D_KL[pi || pi_beta] with the estimator a run uses (``pbrs.mc_kl``,
+  N = ``kl_samples``) and the shift b_k(s) = c g(clip(KL, 0, u)) it gives (Eq. 5), for
+  pi = the seed-1 fit of each family (a policy that has learned the data's behaviour; against
+  the seed-0 fit of its own family the KL is the seed-to-seed floor) and for pi = the actor of
+  each ``--run`` (a run folder of that task with its checkpoint.pt, such as a PBRS run in
+  progress).
 
-A pi that matches the data should get a small KL and a small shift; a family mismatch shows as a
-KL that is large for such a pi. One torch thread.
+One torch thread.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
+from pathlib import Path
 
+import numpy as np
 import torch
 
 from offline_rl_bench.algos import get_algo
 from offline_rl_bench.algos.pbrs import adaptive_shift, mc_kl
+from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.config import preset_layers, resolve
+from offline_rl_bench.data.dataset import ARRAY_KEYS, Dataset
 from offline_rl_bench.data.registry import get_task, load_task
-from offline_rl_bench.runner import training_data
+from offline_rl_bench.runner import load_trained, training_data
 from offline_rl_bench.stack import cpu_label
 from offline_rl_bench.sweep.spec import load_preset, preset_budget
 
+FAMILIES = ("gaussian", "tanh_gaussian")
+INSIDE = 0.999
 
-def fitted(task_id: str, preset: str, behavior_model: str, seed: int, ds):
-    """A PBRS agent whose behaviour model has finished its pretraining, and its config."""
+
+def split(ds: Dataset) -> tuple[Dataset, Dataset]:
+    """(nine in ten episodes, every tenth episode) of ``ds``."""
+    starts, ends = ds.episode_starts, ds.episode_ends
+    held = np.zeros(len(ds), bool)
+    for i in range(9, len(ends), 10):
+        held[starts[i]:ends[i]] = True
+    part = {True: held, False: ~held}
+    return tuple(dataclasses.replace(ds, **{k: getattr(ds, k)[part[h]] for k in ARRAY_KEYS})
+                 for h in (False, True))
+
+
+def fitted(task_id: str, preset: str, family: str, seed: int, full: Dataset, train: Dataset):
+    """A PBRS agent whose behaviour model has finished its pretraining on ``train`` (states
+    normalised over ``full``, as a run normalises them), and its config."""
     cls = get_algo("pbrs")
-    cfg, _ = resolve(cls.Config, "pbrs", task_id, {"behavior_model": behavior_model},
+    cfg, _ = resolve(cls.Config, "pbrs", task_id, {"behavior_model": family},
                      layers=preset_layers(preset, preset_budget(load_preset(preset), "pbrs")))
     torch.manual_seed(seed)
-    *_, buf = training_data(ds, cfg, cls, torch.device("cpu"), seed=seed)
-    agent = cls(cfg, ds.obs_dim, ds.act_dim)
+    normalizer, reward, _ = training_data(full, cfg, cls, torch.device("cpu"), seed)
+    buf = TensorBuffer(train, normalizer, reward, torch.device("cpu"), seed=seed)
+    agent = cls(cfg, full.obs_dim, full.act_dim)
     agent.attach_data(buf)
     while agent.num_updates < cfg.pretrain_steps:
         agent.update(buf.sample(cfg.batch_size))
-    return agent, cfg, buf
+    return agent, cfg, normalizer
 
 
-def summary(x: torch.Tensor) -> str:
-    return f"mean {x.mean():7.3f}  median {x.median():7.3f}"
+def stats(x: torch.Tensor) -> str:
+    return f"median {x.median():7.3f}  mean {x.mean():7.3f}"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", nargs="+", default=["hopper-medium-replica", "hopper-medium-replay-replica"])
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--states", type=int, default=20_000)
+    ap.add_argument("--run", nargs="*", type=Path, default=[], help="run folders whose actors are compared too")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"CPU: {cpu_label()}; torch {torch.__version__}; preset {args.preset}")
+    actors = {}
+    for run in args.run:
+        config, *_, agent = load_trained(run)
+        actors.setdefault(config["task"], []).append((f"{config['run_id']} at {agent.num_updates:,} updates", agent.actor))
     for task_id in args.task:
-        ds = load_task(get_task(task_id), progress=False)
+        full = load_task(get_task(task_id), progress=False)
+        train, held = split(full)
         t0 = time.perf_counter()
-        gauss, cfg, buf = fitted(task_id, args.preset, "gaussian", 0, ds)
-        tanh, _, _ = fitted(task_id, args.preset, "tanh_gaussian", 0, ds)
-        pi, _, _ = fitted(task_id, args.preset, "tanh_gaussian", 1, ds)
-        print(f"\n{task_id}: {cfg.pretrain_steps:,} pretraining updates each, batch {cfg.batch_size}, "
-              f"hidden {list(cfg.hidden)}, lr {cfg.behavior_lr:g} ({time.perf_counter() - t0:.0f} s for the three)")
+        fits = {(fam, seed): fitted(task_id, args.preset, fam, seed, full, train) for fam in FAMILIES for seed in (0, 1)}
+        _, cfg, normalizer = fits["gaussian", 0]
+        print(f"\n{task_id}: {cfg.pretrain_steps:,} pretraining updates per fit, batch {cfg.batch_size}, hidden "
+              f"{list(cfg.hidden)}, lr {cfg.behavior_lr:g}, on {len(train):,} transitions "
+              f"({time.perf_counter() - t0:.0f} s for the four); {len(held):,} held out")
+        obs = torch.as_tensor(normalizer(held.observations), dtype=torch.float32)
+        act = torch.as_tensor(held.actions, dtype=torch.float32)
+        inside = (act.abs() <= INSIDE).all(-1)
+        print(f"  NLL of the held-out actions ({float(inside.float().mean()):.1%} of them inside +-{INSIDE}):")
+        pis = [(f"{fam} fit, seed 1", fits[fam, 1][0].behavior) for fam in FAMILIES] + actors.get(task_id, [])
         torch.manual_seed(0)
-        batch = buf.sample(args.states)
-        obs, act = batch["obs"], batch["act"]
         with torch.no_grad():
-            for name, agent in (("gaussian", gauss), ("tanh_gaussian", tanh)):
-                nll = -agent.behavior.log_prob(obs, act)
-                kl = mc_kl(pi.behavior, agent.behavior, obs, cfg.kl_samples)
-                b = adaptive_shift(kl, cfg.c, cfg.g, cfg.kl_clip)
-                at_clip = float((kl >= cfg.kl_clip).float().mean())
-                print(f"  pi_beta {name:14s} NLL of the data's actions: {summary(nll)}")
-                print(f"  {'':23s} KL[pi_data || pi_beta]:     {summary(kl)}  at the clip u={cfg.kl_clip:g}: {at_clip:.1%}")
-                print(f"  {'':23s} b_k = {cfg.c:g} {cfg.g}(clip KL):      {summary(b)}")
+            for fam in FAMILIES:
+                nll = -fits[fam, 0][0].behavior.log_prob(obs, act)
+                print(f"    pi_beta {fam:14s} {stats(nll)}  mean inside {nll[inside].mean():7.3f}")
+            print(f"  KL[pi || pi_beta] and b_k = {cfg.c:g} {cfg.g}(clip(KL, 0, {cfg.kl_clip:g})), held-out states:")
+            for name, pi in pis:
+                for fam in FAMILIES:
+                    if fam == "tanh_gaussian" and name.startswith("gaussian"):
+                        continue  # mc_kl's tanh branch reads pi as a tanh-Gaussian: not this pi
+                    kl = mc_kl(pi, fits[fam, 0][0].behavior, obs, cfg.kl_samples)
+                    b = adaptive_shift(kl, cfg.c, cfg.g, cfg.kl_clip)
+                    print(f"    pi = {name}, pi_beta {fam:14s} KL {stats(kl)}  at u {float((kl >= cfg.kl_clip).float().mean()):5.1%}"
+                          f"   b_k {stats(b)}")
 
 
 if __name__ == "__main__":
