@@ -654,13 +654,18 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
             "matches_record": (recorded["returns"] == ev["returns"]) if recorded and same_protocol else None}
 
 
+def data_transforms(ds: Dataset, cfg) -> tuple[StateNormalizer, RewardTransform]:
+    """(state normaliser, reward transform) fitted on ``ds`` with the run's settings."""
+    return (StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states),
+            RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift))
+
+
 def training_data(ds: Dataset, cfg, algo: type, device: torch.device, seed: int):
     """(state normaliser, reward transform, buffer): the transforms fitted on ``ds`` with the
-    run's settings, and the dataset through them on ``device`` as minibatches are drawn from it
-    (with the next actions where the algorithm asks for them), sampled from its own generator
-    seeded ``seed``."""
-    normalizer = StateNormalizer.fit(ds.observations, enabled=cfg.normalize_states)
-    reward = RewardTransform.fit(ds, cfg.reward_transform, cfg.reward_scale, cfg.reward_shift)
+    run's settings (:func:`data_transforms`), and the dataset through them on ``device`` as
+    minibatches are drawn from it (with the next actions where the algorithm asks for them),
+    sampled from its own generator seeded ``seed``."""
+    normalizer, reward = data_transforms(ds, cfg)
     buffer = TensorBuffer(ds, normalizer, reward, device, seed=seed, next_actions=algo.needs_next_actions)
     return normalizer, reward, buffer
 

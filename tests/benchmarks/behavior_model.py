@@ -38,7 +38,8 @@ from offline_rl_bench.core.buffer import TensorBuffer
 from offline_rl_bench.core.config import preset_layers, resolve
 from offline_rl_bench.data.dataset import ARRAY_KEYS, Dataset
 from offline_rl_bench.data.registry import get_task, load_task
-from offline_rl_bench.runner import load_trained, training_data
+from offline_rl_bench.nets import TanhGaussianActor
+from offline_rl_bench.runner import data_transforms, load_trained
 from offline_rl_bench.stack import cpu_label
 from offline_rl_bench.sweep.spec import load_preset, preset_budget
 
@@ -57,20 +58,24 @@ def split(ds: Dataset) -> tuple[Dataset, Dataset]:
                  for h in (False, True))
 
 
-def fitted(task_id: str, preset: str, family: str, seed: int, full: Dataset, train: Dataset):
-    """A PBRS agent whose behaviour model has finished its pretraining on ``train`` (states
-    normalised over ``full``, as a run normalises them), and its config."""
+def pbrs_config(task_id: str, preset: str, family: str):
+    """PBRS's config on ``task_id`` under ``preset``, with pi_beta of ``family``."""
     cls = get_algo("pbrs")
     cfg, _ = resolve(cls.Config, "pbrs", task_id, {"behavior_model": family},
                      layers=preset_layers(preset, preset_budget(load_preset(preset), "pbrs")))
+    return cfg
+
+
+def fitted(cfg, seed: int, transforms, train: Dataset):
+    """pi_beta of a PBRS agent that has finished its pretraining on ``train``, through the
+    ``transforms`` a run fits on the whole dataset (``runner.data_transforms``)."""
     torch.manual_seed(seed)
-    normalizer, reward, _ = training_data(full, cfg, cls, torch.device("cpu"), seed)
-    buf = TensorBuffer(train, normalizer, reward, torch.device("cpu"), seed=seed)
-    agent = cls(cfg, full.obs_dim, full.act_dim)
+    buf = TensorBuffer(train, *transforms, torch.device("cpu"), seed=seed)
+    agent = get_algo("pbrs")(cfg, train.obs_dim, train.act_dim)
     agent.attach_data(buf)
     while agent.num_updates < cfg.pretrain_steps:
         agent.update(buf.sample(cfg.batch_size))
-    return agent, cfg, normalizer
+    return agent.behavior
 
 
 def stats(x: torch.Tensor) -> str:
@@ -93,8 +98,11 @@ def main() -> None:
         full = load_task(get_task(task_id), progress=False)
         train, held = split(full)
         t0 = time.perf_counter()
-        fits = {(fam, seed): fitted(task_id, args.preset, fam, seed, full, train) for fam in FAMILIES for seed in (0, 1)}
-        _, cfg, normalizer = fits["gaussian", 0]
+        cfgs = {fam: pbrs_config(task_id, args.preset, fam) for fam in FAMILIES}
+        cfg = cfgs["gaussian"]  # the families' configs differ in behavior_model only
+        normalizer, reward = data_transforms(full, cfg)
+        fits = {(fam, seed): fitted(cfgs[fam], seed, (normalizer, reward), train)
+                for fam in FAMILIES for seed in (0, 1)}
         print(f"\n{task_id}: {cfg.pretrain_steps:,} pretraining updates per fit, batch {cfg.batch_size}, hidden "
               f"{list(cfg.hidden)}, lr {cfg.behavior_lr:g}, on {len(train):,} transitions "
               f"({time.perf_counter() - t0:.0f} s for the four); {len(held):,} held out")
@@ -102,18 +110,19 @@ def main() -> None:
         act = torch.as_tensor(held.actions, dtype=torch.float32)
         inside = (act.abs() <= INSIDE).all(-1)
         print(f"  NLL of the held-out actions ({float(inside.float().mean()):.1%} of them inside +-{INSIDE}):")
-        pis = [(f"{fam} fit, seed 1", fits[fam, 1][0].behavior) for fam in FAMILIES] + actors.get(task_id, [])
+        pis = [(f"{fam} fit, seed 1", fits[fam, 1]) for fam in FAMILIES] + actors.get(task_id, [])
         torch.manual_seed(0)
         with torch.no_grad():
             for fam in FAMILIES:
-                nll = -fits[fam, 0][0].behavior.log_prob(obs, act)
+                nll = -fits[fam, 0].log_prob(obs, act)
                 print(f"    pi_beta {fam:14s} {stats(nll)}  mean inside {nll[inside].mean():7.3f}")
             print(f"  KL[pi || pi_beta] and b_k = {cfg.c:g} {cfg.g}(clip(KL, 0, {cfg.kl_clip:g})), held-out states:")
             for name, pi in pis:
                 for fam in FAMILIES:
-                    if fam == "tanh_gaussian" and name.startswith("gaussian"):
+                    beta = fits[fam, 0]
+                    if isinstance(beta, TanhGaussianActor) and not isinstance(pi, TanhGaussianActor):
                         continue  # mc_kl's tanh branch reads pi as a tanh-Gaussian: not this pi
-                    kl = mc_kl(pi, fits[fam, 0][0].behavior, obs, cfg.kl_samples)
+                    kl = mc_kl(pi, beta, obs, cfg.kl_samples)
                     b = adaptive_shift(kl, cfg.c, cfg.g, cfg.kl_clip)
                     print(f"    pi = {name}, pi_beta {fam:14s} KL {stats(kl)}  at u {float((kl >= cfg.kl_clip).float().mean()):5.1%}"
                           f"   b_k {stats(b)}")
