@@ -47,6 +47,19 @@ def as_corl_script(algo: str) -> list[str]:
     return [x for k, v in AS_CORL_SCRIPT.get(algo, {}).items() for x in ("--set", f"{k}={str(v).lower()}")]
 
 
+def suite_cmd(algo: str, task: str, steps: int, runs: str, compile: bool) -> list[str]:
+    """The suite's ``bench run`` of ``steps`` updates at the paper's settings, as timed here."""
+    return [sys.executable, "-m", "offline_rl_bench.cli", "run", "--algo", algo, "--task", task, "--preset", "paper",
+            "--steps", str(steps), "--eval-every", str(steps), "--eval-episodes", "1", "--threads", "1",
+            "--no-progress", "--runs-dir", runs, *as_corl_script(algo), *(["--compile"] if compile else [])]
+
+
+def paired(suite: list[float], corl: list[float]) -> tuple[float, float, float, list[float]]:
+    """(median suite rate, median CORL rate, median ratio, the ratios) of paired measurements."""
+    ratios = [s / c for s, c in zip(suite, corl, strict=True)]
+    return statistics.median(suite), statistics.median(corl), statistics.median(ratios), ratios
+
+
 def timed_pair(suite_cmd: list[str], corl_cmd: list[str], env: dict) -> tuple[float, float]:
     """Wall seconds of both commands, started together."""
     t0 = time.perf_counter()
@@ -85,28 +98,19 @@ def main() -> int:
         script, n1, n2 = PAIRS[algo]
         if a.compile:  # compile once first, so that both timed runs start from a warm compile cache
             with tempfile.TemporaryDirectory() as runs:
-                subprocess.run([sys.executable, "-m", "offline_rl_bench.cli", "run", "--algo", algo, "--task", a.task,
-                                "--preset", "paper", "--steps", str(n1), "--eval-every", str(n1), "--eval-episodes",
-                                "1", "--threads", "1", "--no-progress", "--runs-dir", runs, "--compile",
-                                *as_corl_script(algo)], env=env,
-                               check=True, capture_output=True)
+                subprocess.run(suite_cmd(algo, a.task, n1, runs, compile=True), env=env, check=True, capture_output=True)
         suite_rates, corl_rates = [], []
         for _ in range(a.repeats):
             times = {}
             for n in (n1, n2):
                 with tempfile.TemporaryDirectory() as runs:
-                    suite = [sys.executable, "-m", "offline_rl_bench.cli", "run", "--algo", algo, "--task", a.task,
-                             "--preset", "paper", "--steps", str(n), "--eval-every", str(n), "--eval-episodes", "1",
-                             "--threads", "1", "--no-progress", "--runs-dir", runs, *as_corl_script(algo),
-                             *(["--compile"] if a.compile else [])]
                     corl = ["bash", str(PEERS / "corl.sh"), a.peer_venv, script, a.dataset, str(n), a.corl_env]
-                    times[n] = timed_pair(suite, corl, env)
+                    times[n] = timed_pair(suite_cmd(algo, a.task, n, runs, a.compile), corl, env)
             suite_rates.append((n2 - n1) / (times[n2][0] - times[n1][0]))
             corl_rates.append((n2 - n1) / (times[n2][1] - times[n1][1]))
-        ratios = [s / c for s, c in zip(suite_rates, corl_rates, strict=True)]
-        row = {"algo": algo, "corl": f"{script}.py", "suite_steps_per_s": statistics.median(suite_rates),
-               "corl_steps_per_s": statistics.median(corl_rates), "ratio": statistics.median(ratios),
-               "suite_rates": suite_rates, "corl_rates": corl_rates, "ratios": ratios, "compile": a.compile,
+        suite_median, corl_median, ratio, ratios = paired(suite_rates, corl_rates)
+        row = {"algo": algo, "corl": f"{script}.py", "suite_steps_per_s": suite_median,
+               "corl_steps_per_s": corl_median, "ratio": ratio, "suite_rates": suite_rates, "corl_rates": corl_rates, "ratios": ratios, "compile": a.compile,
                "steps": [n1, n2]}
         rows.append(row)
         spread = (f"   (range {min(ratios):.2f}-{max(ratios):.2f}x over {a.repeats} pairs)" if a.repeats > 1 else "")

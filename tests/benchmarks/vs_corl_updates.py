@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import time
@@ -39,7 +38,7 @@ REPO = Path(__file__).resolve().parents[2]
 #: suite algorithm -> (CORL script, its trainer class)
 PAIRS = {"cql": ("cql", "ContinuousCQL"), "td3bc": ("td3_bc", "TD3_BC"), "iql": ("iql", "ImplicitQLearning")}
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from vs_corl import AS_CORL_SCRIPT  # noqa: E402  (the settings that match CORL's script defaults)
+from vs_corl import AS_CORL_SCRIPT, paired  # noqa: E402  (the settings that match CORL's script defaults)
 
 
 class _Taken(Exception):
@@ -123,10 +122,9 @@ def measure(algo: str, task: str, steps: int, rounds: int) -> dict:
         corl.append(steps / tc)
         print(f"  {algo} round {r}: suite {steps / ts:8.2f}  CORL {steps / tc:8.2f} updates/s  ratio {tc / ts:5.2f}",
               flush=True)
-    ratios = [s / c for s, c in zip(suite, corl, strict=True)]
-    return {"algo": algo, "corl": f"{script}.py {cls_name}.train", "suite_updates_per_s": statistics.median(suite),
-            "corl_updates_per_s": statistics.median(corl), "ratio": statistics.median(ratios), "ratios": ratios,
-            "steps_per_round": steps}
+    suite_median, corl_median, ratio, ratios = paired(suite, corl)
+    return {"algo": algo, "corl": f"{script}.py {cls_name}.train", "suite_updates_per_s": suite_median,
+            "corl_updates_per_s": corl_median, "ratio": ratio, "ratios": ratios, "steps_per_round": steps}
 
 
 def main() -> int:
