@@ -514,7 +514,7 @@ def cmd_data_export(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from offline_rl_bench.report.build import build_report
+    from offline_rl_bench.report.build import build_report, interval_caveat
     from offline_rl_bench.report.summary import print_table1
 
     missing = [r for r in args.runs if not Path(r).exists()]
@@ -548,7 +548,7 @@ def cmd_report(args) -> int:
         by_algo: dict = {}
         for r in res["vs_baseline"]:
             p, lo, hi = r["p"]
-            one = ", no interval" if r["no_interval"] else ""
+            one = f", {interval_caveat(r)}" if interval_caveat(r) else ""
             by_algo.setdefault(r["algo"], []).append(f"{r['task']} {p:.2f} [{lo:.2f}, {hi:.2f}] ({r['seeds']} vs "
                                                      f"{r['base_seeds']}{one})")
         for algo, cells in by_algo.items():

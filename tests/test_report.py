@@ -129,6 +129,12 @@ def test_bench_report_writes_the_folder(runs, tmp_path, capsys, monkeypatch):
     # the terminal gets the compact table: one row per algorithm, the task as a column
     assert "Table 1" in printed and "hopper-medium-v2" in printed and "70.0 ± 10.0 (2)" in printed
     assert "| hopper-medium-v2 |" not in printed and "P(pbrs > cql)" in printed
+    # the same records give the same bytes: a committed report's rebuild is a no-op diff (no dates in the PDFs)
+    assert main(["report", str(runs), "--out", str(tmp_path / "again")]) == 0
+    for f in sorted(out.iterdir()):
+        if f.is_file():
+            assert f.read_bytes() == (tmp_path / "again" / f.name).read_bytes(), f.name
+            assert b"/CreationDate" not in f.read_bytes(), f.name  # two builds within a second would share one
     assert main(["report", str(runs), "--out", str(out), "--markdown", "--no-titles"]) == 0
     assert "| hopper-medium-v2 |" in capsys.readouterr().out  # the markdown, for piping
 
@@ -201,6 +207,44 @@ def test_each_algorithm_against_the_baseline_task_by_task(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "P(X > pbrs)" in out and "pbrs+cql: hopper-medium-v2 1.00 [1.00, 1.00] (2 vs 3)" in out
     assert (tmp_path / "rep" / "vs_pbrs.md").exists() and not (tmp_path / "rep" / "vs_cql.md").exists()
+
+
+def test_baseline_rows_say_what_a_one_seed_side_leaves_out_of_the_interval(tmp_path, capsys):
+    r = tmp_path / "runs"
+    for seed, s in enumerate([50.0, 70.0]):
+        write_run(r, "hopper-medium-v2", "cql", seed, [s] * 10)
+        write_run(r, "walker2d-medium-v2", "cql", seed, [s - 30.0] * 10)
+    for seed, s in enumerate([80.0, 40.0, 60.0]):  # three seeds on hopper, one on walker2d
+        write_run(r, "hopper-medium-v2", "pbrs", seed, [s] * 10)
+    write_run(r, "walker2d-medium-v2", "pbrs", 0, [30.0] * 10)
+    write_run(r, "hopper-medium-v2", "brs", 0, [55.0] * 10)  # one seed on each task
+    write_run(r, "walker2d-medium-v2", "brs", 0, [25.0] * 10)
+    res = build_report([r], tmp_path / "rep")
+    rows = {(x["algo"], x["task"]): x for x in res["vs_baseline"]}
+    both, hop, walk = (rows["pbrs", t] for t in ("all tasks", "hopper-medium-v2", "walker2d-medium-v2"))
+    assert both["one_seed"] == [("pbrs", "walker2d-medium-v2")] and not both["no_interval"]
+    assert hop["one_seed"] == [] and walk["one_seed"] == [("pbrs", "walker2d-medium-v2")]
+    assert rows["brs", "all tasks"]["one_seed"] == [("brs", "hopper-medium-v2"), ("brs", "walker2d-medium-v2")]
+    for row in (both, walk, rows["brs", "all tasks"]):
+        lo, hi = row["p"][1:]
+        assert lo < hi and not row["no_interval"]  # the other side's seeds still give the interval a width
+    md = (tmp_path / "rep" / "vs_cql.md").read_text()
+    assert ("| pbrs | all tasks | 1 vs 2 (1 seed of pbrs on walker2d-medium-v2: the interval leaves out its "
+            "spread) |") in md
+    assert "| pbrs | walker2d-medium-v2 | 1 vs 2 (1 seed of pbrs: the interval leaves out its spread) |" in md
+    assert ("| brs | all tasks | 1 vs 2 (1 seed of brs on hopper-medium-v2, brs on walker2d-medium-v2: the "
+            "interval leaves out their spread) |") in md
+    assert "| pbrs | hopper-medium-v2 | 3 vs 2 |" in md
+    assert main(["report", str(r), "--out", str(tmp_path / "rep2")]) == 0
+    out = capsys.readouterr().out
+    assert "(1 vs 2, 1 seed of pbrs on walker2d-medium-v2: the interval leaves out its spread)" in out
+    # one seed a side: the bootstrap has nothing to draw, and the row says so
+    r1 = tmp_path / "one"
+    write_run(r1, "hopper-medium-v2", "cql", 0, [50.0] * 10)
+    write_run(r1, "hopper-medium-v2", "pbrs", 0, [60.0] * 10)
+    (row,) = build_report([r1], tmp_path / "rep3")["vs_baseline"]
+    assert row["no_interval"] and row["p"] == (1.0, 1.0, 1.0)
+    assert "| pbrs | hopper-medium-v2 | 1 vs 1 (1 seed a side: no interval) |" in (tmp_path / "rep3" / "vs_cql.md").read_text()
 
 
 def test_per_seed_scores_and_long_export(tmp_path, capsys):

@@ -158,12 +158,27 @@ def baseline_comparison(scores: dict, base: str) -> list[dict]:
             x = {t: scores[algo][t] for t in tasks}
             y = {t: scores[base][t] for t in tasks}
             seeds, base_seeds = min(len(v) for v in x.values()), min(len(v) for v in y.values())
+            # a side with one seed on a task adds nothing to the stratified bootstrap: the interval leaves
+            # out its spread, and has no width at all when every side of every task has one seed
+            one_seed = [(a, t) for t in tasks for a, v in ((algo, x), (base, y)) if len(v[t]) < 2]
             rows.append({"algo": algo, "base": base, "task": name, "seeds": seeds, "base_seeds": base_seeds,
-                         "no_interval": min(seeds, base_seeds) < 2,  # a one-seed side: intervals of no width
+                         "no_interval": len(one_seed) == 2 * len(tasks), "one_seed": one_seed,
                          "iqm": stats.stratified_bootstrap_ci(stats.iqm, x),
                          "base_iqm": stats.stratified_bootstrap_ci(stats.iqm, y),
                          "p": stats.stratified_bootstrap_ci(stats.probability_of_improvement, x, y)})
     return rows
+
+
+def interval_caveat(row: dict) -> str:
+    """What a :func:`baseline_comparison` row's interval leaves out, in words ("" when nothing):
+    the spread of each side that has one seed on a task."""
+    if row["no_interval"]:
+        return "1 seed a side: no interval"
+    if not row["one_seed"]:
+        return ""
+    where = (lambda t: "") if row["task"] != "all tasks" else (lambda t: f" on {t}")
+    sides = [f"{a}{where(t)}" for a, t in row["one_seed"]]
+    return f"1 seed of {', '.join(sides)}: the interval leaves out {'its' if len(sides) == 1 else 'their'} spread"
 
 
 def baseline_markdown(rows: list[dict]) -> str:
@@ -175,7 +190,7 @@ def baseline_markdown(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|"]
     for r in rows:
         (i, il, ih), (b, bl, bh), (p, pl, ph) = r["iqm"], r["base_iqm"], r["p"]
-        one = " (1 seed: no interval)" if r["no_interval"] else ""
+        one = f" ({interval_caveat(r)})" if interval_caveat(r) else ""
         lines.append(f"| {r['algo']} | {r['task']} | {r['seeds']} vs {r['base_seeds']}{one} | "
                      f"{i:.1f} [{il:.1f}, {ih:.1f}] | {b:.1f} [{bl:.1f}, {bh:.1f}] | {p:.2f} [{pl:.2f}, {ph:.2f}] |")
     return "\n".join(lines) + ("\n\nComplete runs only; each seed's D4RL-normalised final score (as in Table 1); "
@@ -183,7 +198,7 @@ def baseline_markdown(rows: list[dict]) -> str:
                                "(all runs while there are fewer than 4; over all tasks, the runs of every task "
                                "pooled); P(X > Y): the probability that a run of X beats a run of Y (Mann-Whitney, "
                                "averaged over the tasks); intervals: 2,000 stratified bootstrap draws over seeds, "
-                               "which have no width where a side has one seed.\n")
+                               "to which a side with one seed on a task adds none of its spread (the row says so).\n")
 
 
 def aggregate_selection(scores: dict) -> tuple[dict, set, list[str]]:
@@ -252,7 +267,7 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
     base = vs_base[0]["base"] if vs_base else ""
     base_rows = "".join(
         f"<tr><td>{e(r['algo'])}</td><td>{e(r['task'])}</td><td>{r['seeds']} vs {r['base_seeds']}"
-        f"{' (1 seed: no interval)' if r['no_interval'] else ''}</td>"
+        f"{e(f' ({interval_caveat(r)})') if interval_caveat(r) else ''}</td>"
         + "".join(f"<td>{v:.{d}f} [{lo:.{d}f}, {hi:.{d}f}]</td>" for (v, lo, hi), d in
                   ((r["iqm"], 1), (r["base_iqm"], 1), (r["p"], 2))) + "</tr>" for r in vs_base or [])
     base_table = (f'<h3 id="vs-baseline">Against {e(base)}, task by task</h3><table><tr><th>algorithm</th><th>task</th>'
