@@ -148,6 +148,10 @@ def _color(algo: str) -> str:
 PDF_TITLES = {"on": True}
 
 
+#: No creation date in the PDFs, so that a report rebuilt from the same records is the same bytes.
+PDF_METADATA = {"CreationDate": None}
+
+
 def _save(fig, path: Path, **kw) -> None:
     """PNG at 300 dpi and a PDF beside it, for papers."""
     fig.savefig(path, dpi=300, **kw)
@@ -156,7 +160,7 @@ def _save(fig, path: Path, **kw) -> None:
             fig._suptitle.set_visible(False)
         elif len(fig.axes) == 1:  # a one-panel figure without a suptitle: its axes title is the figure's
             fig.axes[0].title.set_visible(False)
-    fig.savefig(path.with_suffix(".pdf"), **kw)
+    fig.savefig(path.with_suffix(".pdf"), metadata=PDF_METADATA, **kw)
 
 
 def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs") -> bool:

@@ -220,6 +220,8 @@ def plot(tallies: dict[str, Tally], traj: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from offline_rl_bench.report.plots import PDF_METADATA
+
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.2))
     x = np.arange(len(ALPHAS))
     for j, (model, t) in enumerate(tallies.items()):
@@ -249,7 +251,7 @@ def plot(tallies: dict[str, Tally], traj: dict, path: Path) -> None:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=150)
-    fig.savefig(path.with_suffix(".pdf"))
+    fig.savefig(path.with_suffix(".pdf"), metadata=PDF_METADATA)
     plt.close(fig)
 
 
