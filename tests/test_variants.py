@@ -23,7 +23,7 @@ def test_a_variant_name_splits_into_its_algorithm_and_its_table():
     assert get_algo("pbrs+cql") is PBRS
 
 
-@pytest.mark.parametrize("name, message", [("pbrs+nope", "pbrs's variants: pbrs+cql"),
+@pytest.mark.parametrize("name, message", [("pbrs+nope", "pbrs's variants: pbrs+cql, pbrs+tanh"),
                                            ("cql+x", "algorithms/cql.toml defines none"),
                                            ("nope+cql", "unknown algorithm 'nope+cql'")])
 def test_an_unknown_variant_is_named_with_the_known_ones(name, message):
