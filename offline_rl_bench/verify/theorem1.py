@@ -44,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from offline_rl_bench.report.plots import PDF_METADATA
+
 ALPHAS = (0.1, 1.0, 5.0, 10.0)
 LRS = (0.1, 0.5, 1.0)
 Q0_SCALES = (0.1, 1.0, 10.0)
@@ -219,8 +221,6 @@ def plot(tallies: dict[str, Tally], traj: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from offline_rl_bench.report.plots import PDF_METADATA
 
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.2))
     x = np.arange(len(ALPHAS))
