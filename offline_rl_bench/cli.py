@@ -548,7 +548,7 @@ def cmd_report(args) -> int:
         by_algo: dict = {}
         for r in res["vs_baseline"]:
             p, lo, hi = r["p"]
-            one = f", {interval_caveat(r)}" if interval_caveat(r) else ""
+            one = f", {c}" if (c := interval_caveat(r)) else ""
             by_algo.setdefault(r["algo"], []).append(f"{r['task']} {p:.2f} [{lo:.2f}, {hi:.2f}] ({r['seeds']} vs "
                                                      f"{r['base_seeds']}{one})")
         for algo, cells in by_algo.items():

@@ -133,8 +133,9 @@ def test_bench_report_writes_the_folder(runs, tmp_path, capsys, monkeypatch):
     assert main(["report", str(runs), "--out", str(tmp_path / "again")]) == 0
     for f in sorted(out.iterdir()):
         if f.is_file():
-            assert f.read_bytes() == (tmp_path / "again" / f.name).read_bytes(), f.name
-            assert b"/CreationDate" not in f.read_bytes(), f.name  # two builds within a second would share one
+            data = f.read_bytes()
+            assert data == (tmp_path / "again" / f.name).read_bytes(), f.name
+            assert b"/CreationDate" not in data, f.name  # two builds within a second would share one
     assert main(["report", str(runs), "--out", str(out), "--markdown", "--no-titles"]) == 0
     assert "| hopper-medium-v2 |" in capsys.readouterr().out  # the markdown, for piping
 

@@ -230,7 +230,6 @@ def test_cell_state_follows_the_folder_over_stale_failure_records_and_checks_the
     assert "no checkpoint.pt to continue from" in capsys.readouterr().err
 
 
-
 def test_every_shipped_grid_file_builds_its_cells(tmp_path):
     """A grid under algorithms/grids that names an unknown algorithm, variant, task or preset
     fails here, not hours into a sitting."""
@@ -239,14 +238,12 @@ def test_every_shipped_grid_file_builds_its_cells(tmp_path):
     from offline_rl_bench.errors import ConfigError
     from offline_rl_bench.sweep.spec import build_cells, read_grid_file
 
-    grids = sorted((Path(__file__).parents[1] / "algorithms" / "grids").glob("*.toml"))
-    assert len(grids) >= 6
-    for path in grids:
-        spec, _ = read_grid_file(path)
-        cells, _ = build_cells(spec)
-        assert cells and all(c.total_updates > 0 and c.expected["hparams"] for c in cells), path.name
-    tanh = build_cells(read_grid_file(Path(__file__).parents[1] / "algorithms/grids/pbrs-behavior-model.toml")[0])[0]
-    assert {c.expected["hparams"]["behavior_model"] for c in tanh} == {"tanh_gaussian"}
+    built = {path.name: build_cells(read_grid_file(path)[0])[0]
+             for path in sorted((Path(__file__).parents[1] / "algorithms" / "grids").glob("*.toml"))}
+    assert len(built) >= 6
+    for name, cells in built.items():
+        assert cells and all(c.total_updates > 0 and c.expected["hparams"] for c in cells), name
+    assert {c.expected["hparams"]["behavior_model"] for c in built["pbrs-behavior-model.toml"]} == {"tanh_gaussian"}
     bad = tmp_path / "bad.toml"  # the same check fails on a grid that names a variant nobody defined
     bad.write_text('preset = "cpu"\n[[grid]]\nalgo = ["pbrs+nope"]\ntask = ["hopper-medium-replica"]\nseeds = "0"\n')
     with pytest.raises(ConfigError, match="pbrs\\+nope"):

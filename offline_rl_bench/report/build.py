@@ -176,8 +176,7 @@ def interval_caveat(row: dict) -> str:
         return "1 seed a side: no interval"
     if not row["one_seed"]:
         return ""
-    where = (lambda t: "") if row["task"] != "all tasks" else (lambda t: f" on {t}")
-    sides = [f"{a}{where(t)}" for a, t in row["one_seed"]]
+    sides = [a if row["task"] != "all tasks" else f"{a} on {t}" for a, t in row["one_seed"]]
     return f"1 seed of {', '.join(sides)}: the interval leaves out {'its' if len(sides) == 1 else 'their'} spread"
 
 
@@ -190,7 +189,7 @@ def baseline_markdown(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|"]
     for r in rows:
         (i, il, ih), (b, bl, bh), (p, pl, ph) = r["iqm"], r["base_iqm"], r["p"]
-        one = f" ({interval_caveat(r)})" if interval_caveat(r) else ""
+        one = f" ({c})" if (c := interval_caveat(r)) else ""
         lines.append(f"| {r['algo']} | {r['task']} | {r['seeds']} vs {r['base_seeds']}{one} | "
                      f"{i:.1f} [{il:.1f}, {ih:.1f}] | {b:.1f} [{bl:.1f}, {bh:.1f}] | {p:.2f} [{pl:.2f}, {ph:.2f}] |")
     return "\n".join(lines) + ("\n\nComplete runs only; each seed's D4RL-normalised final score (as in Table 1); "
@@ -267,7 +266,7 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
     base = vs_base[0]["base"] if vs_base else ""
     base_rows = "".join(
         f"<tr><td>{e(r['algo'])}</td><td>{e(r['task'])}</td><td>{r['seeds']} vs {r['base_seeds']}"
-        f"{e(f' ({interval_caveat(r)})') if interval_caveat(r) else ''}</td>"
+        f"{e(f' ({c})') if (c := interval_caveat(r)) else ''}</td>"
         + "".join(f"<td>{v:.{d}f} [{lo:.{d}f}, {hi:.{d}f}]</td>" for (v, lo, hi), d in
                   ((r["iqm"], 1), (r["base_iqm"], 1), (r["p"], 2))) + "</tr>" for r in vs_base or [])
     base_table = (f'<h3 id="vs-baseline">Against {e(base)}, task by task</h3><table><tr><th>algorithm</th><th>task</th>'

@@ -110,8 +110,8 @@ def main() -> int:
             corl_rates.append((n2 - n1) / (times[n2][1] - times[n1][1]))
         suite_median, corl_median, ratio, ratios = paired(suite_rates, corl_rates)
         row = {"algo": algo, "corl": f"{script}.py", "suite_steps_per_s": suite_median,
-               "corl_steps_per_s": corl_median, "ratio": ratio, "suite_rates": suite_rates, "corl_rates": corl_rates, "ratios": ratios, "compile": a.compile,
-               "steps": [n1, n2]}
+               "corl_steps_per_s": corl_median, "ratio": ratio, "suite_rates": suite_rates,
+               "corl_rates": corl_rates, "ratios": ratios, "compile": a.compile, "steps": [n1, n2]}
         rows.append(row)
         spread = (f"   (range {min(ratios):.2f}-{max(ratios):.2f}x over {a.repeats} pairs)" if a.repeats > 1 else "")
         print(f"{algo:6s} suite {row['suite_steps_per_s']:8.2f} steps/s   CORL {script}.py "
