@@ -11,7 +11,7 @@ from offline_rl_bench.paths import ROOT
 from offline_rl_bench.records import read_records
 from offline_rl_bench.report.build import build_report
 
-REPORTS = {"cpu-hopper": "reports/cpu-hopper/runs"}
+REPORTS = {"cpu-hopper": "reports/cpu-hopper/runs", "cpu-long": "reports/cpu-long/runs"}
 
 
 def _tracked_copy(rel: str, dst):
@@ -42,6 +42,10 @@ def test_committed_report_is_rebuilt_from_the_committed_runs(name, tmp_path):
     out = tmp_path / "out"
     res = build_report([runs], out)
     committed = ROOT / "reports" / name
+    assert (out / "table.md").is_file(), "bench report wrote no table.md"
+    # vs_cql.md is written once CQL has a finished run: a report of runs still going may have none
     for table in ("table.md", "table.csv", "scores.csv", "vs_cql.md"):
-        assert (out / table).read_text() == (committed / table).read_text(), table
+        assert (out / table).is_file() == (committed / table).is_file(), f"{table}: written by one side only"
+        if (out / table).is_file():
+            assert (out / table).read_text() == (committed / table).read_text(), table
     assert set(res["figures"]) <= {p.name for p in committed.glob("*.png")}
