@@ -267,8 +267,8 @@ class Run:
                                f"Use --restart to move the folder aside and start again.")
             atomic_write_text(self.metrics_path, "".join(dumps(r) + "\n" for r in keep))
             if agent.num_updates < total:
-                print(f"{spec.algo} {spec.task} s{spec.seed}: resuming from update {agent.num_updates:,} of "
-                      f"{total:,} ({self.ckpt_path})", file=sys.stderr)
+                print(f"{spec.algo} {spec.task} s{spec.seed}: {_resume_text(agent.num_updates, cfg.pretrain_steps, p.steps)} "
+                      f"({self.ckpt_path})", file=sys.stderr)
             elif agent.num_updates > total:
                 print(f"{spec.algo} {spec.task} s{spec.seed}: already trained for {main_step:,} steps, more than "
                       f"--steps {p.steps:,}; its result is reported as it is ({self.out})", file=sys.stderr)
@@ -711,6 +711,18 @@ class FiniteWatch:
                 return f"{keys[hit[0]]} was not finite at {when}"
         self.since = self.last
         return None
+
+
+def _resume_text(n: int, pretrain: int, steps: int) -> str:
+    """Where a resumed run goes on, in the progress bar's terms: its main-phase steps. A run with a
+    pretraining phase (PBRS's behaviour policy, MOPO's dynamics) counts those updates too, and says so,
+    so that "update 64,000 of 110,000" is not read against a bar that shows 54,000 of 100,000."""
+    if not pretrain:
+        return f"resuming from update {n:,} of {steps:,}"
+    if n < pretrain:
+        return f"resuming in pretraining, from update {n:,} of its {pretrain:,} (then {steps:,} steps)"
+    return (f"resuming from step {n - pretrain:,} of {steps:,} (update {n:,} of {pretrain + steps:,}, "
+            f"counting {pretrain:,} pretraining updates)")
 
 
 def _shown_score(rec: dict) -> float:

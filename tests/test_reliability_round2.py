@@ -455,4 +455,6 @@ def test_a_run_recorded_before_a_field_existed_resumes_and_evaluates(tmp_path, d
     assert main(["eval", str(folder), "--episodes", "1"]) == 0
     capsys.readouterr()
     assert main([*argv[:argv.index("--steps") + 1], "300", *argv[argv.index("--steps") + 2:]]) == 0
-    assert "resuming from update" in capsys.readouterr().err
+    # the step is the progress bar's (main phase); the update count adds the 20 pretraining updates
+    assert ("resuming from step 200 of 300 (update 220 of 320, counting 20 pretraining updates)"
+            in capsys.readouterr().err)

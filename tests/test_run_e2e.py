@@ -8,7 +8,7 @@ from offline_rl_bench.cli import main
 from offline_rl_bench.core.agent import COMPILE_WHOLE, Agent
 from offline_rl_bench.data.d4rl import read_d4rl
 from offline_rl_bench.records import read_records
-from offline_rl_bench.runner import Protocol, Run, RunSpec
+from offline_rl_bench.runner import Protocol, Run, RunSpec, _resume_text
 from tests.conftest import synthetic_arrays, write_h5
 
 TINY = ["--set", "hidden=[32,32]", "--set", "batch_size=32"]
@@ -510,3 +510,11 @@ def test_bench_eval_reproduces_the_recorded_evaluation_and_writes_a_video(tmp_pa
     (folder / "checkpoint.pt").unlink()
     assert main(["eval", str(folder)]) == 2
     assert "no checkpoint.pt" in capsys.readouterr().err
+
+
+def test_resume_message_counts_the_main_phase_as_the_progress_bar_does():
+    assert _resume_text(100, 0, 150) == "resuming from update 100 of 150"
+    assert _resume_text(64_000, 10_000, 100_000) == ("resuming from step 54,000 of 100,000 (update 64,000 of "
+                                                     "110,000, counting 10,000 pretraining updates)")
+    assert _resume_text(4_000, 10_000, 100_000) == ("resuming in pretraining, from update 4,000 of its 10,000 "
+                                                    "(then 100,000 steps)")
