@@ -51,6 +51,25 @@ def runs(tmp_path):
     return r
 
 
+def test_an_unfinished_cell_says_how_many_of_its_seeds_have_finished(tmp_path):
+    """A cell of a finished seed and a seed begun after it shows no number (its mean would be one
+    seed's), but it must not read as if nothing had run: it names the running seed and the count."""
+    r = tmp_path / "runs"
+    t = "hopper-medium-v2"
+    write_run(r, t, "cql", 0, [50.0] * 12)
+    write_run(r, t, "cql", 1, [40.0] * 3, steps=12000)  # running
+    write_run(r, t, "cql", 2, [], steps=12000)  # begun, no evaluation yet
+    write_run(r, t, "pbrs", 0, [60.0] * 12)
+    write_run(r, t, "pbrs", 1, [], steps=12000)
+    tab = build_table(load_runs([r]))
+    c, p = tab.cells[(t, "cql")], tab.cells[(t, "pbrs")]
+    assert c.status == "running" and c.mean is None
+    assert c.detail == "running (s1 3,000/12,000 steps; 1 of 3 seeds finished)"
+    assert p.status == "no evaluations" and p.detail == "no evaluation yet (1 of 2 seeds finished)"
+    md = to_markdown(tab)
+    assert "running (s1 3,000/12,000 steps; 1 of 3 seeds finished)" in md and "50.0" not in md
+
+
 def test_cells_last_10_mean_std_bold_total_and_labelled_gaps(runs):
     tab = build_table(load_runs([runs]))
     c = tab.cells[("hopper-medium-v2", "cql")]

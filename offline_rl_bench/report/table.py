@@ -2,7 +2,7 @@
 
 A cell is mean ± std over seeds (population std) of each seed's final score, the mean of its
 last 10 evaluations. Missing data is labelled, never a number: ``no run``, ``running (k/n
-steps)``, ``diverged``. A cell with fewer steps than the paper's 1M is marked ``†``.
+steps)`` (with how many seeds have finished, when some have), ``diverged``. A cell with fewer steps than the paper's 1M is marked ``†``.
 """
 
 from __future__ import annotations
@@ -96,12 +96,18 @@ def make_cell(runs: list[RunData], which: str = "last") -> Cell:
     bad = [r for r in runs if r.status == "diverged"]
     if bad:
         return Cell("diverged", seeds=len(runs), detail=f"{len(bad)}/{len(runs)} seeds diverged (NaN)")
+    # an unfinished cell shows no number, but says how far it is: one seed's steps, and, when some
+    # of its seeds have finished, how many (a cell of seeds 0 done and 1 just begun is not "no run")
+    done = sum(r.status == "complete" for r in runs)
+    of = f"; {done} of {len(runs)} seeds finished" if done else ""
     going = [r for r in runs if r.status == "running"]
     if going:
         r = going[0]
-        return Cell("running", seeds=len(runs), detail=f"running ({r.steps_done:,}/{r.target_steps:,} steps)")
+        which = f"s{r.seed} " if done or len(going) > 1 else ""
+        return Cell("running", seeds=len(runs),
+                    detail=f"running ({which}{r.steps_done:,}/{r.target_steps:,} steps{of})")
     if any(r.status == "no evaluations" for r in runs):
-        return Cell("no evaluations", seeds=len(runs), detail="no evaluation yet")
+        return Cell("no evaluations", seeds=len(runs), detail=f"no evaluation yet{f' ({of[2:]})' if of else ''}")
     score = RunData.final if which == "last" else RunData.best
     finals = np.array([score(r) for r in runs], dtype=float)
     own = [score(r, "score_own_mean") for r in runs]
