@@ -2,7 +2,8 @@
 
 A cell is mean ± std over seeds (population std) of each seed's final score, the mean of its
 last 10 evaluations. Missing data is labelled, never a number: ``no run``, ``running (k/n
-steps)`` (with how many seeds have finished, when some have), ``diverged``. A cell with fewer steps than the paper's 1M is marked ``†``.
+steps)`` (with how many seeds have finished, when some have), ``diverged``. A cell with fewer
+steps than the paper's 1M is marked ``†``.
 """
 
 from __future__ import annotations
