@@ -100,15 +100,16 @@ def make_cell(runs: list[RunData], which: str = "last") -> Cell:
     # an unfinished cell shows no number, but says how far it is: one seed's steps, and, when some
     # of its seeds have finished, how many (a cell of seeds 0 done and 1 just begun is not "no run")
     done = sum(r.status == "complete" for r in runs)
-    of = f"; {done} of {len(runs)} seeds finished" if done else ""
+    finished = [f"{done} of {len(runs)} seeds finished"] if done else []
     going = [r for r in runs if r.status == "running"]
     if going:
         r = going[0]
-        which = f"s{r.seed} " if done or len(going) > 1 else ""
-        return Cell("running", seeds=len(runs),
-                    detail=f"running ({which}{r.steps_done:,}/{r.target_steps:,} steps{of})")
+        seed_tag = f"s{r.seed} " if done or len(going) > 1 else ""
+        at = f"{seed_tag}{r.steps_done:,}/{r.target_steps:,} steps"
+        return Cell("running", seeds=len(runs), detail=f"running ({'; '.join([at, *finished])})")
     if any(r.status == "no evaluations" for r in runs):
-        return Cell("no evaluations", seeds=len(runs), detail=f"no evaluation yet{f' ({of[2:]})' if of else ''}")
+        return Cell("no evaluations", seeds=len(runs),
+                    detail=" ".join(["no evaluation yet", *(f"({f})" for f in finished)]))
     score = RunData.final if which == "last" else RunData.best
     finals = np.array([score(r) for r in runs], dtype=float)
     own = [score(r, "score_own_mean") for r in runs]
