@@ -153,6 +153,13 @@ def records_config_problem(recs: list[dict], config: dict) -> str | None:
     return None
 
 
+def run_records_problem(recs: list[dict], config: dict) -> str | None:
+    """What is wrong with a run's records against its config.json, or None: another run's records
+    (:func:`foreign_records`) or records that contradict the config (:func:`records_config_problem`).
+    Every command that reads a run's records checks them here."""
+    return foreign_records(recs, config) or records_config_problem(recs, config)
+
+
 def read_records(path: Path, strict: bool = False) -> list[dict]:
     """The records of a ``metrics.jsonl``; every command reads them here. A torn *last* line (what
     a crash mid-write leaves) is dropped. A bad line before the end (not JSON, not UTF-8, or not a

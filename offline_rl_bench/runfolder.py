@@ -32,10 +32,9 @@ from offline_rl_bench.records import (
     config_problem,
     dumps,
     folder_result,
-    foreign_records,
     read_records,
     recorded_precision,
-    records_config_problem,
+    run_records_problem,
 )
 
 #: Beside checkpoint.pt: the sha256 of each checkpoint as written (RunFolder.write_checkpoint).
@@ -163,15 +162,7 @@ class RunFolder:
         not): finished at ``steps`` -> its result, read, not retrained; evaluations that stop
         short -> an error, since nothing can continue them and retraining would overwrite them;
         no evaluation yet -> None (the run starts again)."""
-        try:
-            recs = read_records(self.metrics_path, strict=True)
-        except DamagedRecords as e:
-            raise RunError(f"{e}. The records cannot be trusted. Use --restart to move the folder aside and start "
-                           f"again.") from None
-        # (its steps aside: a finished run asked for fewer steps reports what it has)
-        foreign = foreign_records(recs, self.config) or records_config_problem(recs, {**self.config, "steps": None})
-        if foreign:
-            raise RunError(f"{self.metrics_path}: {foreign}. Use --restart to move the folder aside and start again.")
+        recs = self.checked_records()
         evals = [r for r in recs if r["type"] == "eval"]
         if not evals:
             return None
@@ -235,16 +226,22 @@ class RunFolder:
     def records_to_resume(self) -> list[dict]:
         """The records of a run about to resume from its checkpoint; damaged ones, or another
         run's, refuse the resume."""
+        return self.checked_records(", so the run is not resumed")
+
+    def checked_records(self, so: str = "") -> list[dict]:
+        """The run's records, read strictly and checked against its config.json
+        (:func:`~offline_rl_bench.records.run_records_problem`, its steps aside: a finished run
+        asked for fewer steps reports what it has). Damaged records, or another run's, are a
+        RunError naming the file and line; ``so`` says what is then not done."""
         try:
             recs = read_records(self.metrics_path, strict=True)
         except DamagedRecords as e:
-            raise RunError(f"{e}. The records cannot be trusted, so the run is not resumed. Use --restart to "
-                           f"move the folder aside and start again.") from None
-        # (its steps aside: a finished run asked for fewer steps reports what it has)
-        foreign = foreign_records(recs, self.config) or records_config_problem(recs, {**self.config, "steps": None})
-        if foreign:
-            raise RunError(f"{self.metrics_path}: {foreign}, so the run is not resumed. Use --restart to move the "
-                           f"folder aside and start again.")
+            raise RunError(f"{e}. The records cannot be trusted{so}. Use --restart to move the folder aside and "
+                           f"start again.") from None
+        problem = run_records_problem(recs, {**self.config, "steps": None})
+        if problem:
+            raise RunError(f"{self.metrics_path}: {problem}{so}. Use --restart to move the folder aside and start "
+                           f"again.")
         return recs
 
     def identity(self) -> dict:

@@ -765,6 +765,8 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     if source == "policy" and not (run / POLICY_FILE).exists():
         raise RunError(f"{run}: no checkpoint.pt and no {POLICY_FILE}: nothing to evaluate (runs made before "
                        f"policies were kept have their records only)")
+    recs = RunFolder(run, config, int(config["seed"])).checked_records(", so the run is not evaluated")
+    evals = {r["step"]: r for r in recs if r["type"] == "eval"}
     _cls, _cfg, agent = built_agent(config)
     if source == "checkpoint":
         ckpt = checked_checkpoint(run, config, "evaluated")
@@ -782,14 +784,13 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     else:
         meta, arrays = kept_policy(run, config)
         load_into(agent, arrays, run / POLICY_FILE)
-        for key, mine in (("obs_dim", config["dataset"].get("obs_dim") if config.get("dataset") else None),
-                          ("act_dim", config["dataset"].get("act_dim") if config.get("dataset") else None),
+        dataset = config.get("dataset") or {}
+        for key, mine in (("obs_dim", dataset.get("obs_dim")), ("act_dim", dataset.get("act_dim")),
                           ("env_id", config["env_id"])):  # (its algo is the agent's class: pbrs for pbrs+cql)
             if meta.get(key) not in (None, mine) and mine is not None:
                 raise RunError(f"{run / POLICY_FILE}: its {key} is {meta.get(key)!r}, not this run's {mine!r} "
                                f"(config.json): the file or the folder was changed")
-        evals_at = {r["step"] for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"}
-        if evals_at and meta["main_step"] not in evals_at | {0}:  # 0: written during a behaviour pretraining
+        if evals and meta["main_step"] not in evals.keys() | {0}:  # 0: written during a behaviour pretraining
             raise RunError(f"{run / POLICY_FILE}: it says it was written at step {meta['main_step']:,}, where the run "
                            f"has no evaluation (a policy is kept at each evaluation): the file was changed")
         step = meta["main_step"]  # a count: load_policy checks its meta's types
@@ -817,7 +818,7 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     first = run_eval_seed(int(config["seed"])) if seed is None else seed
     ev = evaluate(agent.act, config["env_id"], n, seed=first, obs_transform=norm,
                   own_refs=tuple(own) if own else None, frames=frames)
-    recorded = next((r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval" and r["step"] == step), None)
+    recorded = evals.get(step)
     same_protocol = seed is None and n == int(config["eval_episodes"])
     return {"run": config["run_id"], "step": step, "source": source, "episodes": n, "eval_seed": first, **ev,
             "recorded_return_mean": recorded["return_mean"] if recorded else None,

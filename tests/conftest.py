@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -89,6 +91,46 @@ def write_h5(path, arrays: dict, extra: bool = False, rewards_2d: bool = False, 
         if env_id:
             f.require_group("metadata").attrs["env_id"] = env_id
     return path
+
+
+#: The tiny runs of the reliability tests: TD3+BC on a synthetic hopper file, a few hundred steps.
+TINY_RUN = ["--set", "hidden=[16,16]", "--set", "batch_size=32"]
+
+
+def tiny_run_argv(data, runs, steps=200, *extra) -> list[str]:
+    """``bench run`` argv of a tiny TD3+BC run on ``data`` into ``runs``."""
+    return ["run", "--algo", "td3bc", "--dataset", str(data), "--steps", str(steps), "--eval-every", "100",
+            "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress", *TINY_RUN,
+            *extra]
+
+
+def tiny_run_folder(runs, seed=0):
+    """The folder :func:`tiny_run_argv` makes (its file is named hopper_tiny-v2.hdf5)."""
+    return runs / "hopper_tiny-v2" / "td3bc" / f"seed{seed}"
+
+
+def folder_files(folder) -> dict:
+    """A run folder's files and their bytes, its lock aside: to check that nothing was changed."""
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file() and p.name != ".lock"}
+
+
+def finished_tiny_run(tmp) -> Path:
+    """A finished 200-step TD3+BC run (2x32 networks, evaluations of 2 episodes at 100 and 200)
+    on a synthetic hopper file, made in ``tmp``: for the tests that copy it and damage the copy."""
+    from offline_rl_bench.cli import main
+
+    data = write_h5(tmp / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+    assert main(["run", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
+                 "--eval-episodes", "2", "--runs-dir", str(tmp / "runs"), "--no-progress", "--set", "hidden=[32,32]",
+                 "--set", "batch_size=32"]) == 0
+    return next((tmp / "runs").glob("*/td3bc/seed0"))
+
+
+def copy_run(run, tmp_path, name="copy") -> Path:
+    """A copy of a run folder under ``tmp_path/name``, at the same <task>/<algo>/seed<k> path."""
+    dst = tmp_path / name / run.relative_to(run.parents[2])
+    shutil.copytree(run, dst)
+    return dst
 
 
 def write_minari(root, dataset_id: str, arrays: dict, env_id: str = "Hopper-v4", ref=None):

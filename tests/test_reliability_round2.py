@@ -14,9 +14,7 @@ from offline_rl_bench.cli import main
 from offline_rl_bench.errors import EXIT_CUT, Terminated
 from offline_rl_bench.records import DamagedRecords, read_records
 from offline_rl_bench.runner import FolderLock
-from tests.conftest import synthetic_arrays, write_h5
-
-TINY = ["--set", "hidden=[16,16]", "--set", "batch_size=32"]
+from tests.conftest import TINY_RUN, folder_files, synthetic_arrays, tiny_run_argv, tiny_run_folder, write_h5
 
 
 @pytest.fixture
@@ -24,70 +22,57 @@ def data(tmp_path):
     return write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
 
 
-def _argv(data, runs, steps=200, *extra):
-    return ["run", "--algo", "td3bc", "--dataset", str(data), "--steps", str(steps), "--eval-every", "100",
-            "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress", *TINY, *extra]
-
-
-def _folder(runs, seed=0):
-    return runs / "hopper_tiny-v2" / "td3bc" / f"seed{seed}"
-
-
-def _files(folder):
-    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file() and p.name != ".lock"}
-
-
 def test_a_checkpoint_from_another_seed_is_refused(tmp_path, data, capsys):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 0
-    assert main(_argv(data, runs, 200, "--seeds", "1")) == 0
+    assert main(tiny_run_argv(data, runs)) == 0
+    assert main(tiny_run_argv(data, runs, 200, "--seeds", "1")) == 0
     for name in ("checkpoint.pt", "checkpoint.json"):  # another run's checkpoint with its own digest
-        shutil.copyfile(_folder(runs, 1) / name, _folder(runs, 0) / name)
-    before = _files(_folder(runs, 0))
-    assert main(_argv(data, runs, 300)) == 2
+        shutil.copyfile(tiny_run_folder(runs, 1) / name, tiny_run_folder(runs, 0) / name)
+    before = folder_files(tiny_run_folder(runs, 0))
+    assert main(tiny_run_argv(data, runs, 300)) == 2
     err = capsys.readouterr().err
     assert "belongs to another run" in err and "seed 1" in err and "run_id, seed, config_sha256" in err
-    assert _files(_folder(runs, 0)) == before
+    assert folder_files(tiny_run_folder(runs, 0)) == before
 
 
 def test_a_checkpoint_from_other_settings_is_refused(tmp_path, data, capsys):
     runs, other = tmp_path / "runs", tmp_path / "other"
-    assert main(_argv(data, runs)) == 0
-    assert main(_argv(data, other, 200, "--set", "alpha=3.0")) == 0
+    assert main(tiny_run_argv(data, runs)) == 0
+    assert main(tiny_run_argv(data, other, 200, "--set", "alpha=3.0")) == 0
     for name in ("checkpoint.pt", "checkpoint.json"):
-        shutil.copyfile(_folder(other) / name, _folder(runs) / name)
-    assert main(_argv(data, runs, 300)) == 2
+        shutil.copyfile(tiny_run_folder(other) / name, tiny_run_folder(runs) / name)
+    assert main(tiny_run_argv(data, runs, 300)) == 2
     assert "config_sha256" in capsys.readouterr().err
 
 
 def test_records_without_their_config_are_never_replaced(tmp_path, data, capsys):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 0
-    (_folder(runs) / "config.json").unlink()
-    (_folder(runs) / "checkpoint.pt").unlink()
-    before = _files(_folder(runs))
-    assert main(_argv(data, runs, 200, "--set", "alpha=3.0")) == 2
+    assert main(tiny_run_argv(data, runs)) == 0
+    (tiny_run_folder(runs) / "config.json").unlink()
+    (tiny_run_folder(runs) / "checkpoint.pt").unlink()
+    before = folder_files(tiny_run_folder(runs))
+    assert main(tiny_run_argv(data, runs, 200, "--set", "alpha=3.0")) == 2
     assert "run records without config.json" in capsys.readouterr().err
-    assert _files(_folder(runs)) == before
+    assert folder_files(tiny_run_folder(runs)) == before
 
 
 def _sweep(data, runs, *extra):
     return ["sweep", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
             "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress", "--seeds", "0,1",
-            *TINY, *extra]
+            *TINY_RUN, *extra]
 
 
 def test_a_cell_locked_by_another_driver_is_cut_and_resumed_not_failed(tmp_path, data, capsys):
     runs = tmp_path / "runs"
-    _folder(runs).mkdir(parents=True)
-    with FolderLock(_folder(runs)):  # another driver is running this cell
+    tiny_run_folder(runs).mkdir(parents=True)
+    with FolderLock(tiny_run_folder(runs)):  # another driver is running this cell
         assert main(_sweep(data, runs, "--no-report")) == EXIT_CUT
     out = capsys.readouterr()
     assert "cut" in out.err + out.out and "FAILED" not in out.err + out.out
     assert not list((runs / "logs").glob("*.failed.json"))  # no failure record: the next run resumes it
     assert main(_sweep(data, runs, "--no-report")) == 0
     for seed in (0, 1):
-        assert [r["step"] for r in read_records(_folder(runs, seed) / "metrics.jsonl") if r["type"] == "eval"] == \
+        assert [r["step"] for r in read_records(tiny_run_folder(runs, seed) / "metrics.jsonl") if r["type"] == "eval"] == \
             [100, 200]
 
 
@@ -104,7 +89,7 @@ def test_a_terminated_driver_exits_143(tmp_path, data, monkeypatch, capsys):
 
 def _set_step_200_eval(runs, **fields):
     """Overwrite fields of the step-200 evaluation record of a finished 200-step run."""
-    m = _folder(runs) / "metrics.jsonl"
+    m = tiny_run_folder(runs) / "metrics.jsonl"
     recs = [json.loads(x) for x in m.read_text().splitlines()]
     for r in recs:
         if r["type"] == "eval" and r["step"] == 200:
@@ -114,7 +99,7 @@ def _set_step_200_eval(runs, **fields):
 
 def test_report_reads_non_finite_records_as_a_labelled_cell(tmp_path, data, capsys):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 0
+    assert main(tiny_run_argv(data, runs)) == 0
     _set_step_200_eval(runs, return_mean="inf", score_mean="inf", returns=["inf"])
     assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
     out = capsys.readouterr().out
@@ -123,8 +108,8 @@ def test_report_reads_non_finite_records_as_a_labelled_cell(tmp_path, data, caps
 
 def test_duplicate_or_out_of_order_evaluations_are_damage(tmp_path, data, capsys):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 0
-    m = _folder(runs) / "metrics.jsonl"
+    assert main(tiny_run_argv(data, runs)) == 0
+    m = tiny_run_folder(runs) / "metrics.jsonl"
     lines = m.read_text().splitlines()
     first_eval = next(x for x in lines if '"eval"' in x)
     m.write_text("\n".join(lines + [first_eval] * 5) + "\n")
@@ -132,7 +117,7 @@ def test_duplicate_or_out_of_order_evaluations_are_damage(tmp_path, data, capsys
         read_records(m, strict=True)
     assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
     assert "damaged" in capsys.readouterr().out
-    assert main(_argv(data, runs, 300)) == 2  # and a resume refuses it
+    assert main(tiny_run_argv(data, runs, 300)) == 2  # and a resume refuses it
     assert "a duplicate or out of order" in capsys.readouterr().err
 
 
@@ -146,7 +131,7 @@ def test_duplicate_or_out_of_order_evaluations_are_damage(tmp_path, data, capsys
 ])
 def test_bad_flags_are_one_line_errors_before_any_folder(tmp_path, data, capsys, extra, message):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 100, *extra)) == 2
+    assert main(tiny_run_argv(data, runs, 100, *extra)) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not runs.exists()
@@ -189,7 +174,7 @@ def test_a_folder_recorded_before_a_field_existed_resumes_with_that_fields_old_v
     Gaussian, so such a folder resumes as gaussian and refuses tanh_gaussian."""
     runs = tmp_path / "runs"
     base = ["run", "--algo", "pbrs", "--dataset", str(data), "--eval-every", "100", "--eval-episodes", "1",
-            "--log-every", "50", "--runs-dir", str(runs), "--no-progress", "--preset", "smoke", *TINY]
+            "--log-every", "50", "--runs-dir", str(runs), "--no-progress", "--preset", "smoke", *TINY_RUN]
     assert main([*base, "--steps", "100"]) == 0
     cfg_path = runs / "hopper_tiny-v2" / "pbrs" / "seed0" / "config.json"
     cfg = json.loads(cfg_path.read_text())
@@ -220,7 +205,7 @@ def test_a_full_disk_is_one_line_and_leaves_no_partial_file(tmp_path, data, monk
     with pytest.raises(OSError):
         fsutil.atomic_write_text(target, "new")
     assert target.read_text() == "old" and not (tmp_path / "x.json.tmp").exists()
-    assert main(_argv(data, tmp_path / "runs")) == 2
+    assert main(tiny_run_argv(data, tmp_path / "runs")) == 2
     err = capsys.readouterr().err
     assert "No space left on device; nothing was left half-written" in err and "Traceback" not in err
     assert not list((tmp_path / "runs").rglob("*.tmp"))
@@ -274,14 +259,14 @@ def test_a_damaged_packed_replay_names_the_file(tmp_path, damage):
 
 
 def test_a_layer_too_wide_to_allocate_is_refused_before_any_folder(tmp_path, data, capsys):
-    assert main(_argv(data, tmp_path / "runs", 100, "--set", "hidden=[200000,200000]")) == 2
+    assert main(tiny_run_argv(data, tmp_path / "runs", 100, "--set", "hidden=[200000,200000]")) == 2
     assert "at most 16,384" in capsys.readouterr().err and not (tmp_path / "runs").exists()
 
 
 def test_a_d4rl_named_file_run_on_another_env_version_is_refused(tmp_path, capsys):
     path = write_h5(tmp_path / "hopper_medium_replay-v2.hdf5", synthetic_arrays(n=400))
     argv = ["run", "--algo", "bc", "--dataset", str(path), "--runs-dir", str(tmp_path / "runs"), "--no-progress",
-            "--steps", "100", "--eval-every", "100", "--eval-episodes", "1", *TINY]
+            "--steps", "100", "--eval-every", "100", "--eval-episodes", "1", *TINY_RUN]
     assert main([*argv, "--env", "Hopper-v5"]) == 2
     err = capsys.readouterr().err
     assert "named as registry task hopper-medium-replay-v2, whose env is Hopper-v4" in err
@@ -295,7 +280,7 @@ def test_a_minari_dataset_recorded_on_v5_is_not_evaluated_on_v4(tmp_path, monkey
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
     write_minari(root, "mujoco/hopper/medium-v0", synthetic_arrays(n=400), env_id="Hopper-v5")
     argv = ["run", "--algo", "bc", "--dataset", "mujoco/hopper/medium-v0", "--runs-dir", str(tmp_path / "runs"),
-            "--no-progress", "--steps", "100", "--eval-every", "100", "--eval-episodes", "1", *TINY]
+            "--no-progress", "--steps", "100", "--eval-every", "100", "--eval-episodes", "1", *TINY_RUN]
     assert main([*argv, "--env", "Hopper-v4"]) == 2
     assert "recorded on Hopper-v5" in capsys.readouterr().err and not (tmp_path / "runs").exists()
 
@@ -322,27 +307,27 @@ def _read_only(monkeypatch, under: str = ""):
 @pytest.mark.parametrize("extra", [[], STACK], ids=["alone", "seed-stack"])
 def test_a_finished_run_on_a_read_only_folder_is_read_not_refused(tmp_path, data, monkeypatch, capsys, extra):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200, *extra)) == 0
-    before = [_files(_folder(runs, k)) for k in (0, 1) if _folder(runs, k).exists()]
+    assert main(tiny_run_argv(data, runs, 200, *extra)) == 0
+    before = [folder_files(tiny_run_folder(runs, k)) for k in (0, 1) if tiny_run_folder(runs, k).exists()]
     _read_only(monkeypatch)
     capsys.readouterr()
-    assert main(_argv(data, runs, 200, *extra)) == 0  # finished: reported from its records
+    assert main(tiny_run_argv(data, runs, 200, *extra)) == 0  # finished: reported from its records
     assert "td3bc" in capsys.readouterr().out
-    assert main(_argv(data, runs, 300, *extra)) == 2  # unfinished: it would have to write, and says so in one line
+    assert main(tiny_run_argv(data, runs, 300, *extra)) == 2  # unfinished: it would have to write, and says so in one line
     err = capsys.readouterr().err
     assert "Read-only file system" in err and ".lock" in err and "Traceback" not in err
-    assert [_files(_folder(runs, k)) for k in (0, 1) if _folder(runs, k).exists()] == before
+    assert [folder_files(tiny_run_folder(runs, k)) for k in (0, 1) if tiny_run_folder(runs, k).exists()] == before
 
 
 def test_a_seed_stack_reads_its_finished_read_only_seed_and_trains_the_others(tmp_path, data, monkeypatch):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 0  # seed 0 finished
-    before = _files(_folder(runs, 0))
-    _read_only(monkeypatch, under=str(_folder(runs, 0)))  # only seed 0's folder is on a read-only file system
-    assert main(_argv(data, runs, 200, *STACK)) == 0
-    assert _files(_folder(runs, 0)) == before  # read, not written
-    cfg = json.loads((_folder(runs, 1) / "config.json").read_text())
-    evals = [json.loads(x) for x in (_folder(runs, 1) / "metrics.jsonl").read_text().splitlines()]
+    assert main(tiny_run_argv(data, runs)) == 0  # seed 0 finished
+    before = folder_files(tiny_run_folder(runs, 0))
+    _read_only(monkeypatch, under=str(tiny_run_folder(runs, 0)))  # only seed 0's folder is on a read-only file system
+    assert main(tiny_run_argv(data, runs, 200, *STACK)) == 0
+    assert folder_files(tiny_run_folder(runs, 0)) == before  # read, not written
+    cfg = json.loads((tiny_run_folder(runs, 1) / "config.json").read_text())
+    evals = [json.loads(x) for x in (tiny_run_folder(runs, 1) / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in evals if r["type"] == "eval"] == [100, 200]  # seed 1 trained to the end
     assert cfg["seed_stack"] == [1]  # the stack trained seed 1 alone
 
@@ -351,7 +336,7 @@ def test_a_sweep_over_a_dataset_whose_name_cannot_be_a_folder_spawns_nothing(tmp
     bad = write_h5(tmp_path / "hopper_café-v2.hdf5", synthetic_arrays(n=400))
     runs = tmp_path / "runs"
     assert main(["sweep", "--algo", "td3bc", "--dataset", str(bad), "--env", "Hopper-v4", "--steps", "100",
-                 "--runs-dir", str(runs), "--no-progress", "--no-report", *TINY]) == 2
+                 "--runs-dir", str(runs), "--no-progress", "--no-report", *TINY_RUN]) == 2
     err = capsys.readouterr().err
     assert "the dataset's name 'hopper_café-v2'" in err and "--task NAME" in err
     assert not runs.exists()
@@ -373,9 +358,9 @@ def test_a_ray_address_is_checked_before_ray_retries_it(address, message):
 @pytest.mark.parametrize("value", ["inf", None])
 def test_a_run_whose_last_evaluation_is_not_finite_resumes_without_a_traceback(tmp_path, data, value, capsys):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs)) == 0
+    assert main(tiny_run_argv(data, runs)) == 0
     _set_step_200_eval(runs, return_mean=value, score_mean=value)
-    for argv in (_argv(data, runs), _argv(data, runs, 300)):
+    for argv in (tiny_run_argv(data, runs), tiny_run_argv(data, runs, 300)):
         capsys.readouterr()
         assert main([a for a in argv if a != "--no-progress"]) in (0, 3)
         assert "Traceback" not in capsys.readouterr().err
@@ -390,15 +375,15 @@ def test_networks_too_large_for_memory_are_one_line_and_leave_no_folder(tmp_path
 
     monkeypatch.setattr(runner, "training_data", refuse)
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200, *extra)) == 2
+    assert main(tiny_run_argv(data, runs, 200, *extra)) == 2
     err = capsys.readouterr().err
     assert "not enough memory" in err and "Traceback" not in err
-    assert not _folder(runs).exists() and not _folder(runs, 1).exists()
+    assert not tiny_run_folder(runs).exists() and not tiny_run_folder(runs, 1).exists()
 
 
 def test_layers_whose_weights_exceed_one_widest_pair_are_refused_before_any_folder(tmp_path, data, capsys):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 100, "--set", "hidden=[16384,16384,16384]")) == 2
+    assert main(tiny_run_argv(data, runs, 100, "--set", "hidden=[16384,16384,16384]")) == 2
     assert "536,870,912" in capsys.readouterr().err and not runs.exists()
 
 
@@ -444,7 +429,7 @@ def test_a_run_recorded_before_a_field_existed_resumes_and_evaluates(tmp_path, d
     from offline_rl_bench.runfolder import MUST_MATCH
 
     runs = tmp_path / "runs"
-    argv = [a if a != "td3bc" else "pbrs" for a in _argv(data, runs)] + ["--set", "pretrain_steps=20"]
+    argv = [a if a != "td3bc" else "pbrs" for a in tiny_run_argv(data, runs)] + ["--set", "pretrain_steps=20"]
     assert main(argv) == 0
     folder = runs / "hopper_tiny-v2" / "pbrs" / "seed0"
     cfg = json.loads((folder / "config.json").read_text())

@@ -13,27 +13,12 @@ from offline_rl_bench.cli import main
 from offline_rl_bench.records import DamagedRecords, read_records
 from offline_rl_bench.report.runs import load_runs
 from offline_rl_bench.report.table import build_table, to_markdown
-from tests.conftest import synthetic_arrays, write_h5
-
-TINY = ["--set", "hidden=[16,16]", "--set", "batch_size=32"]
+from tests.conftest import TINY_RUN, folder_files, synthetic_arrays, tiny_run_argv, tiny_run_folder, write_h5
 
 
 @pytest.fixture
 def data(tmp_path):
     return write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
-
-
-def _argv(data, runs, steps=200, *extra):
-    return ["run", "--algo", "td3bc", "--dataset", str(data), "--steps", str(steps), "--eval-every", "100",
-            "--eval-episodes", "1", "--log-every", "50", "--runs-dir", str(runs), "--no-progress", *TINY, *extra]
-
-
-def _folder(runs, seed=0):
-    return runs / "hopper_tiny-v2" / "td3bc" / f"seed{seed}"
-
-
-def _files(folder):
-    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file() and p.name != ".lock"}
 
 
 def _rewrite_eval(folder, change):
@@ -49,32 +34,32 @@ def _rewrite_eval(folder, change):
 @pytest.mark.parametrize("value", ["100", None, [100]])
 def test_an_evaluation_step_of_the_wrong_type_is_damage_everywhere(tmp_path, data, capsys, value):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200)) == 0
-    f = _folder(runs)
+    assert main(tiny_run_argv(data, runs, 200)) == 0
+    f = tiny_run_folder(runs)
     line = _rewrite_eval(f, lambda r: r.update(step=value))
     with pytest.raises(DamagedRecords, match=f"line {line} has step"):
         read_records(f / "metrics.jsonl", strict=True)
     (run,) = load_runs([runs])
     assert run.status == "damaged" and f"line {line}" in run.damage
     capsys.readouterr()
-    before = _files(f)
-    assert main(_argv(data, runs, 300)) == 2  # resume refuses, naming the file and line
+    before = folder_files(f)
+    assert main(tiny_run_argv(data, runs, 300)) == 2  # resume refuses, naming the file and line
     err = capsys.readouterr().err
     assert f"metrics.jsonl: line {line} has step" in err and "Traceback" not in err
-    assert _files(f) == before
+    assert folder_files(f) == before
     assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) in (0, 1)
     assert "Traceback" not in capsys.readouterr().err
 
 
 def test_bytes_that_are_not_utf8_are_damage_not_a_traceback(tmp_path, data, capsys):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200)) == 0
-    f = _folder(runs)
+    assert main(tiny_run_argv(data, runs, 200)) == 0
+    f = tiny_run_folder(runs)
     raw = (f / "metrics.jsonl").read_bytes().split(b"\n")
     raw[1] = raw[1][:10] + b"\xff\xfe" + raw[1][10:]
     (f / "metrics.jsonl").write_bytes(b"\n".join(raw))
     capsys.readouterr()
-    assert main(_argv(data, runs, 300)) == 2
+    assert main(tiny_run_argv(data, runs, 300)) == 2
     err = capsys.readouterr().err
     assert "line 2 is not UTF-8 text" in err and "Traceback" not in err
     (run,) = load_runs([runs])
@@ -83,8 +68,8 @@ def test_bytes_that_are_not_utf8_are_damage_not_a_traceback(tmp_path, data, caps
 
 def test_a_non_finite_score_beside_a_finite_return_is_never_a_result(tmp_path, data):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200)) == 0
-    f = _folder(runs)
+    assert main(tiny_run_argv(data, runs, 200)) == 0
+    f = tiny_run_folder(runs)
     _rewrite_eval(f, lambda r: r.update(score_mean="inf"))
     (run,) = load_runs([runs])
     assert run.status == "damaged" and "score_mean 'inf'" in run.damage
@@ -94,12 +79,12 @@ def test_a_non_finite_score_beside_a_finite_return_is_never_a_result(tmp_path, d
 
 def test_export_writes_only_outside_the_runs_and_names_what_it_leaves_out(tmp_path, data, capsys):
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200)) == 0
-    assert main(_argv(data, runs, 200, "--seeds", "1")) == 0
-    f0, f1 = _folder(runs, 0), _folder(runs, 1)
-    before = _files(f0)
+    assert main(tiny_run_argv(data, runs, 200)) == 0
+    assert main(tiny_run_argv(data, runs, 200, "--seeds", "1")) == 0
+    f0, f1 = tiny_run_folder(runs, 0), tiny_run_folder(runs, 1)
+    before = folder_files(f0)
     assert main(["export", str(runs), "--out", str(f0 / "metrics.jsonl"), "--format", "csv"]) == 2
-    assert "inside the run folder" in capsys.readouterr().err and _files(f0) == before
+    assert "inside the run folder" in capsys.readouterr().err and folder_files(f0) == before
     assert main(["export", str(runs), "--out", str(f0 / "x.csv")]) == 2
     capsys.readouterr()
     _rewrite_eval(f1, lambda r: r.update(step="x"))
@@ -121,19 +106,19 @@ def test_a_checkpoint_damaged_inside_its_container_is_refused(tmp_path, data, ca
     """4,096 bytes of NUL over the middle of checkpoint.pt: torch still reads it (the Adam state
     changed), so only its recorded sha256 tells; resume and eval refuse it, and say what to do."""
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 200)) == 0
-    f = _folder(runs)
+    assert main(tiny_run_argv(data, runs, 200)) == 0
+    f = tiny_run_folder(runs)
     ck = f / "checkpoint.pt"
     raw = bytearray(ck.read_bytes())
     mid = len(raw) // 2
     raw[mid:mid + 4096] = bytes(4096)
     ck.write_bytes(bytes(raw))
     capsys.readouterr()
-    before = _files(f)
-    assert main(_argv(data, runs, 300)) == 2
+    before = folder_files(f)
+    assert main(tiny_run_argv(data, runs, 300)) == 2
     err = capsys.readouterr().err
     assert "checkpoint.pt: its bytes" in err and "--restart" in err and "checkpoint.json" in err
-    assert _files(f) == before
+    assert folder_files(f) == before
     assert main(["eval", str(f), "--from", "checkpoint"]) == 2
     assert "its bytes" in capsys.readouterr().err
     assert main(["eval", str(f), "--from", "policy", "--json"]) == 0  # the kept policy is checked on its own
@@ -145,7 +130,7 @@ def test_eval_of_a_dataset_run_named_like_a_d4rl_task(tmp_path, capsys, monkeypa
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "no-d4rl-here"))
     data = write_h5(tmp_path / "hopper_medium_replay-v2.hdf5", synthetic_arrays(n=400))
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 100)) == 0
+    assert main(tiny_run_argv(data, runs, 100)) == 0
     (folder,) = [p.parent for p in runs.rglob("config.json")]
     capsys.readouterr()
     assert main(["eval", str(folder), "--json"]) == 0
@@ -195,7 +180,7 @@ def test_a_dataset_is_one_file(tmp_path, capsys, case, message):
 
     path = _linked_file(tmp_path, f"hopper_{case}-v2.hdf5", make)
     runs = tmp_path / "runs"
-    assert main(_argv(path, runs, 100)) == 2
+    assert main(tiny_run_argv(path, runs, 100)) == 2
     err = capsys.readouterr().err
     assert message in err and "'observations'" in err and "Traceback" not in err
     assert not runs.exists() or not any(runs.rglob("metrics.jsonl"))
@@ -229,7 +214,7 @@ def test_ray_sweep_from_the_command_line_starts_its_own_cluster(tmp_path):
     env.pop("RAY_ADDRESS")
     argv = [sys.executable, "-m", "offline_rl_bench.cli", "sweep", "--algo", "bc", "--dataset", str(data), "--seeds",
             "0", "--steps", "40", "--eval-every", "20", "--eval-episodes", "1", "--runs-dir", str(tmp_path / "runs"),
-            "--no-progress", "--no-report", "--executor", "ray", *TINY]
+            "--no-progress", "--no-report", "--executor", "ray", *TINY_RUN]
     p = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "ray executor" in " ".join(p.stderr.split())
@@ -255,7 +240,7 @@ def test_a_write_the_os_refuses_names_its_file_and_releases_the_lock(tmp_path, l
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of killing
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    p = subprocess.run([sys.executable, "-m", "offline_rl_bench.cli", *_argv(data, runs, 300)], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "offline_rl_bench.cli", *tiny_run_argv(data, runs, 300)], capture_output=True,
                        text=True, timeout=300, preexec_fn=cap, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert p.returncode == 2, p.stderr[-2000:]
     assert "Traceback" not in p.stderr
@@ -268,11 +253,11 @@ def test_restart_twice_in_one_second_keeps_both_backups(tmp_path, data, monkeypa
     import time
 
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 100)) == 0
+    assert main(tiny_run_argv(data, runs, 100)) == 0
     monkeypatch.setattr(time, "strftime", lambda fmt, *a: "20261224-120000")  # the same second, twice
-    assert main(_argv(data, runs, 100, "--restart")) == 0
-    assert main(_argv(data, runs, 100, "--restart")) == 0
-    names = sorted(p.name for p in _folder(runs).parent.iterdir())
+    assert main(tiny_run_argv(data, runs, 100, "--restart")) == 0
+    assert main(tiny_run_argv(data, runs, 100, "--restart")) == 0
+    names = sorted(p.name for p in tiny_run_folder(runs).parent.iterdir())
     assert names == ["seed0", "seed0.old-20261224-120000", "seed0.old-20261224-120000-2"]
 
 
@@ -288,7 +273,7 @@ def test_a_huge_grid_is_refused_at_once(tmp_path, data, capsys):
 
 
 def test_a_pretraining_phase_for_an_algorithm_without_one_is_refused(tmp_path, data, capsys):
-    argv = [a if a != "td3bc" else "cql" for a in _argv(data, tmp_path / "runs", 100)] + ["--set", "pretrain_steps=30"]
+    argv = [a if a != "td3bc" else "cql" for a in tiny_run_argv(data, tmp_path / "runs", 100)] + ["--set", "pretrain_steps=30"]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "cql: pretrain_steps = 30, but cql has no pretraining phase" in err and "Traceback" not in err
@@ -299,7 +284,7 @@ def test_a_custom_file_named_like_a_d4rl_task_is_not_taken_for_it(tmp_path, caps
     task, and the report put the published columns beside a 600-step run on it."""
     data = write_h5(tmp_path / "hopper_medium_replay-v2.hdf5", synthetic_arrays(n=6000))
     runs = tmp_path / "runs"
-    assert main(_argv(data, runs, 100)) == 0
+    assert main(tiny_run_argv(data, runs, 100)) == 0
     (cfg_path,) = runs.rglob("config.json")
     cfg = json.loads(cfg_path.read_text())
     assert cfg["task"] == "hopper_medium_replay-v2" and "custom dataset" in cfg["dataset"]["task_from"]
@@ -307,5 +292,5 @@ def test_a_custom_file_named_like_a_d4rl_task_is_not_taken_for_it(tmp_path, caps
     md = (tmp_path / "rep" / "table.md").read_text()
     assert "reported" not in md.split("\n")[0]  # no published column beside it
     capsys.readouterr()
-    assert main([*_argv(data, tmp_path / "r2", 100), "--task", "hopper-medium-replay-v2"]) == 2
+    assert main([*tiny_run_argv(data, tmp_path / "r2", 100), "--task", "hopper-medium-replay-v2"]) == 2
     assert "is not D4RL's file" in capsys.readouterr().err

@@ -10,18 +10,14 @@ import pytest
 from offline_rl_bench.cli import main
 from offline_rl_bench.errors import RunError
 from offline_rl_bench.policyfile import load_policy
-from tests.conftest import synthetic_arrays, write_h5
+from tests.conftest import copy_run, finished_tiny_run, synthetic_arrays, tiny_run_argv, write_h5
 
 TINY = ["--set", "hidden=[32,32]", "--set", "batch_size=32"]
 
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("round4")
-    data = write_h5(tmp / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
-    assert main(["run", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
-                 "--eval-episodes", "2", "--runs-dir", str(tmp / "runs"), "--no-progress", *TINY]) == 0
-    return next((tmp / "runs").glob("*/td3bc/seed0"))
+    return finished_tiny_run(tmp_path_factory.mktemp("round4"))
 
 
 def _rewrite_policy(src, dst, meta=None, extra_member=None):
@@ -101,18 +97,12 @@ def test_the_tuning_figure_uses_the_final_policys_kept_evaluation_only(tmp_path)
     assert list(recorded_final_scores(r)) == [5.0] * 20
 
 
-def _copy(run, tmp_path, name="copy"):
-    import shutil
-
-    dst = tmp_path / name / run.relative_to(run.parents[2])
-    shutil.copytree(run, dst)
-    return dst
 
 
 @pytest.mark.parametrize("key, value", [("seed", "zero"), ("eval_episodes", None), ("env_id", 5),
                                         ("hparams", [1]), ("own_reference_returns", [1.0])])
 def test_a_config_json_with_a_wrong_type_is_damage_everywhere(finished_run, tmp_path, capsys, key, value):
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     cfg = json.loads((run / "config.json").read_text())
     (run / "config.json").write_text(json.dumps({**cfg, key: value}))
     assert main(["eval", str(run)]) == 2
@@ -128,7 +118,7 @@ def test_a_checkpoint_whose_step_is_not_a_count_is_refused_by_eval_and_resume(fi
 
     from offline_rl_bench.runfolder import RunFolder
 
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     cfg = json.loads((run / "config.json").read_text())
     ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
     folder = RunFolder(run, cfg, 0)
@@ -138,7 +128,7 @@ def test_a_checkpoint_whose_step_is_not_a_count_is_refused_by_eval_and_resume(fi
 
 
 def test_a_changed_transforms_json_is_refused_on_the_checkpoint_path_too(finished_run, tmp_path, capsys):
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     t = json.loads((run / "transforms.json").read_text())
     t["state_normalizer"]["mean"] = [x + 1.0 for x in t["state_normalizer"]["mean"]]
     (run / "transforms.json").write_text(json.dumps(t))
@@ -153,7 +143,7 @@ def test_eval_refuses_an_evaluation_seed_gymnasium_cannot_take(finished_run, cap
 
 
 def test_eval_of_several_folders_evaluates_the_good_ones_and_names_the_bad(finished_run, tmp_path, capsys):
-    bad = _copy(finished_run, tmp_path)
+    bad = copy_run(finished_run, tmp_path)
     (bad / "checkpoint.pt").write_bytes(b"damaged")
     assert main(["eval", str(bad), str(finished_run), "--episodes", "1", "--json"]) == 1
     out = capsys.readouterr()
@@ -178,8 +168,8 @@ def test_another_seeds_records_are_not_resumed(tmp_path, capsys):
 
 
 def test_export_never_writes_into_a_run_folder_it_was_not_given(finished_run, tmp_path, capsys):
-    other = _copy(finished_run, tmp_path, "other")
-    mine = _copy(finished_run, tmp_path, "mine")
+    other = copy_run(finished_run, tmp_path, "other")
+    mine = copy_run(finished_run, tmp_path, "mine")
     target = other / "evals" / "all.csv"
     target.parent.mkdir()
     assert main(["export", str(mine.parents[2]), "--out", str(target)]) == 2
@@ -242,7 +232,7 @@ def test_a_dataset_kept_elsewhere_or_a_group_is_named(tmp_path, capsys, case, me
     through a soft link, was 'truncated or corrupt'."""
     import h5py
 
-    from tests.test_reliability_round3 import _argv, _linked_file
+    from tests.test_reliability_round3 import _linked_file
 
     def make(f, arrays):
         obs = arrays["observations"]
@@ -257,7 +247,7 @@ def test_a_dataset_kept_elsewhere_or_a_group_is_named(tmp_path, capsys, case, me
             f["observations/x"] = obs
 
     path = _linked_file(tmp_path, f"hopper_{case}-v2.hdf5", make)
-    assert main(_argv(path, tmp_path / "runs", 100)) == 2
+    assert main(tiny_run_argv(path, tmp_path / "runs", 100)) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err, err
 
@@ -289,7 +279,7 @@ def test_a_sweep_never_writes_over_a_committed_report_named_by_report_out(tmp_pa
 
 
 def test_report_reproduce_and_video_never_write_into_run_folders_or_through_links(finished_run, tmp_path, capsys):
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     runs = run.parents[2]
     before = (run / "metrics.jsonl").read_bytes()
     lnk = tmp_path / "lnk"
@@ -330,7 +320,7 @@ def test_a_policy_with_nan_weights_or_a_forged_step_or_size_is_not_evaluated(fin
     from offline_rl_bench.policyfile import weights_digest
     from offline_rl_bench.runfolder import RunFolder
 
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     meta, arrays = load_policy(run / "policy.npz")
     nan = {k: np.full_like(a, np.nan) if a.dtype.kind == "f" else a for k, a in arrays.items()}
     for changed, message in ((nan, "its weights are not finite"),):
@@ -374,7 +364,7 @@ def test_records_that_contradict_themselves_or_their_config_are_damage_in_report
     from offline_rl_bench.records import dumps, read_records
     from offline_rl_bench.report.runs import load_runs
 
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     recs = read_records(run / "metrics.jsonl")
     change(recs)
     (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
@@ -385,7 +375,7 @@ def test_records_that_contradict_themselves_or_their_config_are_damage_in_report
 def test_records_cut_back_behind_the_checkpoint_are_damage_in_reports(finished_run, tmp_path):
     from offline_rl_bench.report.runs import load_runs
 
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     (run / "metrics.jsonl").write_text("")
     [r] = load_runs([run.parents[2]])
     assert "no evaluation at step 200, where checkpoint.json says" in r.damage
@@ -394,7 +384,7 @@ def test_records_cut_back_behind_the_checkpoint_are_damage_in_reports(finished_r
 def test_a_config_whose_algo_or_task_was_edited_is_damage(finished_run, tmp_path):
     from offline_rl_bench.report.runs import load_runs
 
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     cfg = json.loads((run / "config.json").read_text())
     (run / "config.json").write_text(json.dumps({**cfg, "task": "hopper-medium-v2"}))
     [r] = load_runs([run.parents[2]])
@@ -402,7 +392,7 @@ def test_a_config_whose_algo_or_task_was_edited_is_damage(finished_run, tmp_path
 
 
 def test_eval_record_never_replaces_another_evaluation(finished_run, tmp_path, capsys):
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     assert main(["eval", str(run), "--episodes", "1", "--seed", "7", "--record"]) == 0
     [kept] = (run / "evals").iterdir()
     assert main(["eval", str(run), "--episodes", "1", "--seed", "7", "--record"]) == 0  # the same again: fine
@@ -426,7 +416,7 @@ def test_a_dataset_whose_env_attribute_is_not_a_string_is_named(tmp_path, capsys
 
 
 def test_a_checkpoint_that_is_a_directory_is_named_so(finished_run, tmp_path, capsys):
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     (run / "checkpoint.pt").unlink()
     (run / "checkpoint.pt").mkdir()
     assert main(["eval", str(run), "--from", "checkpoint"]) == 2
@@ -451,7 +441,7 @@ def test_reproduce_capped_off_a_logging_step_is_still_identical(tmp_path, capsys
 def test_report_and_video_refuse_a_folder_with_hard_links_into_a_run(finished_run, tmp_path, capsys):
     import os
 
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     before = (run / "config.json").read_bytes()
     out = tmp_path / "out"
     out.mkdir()
@@ -463,7 +453,7 @@ def test_report_and_video_refuse_a_folder_with_hard_links_into_a_run(finished_ru
 
 
 def test_eval_record_refuses_an_evals_folder_that_links_elsewhere(finished_run, tmp_path, capsys):
-    run, other = _copy(finished_run, tmp_path, "a"), _copy(finished_run, tmp_path, "b")
+    run, other = copy_run(finished_run, tmp_path, "a"), copy_run(finished_run, tmp_path, "b")
     (other / "evals").mkdir()
     (run / "evals").symlink_to(other / "evals")
     assert main(["eval", str(run), "--episodes", "1", "--record"]) == 2
@@ -474,7 +464,7 @@ def test_eval_record_refuses_an_evals_folder_that_links_elsewhere(finished_run, 
 def test_reproduce_refuses_a_cap_off_the_evaluations_and_an_out_with_runs_already(finished_run, tmp_path, capsys):
     import shutil
 
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     runs = run.parents[2]
     for steps in ("50", "150"):
         assert main(["reproduce", str(runs), "--steps", steps, "--out", str(tmp_path / f"r{steps}")]) == 2
@@ -489,7 +479,7 @@ def test_a_score_that_is_not_its_returns_d4rl_score_is_damage(finished_run, tmp_
     from offline_rl_bench.records import dumps, read_records
     from offline_rl_bench.report.runs import load_runs
 
-    run = _copy(finished_run, tmp_path)
+    run = copy_run(finished_run, tmp_path)
     recs = read_records(run / "metrics.jsonl")
     next(r for r in recs if r["type"] == "eval")["score_mean"] = 99.0
     (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))

@@ -12,7 +12,7 @@ import numpy as np
 from offline_rl_bench.core.config import load_presets
 from offline_rl_bench.errors import BenchError
 from offline_rl_bench.eval.scores import FINAL_EVALS
-from offline_rl_bench.records import config_problem, foreign_records, read_records, records_config_problem
+from offline_rl_bench.records import config_problem, read_records, run_records_problem
 
 #: The paper's protocol: a cell with fewer steps is marked.
 PAPER_STEPS = 1_000_000
@@ -170,7 +170,7 @@ def _load_one(folder: Path) -> RunData:
         recs = read_records(folder / "metrics.jsonl", strict=True)
     except ValueError as e:
         return damaged(str(e).replace(str(folder / "metrics.jsonl"), "metrics.jsonl"))
-    foreign = foreign_records(recs, cfg) or records_config_problem(recs, cfg)
+    foreign = run_records_problem(recs, cfg)
     if foreign:
         return damaged(f"metrics.jsonl: {foreign}")
     try:  # records cut back (or deleted) behind a checkpoint that was written after an evaluation
