@@ -8,10 +8,15 @@ learning_curves.png``. The files are the ones git tracks (the committed reports)
 checkpoints and kept policies, which no page links; outside a git checkout, those on disk.
 Markdown files among them (table.md, vs_cql.md) are copied as they are, not rendered as pages.
 ``tests/test_docs.py`` checks the docs' links against :func:`report_files`.
+
+In inline code, each word (``--jobs``, ``hopper-medium-replica``, ``hidden=[64,64]``) is kept on
+one line (:func:`on_page_content`): a browser otherwise breaks a line after a hyphen or a comma,
+which shows a flag as "-" and "-jobs" on two lines. Between words, code breaks like a sentence.
 """
 
 from __future__ import annotations
 
+import re
 import subprocess
 from pathlib import Path
 
@@ -56,3 +61,15 @@ def on_files(files, config):
         files.append(cls(rel, src_dir=str(ROOT), dest_dir=config["site_dir"],
                          use_directory_urls=config["use_directory_urls"]))
     return files
+
+
+#: Inline code (a ``<code>`` with no markup inside; code blocks follow ``<pre><span></span>``).
+_INLINE_CODE = re.compile(r"(?<!</span>)<code>([^<]*)</code>")
+_WORD = re.compile(r"\S+")
+
+
+def on_page_content(html, page, config, files):
+    def keep(m):
+        return "<code>" + _WORD.sub(lambda w: f'<span class="nobr">{w.group(0)}</span>', m.group(1)) + "</code>"
+
+    return _INLINE_CODE.sub(keep, html)

@@ -193,7 +193,29 @@ def test_the_site_shows_the_reports_figures():
         text = (DOCS / page).read_text()
         images = re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", text)
         assert images and all(i in published for i in images), (page, images)
+        # each figure opens at full size: at the page's width a ten-curve legend cannot be read
+        assert all(f"]({i})]({i})" in text for i in images), page
         assert need in _links(text)
     assert {"reports/cpu-table1/index.html", "reports/cpu-hopper/runs/hopper-medium-replica/cql/seed0/config.json"} \
         <= published
     assert not any(f.endswith(("checkpoint.pt", "policy.npz")) for f in published)
+
+
+def test_the_sites_commands_fit_its_code_column():
+    # At 1,400 px a code block holds the CLI reference's WIDTH columns whole (measured in headless
+    # Chromium by tests/conformance/docs_fit.py); printed output longer than that wraps
+    # (docs/stylesheets/extra.css), but a command is broken with a backslash, so that its end is
+    # never hidden and the reader sees where each line continues.
+    width = _gen_cli().WIDTH
+    long = []
+    for page in sorted(DOCS.glob("*.md")):
+        lang = None
+        for i, line in enumerate(page.read_text().splitlines(), 1):
+            fence = re.match(r"\s*```(\S*)", line)
+            if fence:
+                lang = None if lang is not None else (fence.group(1) or "text")
+            elif lang in ("bash", "console", "sh", "shell") and len(line) > width:
+                long.append(f"{page.name}:{i} ({len(line)} columns)")
+    assert not long, long
+    css = (DOCS / "stylesheets" / "extra.css").read_text()
+    assert re.search(r"pre > code \{[^}]*white-space: pre-wrap", css)
