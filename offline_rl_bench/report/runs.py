@@ -10,9 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from offline_rl_bench.core.config import load_presets
-from offline_rl_bench.errors import BenchError
+from offline_rl_bench.errors import BenchError, RunError
 from offline_rl_bench.eval.scores import FINAL_EVALS
+from offline_rl_bench.policyfile import FILENAME as POLICY_FILE
+from offline_rl_bench.policyfile import load_policy
 from offline_rl_bench.records import config_problem, read_records, run_records_problem
+from offline_rl_bench.runfolder import RunFolder
 
 #: The paper's protocol: a cell with fewer steps is marked.
 PAPER_STEPS = 1_000_000
@@ -147,6 +150,26 @@ def check_unique(runs: list[RunData]) -> None:
         first[key] = r.path
 
 
+def _policy_problem(folder: Path, cfg: dict, seed: int) -> str | None:
+    """Where the kept policy says config.json is not the one it was trained under, or None: its
+    identity (the digest of the fields a resume must match, hyperparameters included) against the
+    folder's config.json, as ``bench eval`` and a resume check it. A config.json edited after the
+    run (its hparams, its seed) would otherwise put the run under settings it was not trained
+    with. A run with no policy.npz (made before policies were kept) is not checked."""
+    path = folder / POLICY_FILE
+    if not path.exists():
+        return None
+    try:
+        meta, _ = load_policy(path)
+    except RunError as e:
+        return f"{POLICY_FILE}: {str(e).removeprefix(f'{path}: ')}"
+    problem = RunFolder(folder, cfg, seed).identity_problem(meta.get("identity"))
+    if problem:
+        return (f"{POLICY_FILE}: the run's policy {problem}: config.json was edited after the run, or the "
+                f"policy is another run's")
+    return None
+
+
 def _load_one(folder: Path) -> RunData:
     parts = folder.parts
     guess = (parts[-2] if len(parts) > 1 else "?", parts[-3] if len(parts) > 2 else "?")
@@ -185,5 +208,8 @@ def _load_one(folder: Path) -> RunData:
         seed = int(cfg.get("seed", 0))
     except (TypeError, ValueError):
         return damaged(f"config.json: seed {cfg.get('seed')!r} is not an integer")
+    problem = _policy_problem(folder, cfg, seed)
+    if problem:
+        return damaged(problem)
     return RunData(folder, cfg.get("label") or cfg["algo"], cfg["task"], seed, cfg,
                    [r for r in recs if r.get("type") == "eval"], [r for r in recs if r.get("type") == "train"])
