@@ -106,10 +106,13 @@ def load_policy(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
             raise ValueError(f"format {meta.get('format') if isinstance(meta, dict) else meta!r}, not {FORMAT!r}")
     except (KeyError, ValueError) as e:
         raise RunError(f"{path}: not a policy file of this suite ({e})") from None
-    bad = [k for k, a in data.items()
-           if not k.startswith(PREFIX) or not isinstance(a, np.ndarray) or a.dtype.kind not in "fiub"]
+    bad = [k for k, a in data.items() if not k.startswith(PREFIX) or not isinstance(a, np.ndarray)]
     if bad:  # a member that is not an .npy array comes back from np.load as raw bytes
         raise RunError(f"{path}: holds entries a policy does not ({', '.join(bad[:3])})")
+    bad = [f"{k} ({a.dtype.str})" for k, a in data.items() if a.dtype != np.dtype("<f4")]
+    if bad:  # save_policy writes the actor's weights as little-endian float32
+        raise RunError(f"{path}: holds weights that are not little-endian float32, as a policy is written "
+                       f"({', '.join(bad[:3])})")
     problem = meta_problem(meta)
     if problem:
         raise RunError(f"{path}: its __meta__ is damaged ({problem})")

@@ -8,14 +8,19 @@ import math
 from pathlib import Path
 
 from offline_rl_bench.errors import ConfigError
-from offline_rl_bench.eval.scores import final_score, normalized_score
+from offline_rl_bench.eval.scores import final_score, normalize, normalized_score
+
+
+def run_id(task: str, algo: str, label: str | None, seed: int) -> str:
+    """A run's id, ``<task>/<algo or label>/seed<k>``, which is also its folder under the runs dir;
+    a sweep member's label ``pbrs c=0.3`` gives ``pbrs-c0.3``."""
+    folder = label.replace(" ", "-").replace("=", "") if label else algo
+    return f"{task}/{folder}/seed{seed}"
 
 
 def run_folder(runs_dir: str | Path, task: str, algo: str, label: str, seed: int) -> Path:
-    """``<runs_dir>/<task>/<algo or label>/seed<k>``; a sweep member's label ``pbrs c=0.3`` gives
-    the folder ``pbrs-c0.3``."""
-    folder = label.replace(" ", "-").replace("=", "") if label else algo
-    return Path(runs_dir) / task / folder / f"seed{seed}"
+    """``<runs_dir>/<run id>`` (:func:`run_id`)."""
+    return Path(runs_dir) / run_id(task, algo, label, seed)
 
 
 class DamagedRecords(ValueError):
@@ -57,6 +62,8 @@ def record_problem(rec) -> str | None:
     for k in ("step", "update"):
         if not _is_int(rec[k]) or rec[k] < 0:
             return f"has {k} {rec[k]!r}, not a whole number of steps"
+    if rec["update"] < rec["step"]:  # updates count every gradient step: the main ones and any before them
+        return f"has update {rec['update']:,} below its step {rec['step']:,}"
     for k, v in rec.items():  # metrics ("critic/loss") and the evaluation's means are numbers
         if ("/" in k or k.endswith(("_mean", "_std", "_per_s"))) and not _is_number(v):
             return f"has {k} {v!r}, not a number"
@@ -76,6 +83,10 @@ def record_problem(rec) -> str | None:
             mean = math.fsum(rec["returns"]) / len(rec["returns"])
             if abs(mean - rec["return_mean"]) > 1e-6 * max(1.0, abs(mean)):
                 return f"has return_mean {rec['return_mean']!r}, not the mean of its returns ({mean!r})"
+            std = math.sqrt(math.fsum((x - mean) ** 2 for x in rec["returns"]) / len(rec["returns"]))
+            if "return_std" in rec and not (_finite(rec["return_std"])
+                                            and abs(std - rec["return_std"]) <= 1e-6 * max(1.0, std)):
+                return f"has return_std {rec['return_std']!r}, not the std of its returns ({std!r})"
         if _finite(rec.get("return_mean")):
             for k in ("score_mean", "score_own_mean"):
                 if k in rec and rec[k] is not None and not _finite(rec[k]):
@@ -110,8 +121,52 @@ def config_problem(config) -> str | None:
         if v is not None and not (_is_int(v) and v > 0):
             return f"dataset.{k} is {v!r}, not a positive whole number"
     own = config.get("own_reference_returns")
-    if own is not None and not (isinstance(own, list) and len(own) == 2 and all(_finite(x) for x in own)):
-        return f"own_reference_returns is {own!r}, not a pair of finite returns"
+    if own is not None and not (isinstance(own, list) and len(own) == 2 and all(_finite(x) for x in own)
+                                and own[1] != own[0]):
+        return f"own_reference_returns is {own!r}, not a pair of two different finite returns"
+    stretches = config.get("made_by") or []
+    for where, d, kinds in ([("machine", config.get("machine"), _MACHINE_TYPES), ("code", config.get("code"), _CODE_TYPES)]
+                            + [(f"made_by[{i}]", m, None) for i, m in enumerate(stretches)]):
+        if kinds is None:  # one stretch of updates: the machine and code that made it, from which update
+            if not isinstance(d, dict):
+                return f"{where} is {d!r}, not an object"
+            why = (_fields_problem(f"{where}.machine", d.get("machine"), _MACHINE_TYPES)
+                   or _fields_problem(f"{where}.code", d.get("code"), _CODE_TYPES))
+            if why is None and d.get("from_update") is not None and not (_is_int(d["from_update"]) and d["from_update"] >= 0):
+                why = f"{where}.from_update is {d['from_update']!r}, not a whole number"
+        else:
+            why = _fields_problem(where, d, kinds)
+        if why:
+            return why
+    ds = config.get("dataset") or {}
+    for mine, theirs in (("dataset_kind", "kind"), ("dataset_sha256", "sha256")):
+        if config.get(mine) is not None and ds.get(theirs) is not None and config[mine] != ds[theirs]:
+            return f"{mine} is {config[mine]!r}, but dataset.{theirs} is {ds[theirs]!r}"
+    if all(isinstance(config.get(k), str) for k in ("run_id", "task", "algo")) and _is_int(config.get("seed")):
+        want = run_id(config["task"], config["algo"], config.get("label"), config["seed"])
+        if config["run_id"] != want:
+            return (f"run_id is {config['run_id']!r}, not {want!r} (its task, algo or label and seed): "
+                    f"a field was edited")
+    return None
+
+
+#: The fields of a machine record (stack.cpu) and a code record (stack.code_version).
+_MACHINE_TYPES = {"model": (str, None), "arch": (str, None), "flags": (list, None), "torch_capability": (str, None)}
+_CODE_TYPES = {"commit": (str, None), "dirty": (bool, None), "package_version": (str, None),
+               "tree_sha256": (str, None), "dirty_files": (list, None)}
+
+
+def _fields_problem(where: str, d, kinds: dict) -> str | None:
+    if d is None:
+        return None
+    if not isinstance(d, dict):
+        return f"{where} is {d!r}, not an object"
+    for k, allowed in kinds.items():
+        v = d.get(k)
+        if not any(v is None if t is None else isinstance(v, t) for t in allowed):
+            return f"{where}.{k} is {v!r}, not {' or '.join('null' if t is None else t.__name__ for t in allowed)}"
+        if isinstance(v, list) and not all(isinstance(x, str) for x in v):
+            return f"{where}.{k} is {v!r}, not a list of strings"
     return None
 
 
@@ -138,13 +193,25 @@ def records_config_problem(recs: list[dict], config: dict) -> str | None:
             return f"an evaluation at step {r['step']:,}, past the run's {steps:,} steps"
         if _is_int(n) and len(r["returns"]) != n:
             return f"the evaluation at step {r['step']:,} has {len(r['returns'])} episodes, not the run's {n}"
-    env = config.get("env_id")
-    for r in evals:  # the D4RL score is the run's returns normalised with its env's reference returns
-        if isinstance(env, str) and _finite(r.get("score_mean")) and _finite(r["return_mean"]):
-            want = normalized_score(env, [float(r["return_mean"])])
-            if want is not None and abs(float(want[0]) - r["score_mean"]) > 1e-6 * max(1.0, abs(float(want[0]))):
-                return (f"the evaluation at step {r['step']:,} has score_mean {r['score_mean']!r}, not its return's "
-                        f"D4RL score ({float(want[0])!r})")
+    env, own = config.get("env_id"), config.get("own_reference_returns")
+    if not (isinstance(own, list) and len(own) == 2 and all(_finite(x) for x in own) and own[0] != own[1]):
+        own = None  # (config_problem names a malformed pair)
+    for r in evals:  # the scores are the run's returns normalised with its env's (and its own) reference returns
+        if not _finite(r["return_mean"]):
+            continue  # a diverged evaluation: its scores are not finite either
+        for key, what, want in (
+                ("score_mean", "D4RL score", normalized_score(env, [float(r["return_mean"])]) if isinstance(env, str) else None),
+                ("score_own_mean", "score by the run's own references",
+                 normalize([float(r["return_mean"])], *own) if own else None)):
+            if want is None:
+                continue
+            want = float(want[0])
+            if not _finite(r.get(key)):
+                return (f"the evaluation at step {r['step']:,} has {key} {r.get(key)!r} beside a finite return "
+                        f"(its {what} is {want!r})")
+            if abs(want - r[key]) > 1e-6 * max(1.0, abs(want)):
+                return (f"the evaluation at step {r['step']:,} has {key} {r[key]!r}, not its return's {what} "
+                        f"({want!r})")
     if _is_int(every) and every > 0 and evals:
         have = {r["step"] for r in evals}
         missing = sorted(set(range(every, evals[-1]["step"] + 1, every)) - have)
@@ -169,7 +236,12 @@ def read_records(path: Path, strict: bool = False) -> list[dict]:
     otherwise reading stops there."""
     if not path.exists():
         return []
-    raw = path.read_bytes().split(b"\n")
+    try:
+        raw = path.read_bytes().split(b"\n")
+    except OSError as e:  # a directory in its place, unreadable
+        if strict:
+            raise DamagedRecords(f"{path}: cannot be read ({e.strerror or e})") from None
+        return []
     out = []
     last_eval = None
     for i, data in enumerate(raw):

@@ -228,6 +228,19 @@ class RunFolder:
         run's, refuse the resume."""
         return self.checked_records(", so the run is not resumed")
 
+    def records_behind_checkpoint(self, recs: list[dict]) -> str | None:
+        """Records cut back (or deleted) behind a checkpoint that was written after an evaluation
+        (checkpoint.json names its step), in words; or None."""
+        try:
+            ckpt_step = json.loads(self.digest_path.read_text()).get("main_step")
+        except (OSError, ValueError, AttributeError):
+            ckpt_step = None
+        if isinstance(ckpt_step, int) and ckpt_step > 0 and not any(
+                r["type"] == "eval" and r["step"] == ckpt_step for r in recs):
+            return (f"no evaluation at step {ckpt_step:,}, where checkpoint.json says the run's checkpoint was "
+                    f"written after one: records are missing")
+        return None
+
     def checked_records(self, so: str = "") -> list[dict]:
         """The run's records, read strictly and checked against its config.json
         (:func:`~offline_rl_bench.records.run_records_problem`, its steps aside: a finished run
@@ -238,7 +251,7 @@ class RunFolder:
         except DamagedRecords as e:
             raise RunError(f"{e}. The records cannot be trusted{so}. Use --restart to move the folder aside and "
                            f"start again.") from None
-        problem = run_records_problem(recs, {**self.config, "steps": None})
+        problem = run_records_problem(recs, {**self.config, "steps": None}) or self.records_behind_checkpoint(recs)
         if problem:
             raise RunError(f"{self.metrics_path}: {problem}{so}. Use --restart to move the folder aside and start "
                            f"again.")
@@ -332,8 +345,9 @@ class FolderLock:
     when the holder exits, however it exits, so a stale lock from a dead process never blocks.
     A second writer gets a RunError naming the folder and the holder's pid."""
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, what: str = "run folder"):
         self.path = Path(folder) / ".lock"
+        self.what = what
         self.f = None
 
     def __enter__(self):
@@ -346,7 +360,7 @@ class FolderLock:
                 self.f.seek(0)
                 holder = self.f.read().strip() or "unknown"
                 self.f.close()
-                raise FolderLocked(f"{self.path.parent}: another process (pid {holder}) is writing this run folder; "
+                raise FolderLocked(f"{self.path.parent}: another process (pid {holder}) is writing this {self.what}; "
                                    f"nothing was changed. Wait for it to finish, or stop it.") from None
             try:  # the folder may have been moved aside (--restart) between open and lock: lock the new one
                 same = os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino

@@ -58,6 +58,7 @@ from offline_rl_bench.records import (
     folder_result,
     read_records,
     run_folder,
+    run_id,
 )
 from offline_rl_bench.runfolder import FolderLock, RecordLog, RunFolder, move_aside
 
@@ -188,7 +189,7 @@ class Run:
             "compile_detail": compile_mode(self.Algo) if spec.compile else None,
             # float32 denormals read and written as zero during the gradient updates (updates_flushing_denormals)
             "flush_denormals": flushes_denormals(self.device),
-            "run_id": f"{spec.task}/{spec.label.replace(' ', '-').replace('=', '') if spec.label else spec.algo}/seed{spec.seed}",
+            "run_id": run_id(spec.task, spec.algo, spec.label, spec.seed),
             "loggers": list(spec.loggers),
             "hparams": dataclasses.asdict(self.cfg),
             "hparam_sources": self.sources,
@@ -820,7 +821,8 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
                   own_refs=tuple(own) if own else None, frames=frames)
     recorded = evals.get(step)
     same_protocol = seed is None and n == int(config["eval_episodes"])
-    return {"run": config["run_id"], "step": step, "source": source, "episodes": n, "eval_seed": first, **ev,
+    return {"run": config["run_id"], "run_uid": config.get("run_uid"), "step": step, "source": source, "episodes": n,
+            "eval_seed": first, **ev,
             "recorded_return_mean": recorded["return_mean"] if recorded else None,
             "matches_record": (recorded["returns"] == ev["returns"]) if recorded and same_protocol else None}
 
@@ -856,11 +858,17 @@ def record_evaluation(run: Path, result: dict) -> Path:
         if not same:
             raise RunError(f"{out}: holds another evaluation (other episodes, or damaged) than this one; it is not "
                            f"replaced. Move it aside to keep this one")
-    try:
-        out.parent.mkdir(exist_ok=True)
-        atomic_write_text(out, dumps(rec) + "\n")
-    except OSError as e:
-        raise RunError(f"{out}: could not be written ({e.strerror or e})") from None
+    with FolderLock(run):  # not while a run writes the folder; and it is still the run that was evaluated
+        now = read_run_config(run)
+        if now.get("run_uid") != result.get("run_uid") or now["run_id"] != result["run"]:
+            raise RunError(f"{run}: holds another run (run uid {now.get('run_uid')}) than the one evaluated (run uid "
+                           f"{result.get('run_uid')}): it was restarted or replaced during the evaluation, so the "
+                           f"evaluation is not kept there")
+        try:
+            out.parent.mkdir(exist_ok=True)
+            atomic_write_text(out, dumps(rec) + "\n")
+        except OSError as e:
+            raise RunError(f"{out}: could not be written ({e.strerror or e})") from None
     return out
 
 

@@ -64,7 +64,7 @@ def test_a_run_that_ends_leaves_no_lock_file(tmp_path, data):
     ("legacy_checkpoint_cut", "cannot be read as a checkpoint"),
     ("legacy_checkpoint_text", "cannot be read as a checkpoint"),
     ("legacy_checkpoint_tensor", "does not hold this run's state (it holds a Tensor"),
-    ("metrics_lost", "has no evaluation record at step 200"),
+    ("metrics_lost", "no evaluation at step 200"),
 ])
 def test_damaged_state_is_refused_with_the_file_named(tmp_path, data, capsys, damage, message):
     runs = tmp_path / "runs"

@@ -84,7 +84,7 @@ def test_export_writes_only_outside_the_runs_and_names_what_it_leaves_out(tmp_pa
     f0, f1 = tiny_run_folder(runs, 0), tiny_run_folder(runs, 1)
     before = folder_files(f0)
     assert main(["export", str(runs), "--out", str(f0 / "metrics.jsonl"), "--format", "csv"]) == 2
-    assert "inside the run folder" in capsys.readouterr().err and folder_files(f0) == before
+    assert "a run folder or a runs dir it reads" in capsys.readouterr().err and folder_files(f0) == before
     assert main(["export", str(runs), "--out", str(f0 / "x.csv")]) == 2
     capsys.readouterr()
     _rewrite_eval(f1, lambda r: r.update(step="x"))

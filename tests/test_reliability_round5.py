@@ -72,3 +72,221 @@ def test_an_unedited_run_and_one_without_a_policy_are_reported(finished_run, tmp
     (run / "policy.npz").unlink()  # a run made before policies were kept: records only
     [r] = load_runs([tmp_path / "copy"])
     assert not r.damage and r.evals
+
+
+def _edit_evals(run, **fields):
+    from offline_rl_bench.records import dumps
+
+    recs = read_records(run / "metrics.jsonl")
+    for r in recs:
+        if r["type"] == "eval":
+            for k, v in fields.items():
+                if v is DELETE:
+                    r.pop(k, None)
+                else:
+                    r[k] = v
+    (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
+
+
+DELETE = object()
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"score_mean": None}, "has score_mean None beside a finite return"),
+    ({"score_mean": DELETE}, "has score_mean None beside a finite return"),
+    ({"return_std": -1e300}, "not the std of its returns"),
+    ({"update": 1}, "below its step"),
+])
+def test_forged_scores_spreads_and_counts_in_records_are_damage(finished_run, tmp_path, capsys, fields, message):
+    # before: a null or missing score_mean beside a finite return changed the final score
+    # silently (10.6 for 11.9), a forged return_std or update reached bench export
+    from offline_rl_bench.report.runs import load_runs
+
+    run = copy_run(finished_run, tmp_path)
+    _edit_evals(run, **fields)
+    [r] = load_runs([tmp_path / "copy"])
+    assert message in r.damage, r.damage
+    assert main(["export", str(tmp_path / "copy"), "--out", str(tmp_path / "x.csv")]) != 0
+    assert main(["eval", str(run), "--from", "policy"]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_forged_own_reference_score_is_damage(tmp_path):
+    # before: score_own_mean was never checked against own_reference_returns, so a forged one
+    # reached every table as "(own 99.5)"
+    from offline_rl_bench.records import records_config_problem
+
+    cfg = {"env_id": "Hopper-v4", "own_reference_returns": [0.0, 1000.0], "eval_every": 100, "eval_episodes": 1}
+    rec = {"type": "eval", "step": 100, "update": 100, "returns": [500.0], "return_mean": 500.0,
+           "score_own_mean": 50.0}
+    from offline_rl_bench.eval.scores import normalized_score
+
+    rec["score_mean"] = float(normalized_score("Hopper-v4", [500.0])[0])
+    assert records_config_problem([rec], cfg) is None
+    assert "score_own_mean 99.5, not its return's score by the run's own references (50.0)" in records_config_problem(
+        [{**rec, "score_own_mean": 99.5}], cfg)
+    assert "has score_own_mean None beside a finite return" in records_config_problem(
+        [{k: v for k, v in rec.items() if k != "score_own_mean"}], cfg)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda c: c.update(label="cql"), "run_id is 'hopper_tiny-v2/td3bc/seed0', not 'hopper_tiny-v2/cql/seed0'"),
+    (lambda c: c.update(made_by=[1, "x"]), "made_by[0] is 1, not an object"),
+    (lambda c: c.update(made_by=[{"machine": "x"}]), "made_by[0].machine is 'x', not an object"),
+    (lambda c: c.update(code={"commit": 5}), "code.commit is 5, not str or null"),
+    (lambda c: c["machine"].update(flags="avx"), "machine.flags is 'avx', not list or null"),
+    (lambda c: c.update(dataset_kind="d4rl"), "dataset_kind is 'd4rl', but dataset.kind is"),
+    (lambda c: c.update(own_reference_returns=[0.0, 0.0]), "not a pair of two different finite returns"),
+])
+def test_a_config_json_whose_fields_contradict_each_other_is_damage(finished_run, tmp_path, capsys, edit, message):
+    # before: an edited label moved a run into another algorithm's column; made_by or code of the
+    # wrong shape ended bench report in a traceback; dataset_kind edited to d4rl dropped the
+    # replica caveat
+    from offline_rl_bench.report.runs import load_runs
+
+    run = copy_run(finished_run, tmp_path)
+    cfg = json.loads((run / "config.json").read_text())
+    edit(cfg)
+    (run / "config.json").write_text(json.dumps(cfg))
+    [r] = load_runs([tmp_path / "copy"])
+    assert message in r.damage, r.damage
+    assert main(["report", str(tmp_path / "copy"), "--out", str(tmp_path / "rep")]) in (0, 2)
+    assert "Traceback" not in capsys.readouterr().err
+    assert main(["eval", str(run)]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("dtype", ["<f8", ">f4", "<f2"])
+def test_a_policy_of_weights_that_are_not_little_endian_float32_is_refused(finished_run, tmp_path, capsys, dtype):
+    # before: float128 or big-endian weights (with the digest recomputed) ended bench eval in a
+    # torch traceback; float16 or int weights were evaluated
+    import numpy as np
+
+    from offline_rl_bench.policyfile import load_policy, weights_digest
+
+    run = copy_run(finished_run, tmp_path)
+    (run / "checkpoint.pt").unlink()
+    meta, arrays = load_policy(run / "policy.npz")
+    arrays = {k: a.astype(dtype) for k, a in arrays.items()}
+    meta["weights_sha256"] = weights_digest(arrays)
+    with open(run / "policy.npz", "wb") as f:
+        np.savez(f, __meta__=np.array(json.dumps(meta)), **arrays)
+    assert main(["eval", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "not little-endian float32" in err and "Traceback" not in err, err
+
+
+def test_a_kept_evaluation_that_is_not_the_runs_own_is_not_used(finished_run, tmp_path):
+    # before: a forged evals/*.json (another run's id, scores that are not its returns') reached
+    # the tuning figure
+    from offline_rl_bench.report.plots import recorded_final_scores
+    from offline_rl_bench.report.runs import load_runs
+
+    run = copy_run(finished_run, tmp_path)
+    assert main(["eval", str(run), "--from", "policy", "--episodes", "3", "--record"]) == 0
+    [kept] = (run / "evals").glob("*.json")
+    [r] = load_runs([tmp_path / "copy"])
+    assert len(recorded_final_scores(r)) == 3
+    good = json.loads(kept.read_text())
+    for forged in ({**good, "run": "someone/else/seed0"}, {**good, "scores": [99.0] * 3},
+                   {**good, "scores": good["scores"] * 2, "returns": good["returns"] * 2}):
+        kept.write_text(json.dumps(forged))
+        assert recorded_final_scores(r) is None
+
+
+def test_reproduce_names_damaged_runs_it_was_asked_for_and_runs_nothing(finished_run, tmp_path, capsys):
+    # before: a damaged committed run was left out silently (its healthy neighbour re-run alone)
+    run = copy_run(finished_run, tmp_path)
+    with open(run / "metrics.jsonl", "a") as f:  # the last evaluation appended again
+        f.write((run / "metrics.jsonl").read_text().splitlines()[-1] + "\n")
+    assert main(["reproduce", str(tmp_path / "copy"), "--steps", "100", "--out", str(tmp_path / "rp")]) == 2
+    err = capsys.readouterr().err
+    assert "are damaged, so nothing was re-run" in err and str(run) in err, err
+    assert not (tmp_path / "rp").exists()
+
+
+def test_reproduce_refuses_a_label_that_is_not_a_sweep_members(finished_run, tmp_path):
+    from offline_rl_bench.errors import ConfigError
+    from offline_rl_bench.report import reproduce as rp
+    from offline_rl_bench.report.runs import load_runs
+
+    [r] = load_runs([finished_run.parents[2]])
+    r.config = {**r.config, "label": "td3bcx"}
+    with pytest.raises(ConfigError, match="neither its algo"):
+        rp.run_argv(r, tmp_path, None)
+
+
+def test_a_sweep_does_not_count_a_damaged_folder_as_done(finished_run, tmp_path, capsys):
+    # before: a duplicated last evaluation made the cell "done 200/200" and the sweep printed its
+    # score, where bench run refuses the folder and the report marks it damaged
+    run = copy_run(finished_run, tmp_path)
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write((run / "metrics.jsonl").read_text().splitlines()[-1] + "\n")
+    data = json.loads((run / "config.json").read_text())["dataset"]["path"]
+    argv = ["sweep", "--algo", "td3bc", "--dataset", data, "--seeds", "0", "--steps", "200", "--eval-every", "100",
+            "--eval-episodes", "2", "--runs-dir", str(tmp_path / "copy"), "--no-progress", "--no-report",
+            "--set", "hidden=[32,32]", "--set", "batch_size=32", "--dry-run"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "duplicate or out of order" in err and "not run or counted" in err, err
+
+
+def test_eval_record_keeps_nothing_in_a_folder_restarted_during_the_evaluation(finished_run, tmp_path):
+    # before: `bench eval --record` took no lock and did not look again, so a run restarted in the
+    # folder during a long evaluation received the old policy's evaluation as its own
+    from offline_rl_bench.errors import RunError
+    from offline_rl_bench.runner import evaluate_run, record_evaluation
+
+    run = copy_run(finished_run, tmp_path)
+    result = evaluate_run(run, source="policy")
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "run_uid": "0123456789ab"}))  # the new run's
+    with pytest.raises(RunError, match="restarted or replaced during the evaluation"):
+        record_evaluation(run, result)
+    assert not (run / "evals").exists()
+
+
+def test_two_writers_of_one_report_or_reproduction_folder_are_refused(finished_run, tmp_path, capsys):
+    # before: two `bench report --out X` at once left X holding one's index.html and the other's
+    # tables; two reproductions into one --out kept one's runs under the other's name
+    from offline_rl_bench.runfolder import FolderLock
+
+    out = tmp_path / "rep"
+    with FolderLock(out, "report folder"):
+        assert main(["report", str(finished_run.parents[2]), "--out", str(out)]) == 75  # EX_TEMPFAIL: try later
+        assert "is writing this report folder" in capsys.readouterr().err
+        assert main(["reproduce", str(finished_run.parents[2]), "--steps", "100", "--out", str(out)]) == 75
+        assert "is writing this reproduction folder" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == []
+    assert main(["report", str(finished_run.parents[2]), "--out", str(out)]) == 0
+    assert (out / "table.md").exists() and not (out / ".lock").exists()
+
+
+def test_eval_refuses_records_cut_back_behind_the_checkpoint(finished_run, tmp_path, capsys):
+    # before: an emptied metrics.jsonl (checkpoint.json says step 200) was evaluated, "recorded —"
+    run = copy_run(finished_run, tmp_path)
+    (run / "metrics.jsonl").write_text("")
+    assert main(["eval", str(run)]) == 2
+    assert "no evaluation at step 200, where checkpoint.json says" in capsys.readouterr().err
+
+
+def test_a_metrics_file_that_is_a_directory_is_one_damaged_run_not_an_abort(finished_run, tmp_path):
+    from offline_rl_bench.report.runs import load_runs
+
+    run = copy_run(finished_run, tmp_path)
+    copy_run(finished_run, tmp_path, "copy2")
+    (run / "metrics.jsonl").unlink()
+    (run / "metrics.jsonl").mkdir()
+    [r] = load_runs([tmp_path / "copy"])
+    assert "metrics.jsonl: cannot be read" in r.damage, r.damage
+
+
+def test_export_and_video_refuse_the_runs_dir_they_read(finished_run, tmp_path, capsys):
+    # before: bench export --out <runs dir>/x.csv and eval --video <runs dir> wrote among the runs
+    run = copy_run(finished_run, tmp_path)
+    runs = tmp_path / "copy"
+    assert main(["export", str(runs), "--out", str(runs / "x.csv")]) == 2
+    assert "a run folder or a runs dir it reads" in capsys.readouterr().err
+    assert main(["eval", str(run), "--video", str(runs)]) == 2
+    assert "holds runs it reads" in capsys.readouterr().err
+    assert sorted(p.name for p in runs.iterdir()) == ["hopper_tiny-v2"]

@@ -74,7 +74,11 @@ def _empty_value(args) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:  # Ctrl-C while the parser is built: before any command started
+        print("interrupted: nothing was started", file=sys.stderr)
+        return EXIT_INTERRUPTED
     try:
         with _sigterm_as_interrupt():
             empty = _empty_value(args)

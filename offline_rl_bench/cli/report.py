@@ -36,9 +36,17 @@ def cmd_report(args) -> int:
 
         draw = csv_list(args.algos)
     from offline_rl_bench import api
+    from offline_rl_bench.runfolder import FolderLock
 
-    res = api.report(args.runs, out, committed=args.committed, compare=compare, draw=draw,
-                     pdf_titles=not args.no_titles, curves=args.curves, baseline=args.baseline)
+    made = not Path(out).exists()
+    try:
+        with FolderLock(Path(out), "report folder"):  # two reports into one --out would mix their files
+            res = api.report(args.runs, out, committed=args.committed, compare=compare, draw=draw,
+                             pdf_titles=not args.no_titles, curves=args.curves, baseline=args.baseline)
+    except BaseException:
+        if made and Path(out).is_dir() and not any(Path(out).iterdir()):
+            Path(out).rmdir()  # refused before anything was written: the lock's folder goes too
+        raise
     if args.markdown:
         print(res["markdown"])
     else:
@@ -97,10 +105,12 @@ def cmd_export(args) -> int:
     target = out.resolve()
     inside = next((r.path for r in runs if target.is_relative_to(r.path.resolve())), None)
     inside = inside or run_folder_at_or_above(target.parent)  # any run folder, read here or not
+    inside = inside or next((Path(d) for d in args.runs if target.is_relative_to(Path(d).resolve())), None)
     if inside is not None or out.name in ("config.json", "metrics.jsonl", "transforms.json", "checkpoint.pt",
                                           "checkpoint.json", "policy.npz"):
-        raise ConfigError(f"--out {out}: inside the run folder {inside or out.parent} (or named like a run's file); "
-                          f"bench export writes only outside the runs it reads: give a path elsewhere")
+        raise ConfigError(f"--out {out}: inside {inside or out.parent}, a run folder or a runs dir it reads (or named "
+                          f"like a run's file); bench export writes only outside the runs it reads: give a path "
+                          f"elsewhere")
     if not kept:
         raise ConfigError(f"no run could be read under {', '.join(args.runs)} ({len(left_out)} damaged, named "
                           f"above); nothing written")

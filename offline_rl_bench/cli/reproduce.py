@@ -11,15 +11,11 @@ from offline_rl_bench.errors import (
 
 
 def cmd_reproduce(args) -> int:
-    import json
-    import shlex
-
-    from offline_rl_bench.fsutil import atomic_write_text, check_output_folder
-    from offline_rl_bench.progress import console
+    from offline_rl_bench.fsutil import check_output_folder
     from offline_rl_bench.report import reproduce as rp
     from offline_rl_bench.report.runs import load_runs
-    from offline_rl_bench.sweep.executors import LocalExecutor
-    from offline_rl_bench.sweep.spec import Cell, csv_list, parse_seeds
+    from offline_rl_bench.runfolder import FolderLock
+    from offline_rl_bench.sweep.spec import csv_list, parse_seeds
 
     if not Path(args.runs).is_dir():
         raise ConfigError(f"{args.runs}: no such folder of run records")
@@ -35,9 +31,6 @@ def cmd_reproduce(args) -> int:
     out = Path(args.out or Path("reports") / "reproduce" / Path(args.runs).resolve().name)
     check_output_folder(out, "--out", reads=[args.runs])
     fresh = out / "runs"
-    if fresh.is_dir() and any(fresh.iterdir()):
-        raise ConfigError(f"--out {out}: its runs/ holds runs already (an earlier reproduction?), which would be "
-                          f"taken for this one's: give another --out, or move {fresh} aside")
     for r in chosen:  # a capped re-run compares up to an evaluation both runs made
         every = r.config.get("eval_every")
         if args.steps is not None and isinstance(every, int) and every > 0 and args.steps % every:
@@ -45,6 +38,24 @@ def cmd_reproduce(args) -> int:
                               f"{every:,}, so that the re-run stops at an evaluation the committed run made")
     if fresh.resolve() == Path(args.runs).resolve():
         raise ConfigError(f"--out {out}: its runs/ is the committed runs dir; choose another --out")
+    with FolderLock(out, "reproduction folder"):  # two reproductions into one --out would mix their runs
+        return _reproduce(args, chosen, committed, out)
+
+
+def _reproduce(args, chosen, committed, out) -> int:
+    import json
+    import shlex
+
+    from offline_rl_bench.fsutil import atomic_write_text
+    from offline_rl_bench.progress import console
+    from offline_rl_bench.report import reproduce as rp
+    from offline_rl_bench.sweep.executors import LocalExecutor
+    from offline_rl_bench.sweep.spec import Cell
+
+    fresh = out / "runs"
+    if fresh.is_dir() and any(fresh.iterdir()):
+        raise ConfigError(f"--out {out}: its runs/ holds runs already (an earlier reproduction?), which would be "
+                          f"taken for this one's: give another --out, or move {fresh} aside")
     cells = [Cell(f"{r.task}/{r.algo}/seed{r.seed}", rp.run_argv(r, fresh, args.steps, args.force_precision),
                   out=fresh / r.path.relative_to(Path(args.runs)),
                   log=out / "logs" / f"{r.task}.{r.path.parent.name}.seed{r.seed}.log") for r in chosen]

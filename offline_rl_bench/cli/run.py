@@ -188,7 +188,16 @@ def cmd_eval(args) -> int:
     if args.video is not None:
         from offline_rl_bench.fsutil import check_output_folder
 
-        check_output_folder(Path(args.video), "--video")
+        runs_dirs = []  # the runs dir above each folder laid out as <runs dir>/<run id> (its config's)
+        for f in folders:
+            try:
+                rid = json.loads((f / "config.json").read_text()).get("run_id")
+            except (OSError, ValueError, AttributeError):
+                rid = None
+            parts = f.resolve().parts
+            if isinstance(rid, str) and "/".join(parts[-3:]) == rid:
+                runs_dirs.append(f.resolve().parents[2])
+        check_output_folder(Path(args.video), "--video", reads=runs_dirs)
     if args.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
         Path(args.video).mkdir(parents=True, exist_ok=True)
@@ -213,7 +222,9 @@ def cmd_eval(args) -> int:
             console.print(f"video: {path} (the first episode, {len(frames)} steps)")
         rows.append(r)
     if args.json:
-        print(json.dumps(rows, indent=1, default=str))
+        from offline_rl_bench.records import jsonable  # strict JSON: a diverged policy's NaN return is null
+
+        print(json.dumps(jsonable(rows), indent=1, default=str, allow_nan=False))
         return _eval_status(folders, rows, failed)
     t = Table(title="bench eval", width=table_width())
     for col in ("run", "step", "from", "episodes", "return", "score (D4RL refs)", "score (own refs)", "recorded"):

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from offline_rl_bench.eval.scores import normalized_score
 from offline_rl_bench.report import stats
 from offline_rl_bench.report.runs import RunData, protocol_label
 from offline_rl_bench.report.table import _algo_key, _task_key
@@ -374,7 +375,8 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
 def recorded_final_scores(r: RunData) -> np.ndarray | None:
     """A run's longest kept evaluation of its final policy (``bench eval --record``:
     ``evals/<n>ep-...json``, at the step of its last recorded evaluation), its per-episode D4RL
-    scores; None without one."""
+    scores; None without one. A file that is not this run's (its ``run``), holds another number of
+    episodes than its name says, or scores that are not its returns' D4RL scores is not used."""
     import json
 
     best = None
@@ -384,7 +386,14 @@ def recorded_final_scores(r: RunData) -> np.ndarray | None:
             s = np.asarray(rec["scores"], dtype=float)
             if rec["step"] != r.steps_done:  # an earlier policy's evaluation, not the final one's
                 continue
-        except (OSError, ValueError, KeyError, TypeError):
+            if rec.get("run") != r.config.get("run_id") or f.name.split("ep-")[0] != str(len(s)):
+                continue  # another run's, or not the episodes its name says
+            env = r.config.get("env_id")
+            if env is not None:  # the scores are its returns' D4RL scores
+                want = normalized_score(env, np.asarray(rec["returns"], dtype=float))
+                if want is None or want.shape != s.shape or not np.allclose(s, want, rtol=1e-9, atol=1e-9):
+                    continue
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
             continue
         if s.ndim == 1 and len(s) and np.isfinite(s).all() and (best is None or len(s) > len(best)):
             best = s

@@ -45,17 +45,21 @@ def timing_key(key: str) -> bool:
 def select(runs: list[RunData], cells: list[str] | None, seeds: list[int] | None) -> list[RunData]:
     """The committed runs to re-run: ``cells`` are ``task/label`` glob patterns (``*/cql``,
     ``hopper-medium-replica/pbrs``), ``seeds`` the seeds (default: all)."""
-    out = []
+    out, damaged = [], []
     for r in runs:
-        if r.damage or not r.config:
-            continue
         name = f"{r.task}/{r.algo}"
         if cells and not any(fnmatch.fnmatchcase(name, p) or fnmatch.fnmatchcase(f"{r.task}/{r.path.parent.name}", p)
                              for p in cells):
             continue
         if seeds is not None and r.seed not in seeds:
             continue
+        if r.damage or not r.config:
+            damaged.append(f"{r.path}: {r.damage or 'no config.json'}")
+            continue
         out.append(r)
+    if damaged:  # a damaged record cannot be compared with, and leaving it out would say less than was asked
+        raise ConfigError(f"{len(damaged)} committed run(s) that --cells/--seeds select are damaged, so nothing was "
+                          f"re-run (leave them out with --cells or --seeds, or mend them):\n  " + "\n  ".join(damaged))
     if not out:
         raise ConfigError(f"no committed run matches --cells {','.join(cells or ['*'])}"
                           f"{' --seeds ' + ','.join(map(str, seeds)) if seeds is not None else ''}")
@@ -85,6 +89,9 @@ def run_argv(r: RunData, runs_dir: Path, steps: int | None, force_precision: boo
     label = c.get("label") or c["algo"]
     swept = None
     if label != c["algo"]:  # a sweep member, "pbrs c=0.3"
+        if " " not in label or "=" not in label.split(" ", 1)[1]:
+            raise ConfigError(f"{r.path / 'config.json'}: its label {label!r} is neither its algo {c['algo']!r} nor a "
+                              f"sweep member's ('{c['algo']} key=value'): it cannot be re-run as recorded")
         swept = label.split(" ", 1)[1]
         argv += ["--sweep", swept]
     field = swept.split("=", 1)[0] if swept else None

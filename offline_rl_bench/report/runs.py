@@ -193,17 +193,9 @@ def _load_one(folder: Path) -> RunData:
         recs = read_records(folder / "metrics.jsonl", strict=True)
     except ValueError as e:
         return damaged(str(e).replace(str(folder / "metrics.jsonl"), "metrics.jsonl"))
-    foreign = run_records_problem(recs, cfg)
+    foreign = run_records_problem(recs, cfg) or RunFolder(folder, cfg, 0).records_behind_checkpoint(recs)
     if foreign:
         return damaged(f"metrics.jsonl: {foreign}")
-    try:  # records cut back (or deleted) behind a checkpoint that was written after an evaluation
-        ckpt_step = json.loads((folder / "checkpoint.json").read_text()).get("main_step")
-    except (OSError, ValueError, AttributeError):
-        ckpt_step = None
-    if isinstance(ckpt_step, int) and ckpt_step > 0 and not any(
-            r["type"] == "eval" and r["step"] == ckpt_step for r in recs):
-        return damaged(f"metrics.jsonl: no evaluation at step {ckpt_step:,}, where checkpoint.json says the run's "
-                       f"checkpoint was written after one: records are missing")
     try:
         seed = int(cfg.get("seed", 0))
     except (TypeError, ValueError):

@@ -10,7 +10,8 @@ anything runs, every cell's folder is read and the cell is classed as
 - ``diverged``: stopped on non-finite values (not resumed; ``--retry-failed`` starts it again);
 - ``failed``: an earlier sweep recorded that it raised (``<runs-dir>/logs/<cell>.failed.json``);
   it is retried only with ``--retry-failed``;
-- ``mismatch``: the folder holds a run with other settings: an error, before anything runs.
+- ``mismatch``: the folder holds a run with other settings, or damaged records (or another run's):
+  an error, before anything runs.
 """
 
 from __future__ import annotations
@@ -36,17 +37,19 @@ from offline_rl_bench.data.registry import (
     get_task,
     load_path,
 )
-from offline_rl_bench.errors import ConfigError
+from offline_rl_bench.errors import ConfigError, RunError
 from offline_rl_bench.eval import run_eval_seed
 from offline_rl_bench.loggers import parse_loggers
 from offline_rl_bench.records import (
     PRECISIONS,
     config_differences,
+    config_problem,
     folder_result,
     read_records,
     recorded_precision,
     run_folder,
 )
+from offline_rl_bench.runfolder import RunFolder
 from offline_rl_bench.runner import Protocol, resolve_device
 from offline_rl_bench.stack import PRECISION_CHOICES, resolve_precision
 
@@ -474,7 +477,15 @@ def classify(cell: Cell) -> Cell:
         if old.get("status") == "diverged":
             cell.state, cell.reason = "diverged", str(old.get("status_reason", ""))
             return cell
-        recs = read_records(cell.out / "metrics.jsonl")
+        problem = config_problem(old)
+        try:  # damaged records, or another run's, are refused as a resume and a report refuse them
+            if problem:
+                raise RunError(f"{cfg_path}: damaged: {problem}. Use --restart to move the folder aside and start "
+                               f"again.")
+            recs = RunFolder(cell.out, old, old.get("seed", 0)).checked_records(", so the cell is not run or counted")
+        except RunError as e:
+            cell.state, cell.reason = "mismatch", str(e)
+            return cell
         evals = [r for r in recs if r.get("type") == "eval"]
         if evals and evals[-1]["step"] >= cell.expected["steps"]:  # finished, with or without its checkpoint
             cell.state, cell.done_updates = "done", cell.total_updates
