@@ -290,3 +290,25 @@ def test_export_and_video_refuse_the_runs_dir_they_read(finished_run, tmp_path, 
     assert main(["eval", str(run), "--video", str(runs)]) == 2
     assert "holds runs it reads" in capsys.readouterr().err
     assert sorted(p.name for p in runs.iterdir()) == ["hopper_tiny-v2"]
+
+
+def test_a_grid_file_that_is_a_fifo_or_a_folder_is_refused_not_waited_on(tmp_path, capsys):
+    import os
+
+    fifo = tmp_path / "grid.toml"
+    os.mkfifo(fifo)
+    assert main(["sweep", str(fifo), "--dry-run"]) == 2
+    assert "not a regular file" in capsys.readouterr().err
+    assert main(["sweep", str(tmp_path), "--dry-run"]) == 2
+    assert "not a regular file" in capsys.readouterr().err
+
+
+def test_an_empty_item_in_a_list_option_is_refused(capsys):
+    from offline_rl_bench.errors import ConfigError
+    from offline_rl_bench.sweep.spec import csv_list
+
+    assert csv_list("bc, td3bc,") == ["bc", "td3bc"]
+    with pytest.raises(ConfigError, match="an empty item between commas"):
+        csv_list("bc,,td3bc")
+    assert main(["run", "--algo", "bc,,td3bc", "--task", "hopper-medium-replica", "--preset", "smoke"]) == 2
+    assert "an empty item between commas" in capsys.readouterr().err

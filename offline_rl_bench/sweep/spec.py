@@ -59,7 +59,14 @@ MAX_CELLS = 20_000
 
 
 def csv_list(text: str) -> list[str]:
-    return [t.strip() for t in text.split(",") if t.strip()]
+    """The items of a comma-separated option value; an empty item between commas ("bc,,td3bc") is
+    refused (ConfigError), not dropped. A trailing comma is allowed."""
+    items = [t.strip() for t in text.split(",")]
+    if items and items[-1] == "":
+        items.pop()
+    if "" in items:
+        raise ConfigError(f"{text!r}: an empty item between commas")
+    return items
 
 
 def preset_budget(preset: dict, algo: str) -> dict:
@@ -291,6 +298,8 @@ def read_grid_file(path: str | Path) -> tuple[GridSpec, dict]:
     """A grid file (docs/sweeps.md, Grid files): top-level keys are defaults, each ``[[grid]]`` table one group
     of cells; ``[executor]`` gives the executor's settings. Returns (spec, executor settings)."""
     path = Path(path)
+    if path.exists() and not path.is_file():  # a folder, a FIFO (which would block the read), a device
+        raise ConfigError(f"{path}: not a regular file; a grid file is a TOML file (docs/sweeps.md)")
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
