@@ -312,3 +312,15 @@ def test_an_empty_item_in_a_list_option_is_refused(capsys):
         csv_list("bc,,td3bc")
     assert main(["run", "--algo", "bc,,td3bc", "--task", "hopper-medium-replica", "--preset", "smoke"]) == 2
     assert "an empty item between commas" in capsys.readouterr().err
+
+
+def test_a_verdict_over_one_seed_says_one_seed(tmp_path):
+    from offline_rl_bench.report.build import build_report
+    from tests.test_report import write_run
+
+    r = tmp_path / "runs"
+    write_run(r, "hopper-medium-v2", "cql", 0, [50.0] * 10)
+    write_run(r, "hopper-medium-v2", "cql", 1, [60.0] * 10)
+    write_run(r, "hopper-medium-v2", "pbrs", 0, [40.0] * 10)
+    (row,) = build_report([r], tmp_path / "rep")["vs_baseline"]
+    assert "1 seed against 2)" in row["verdict"], row["verdict"]

@@ -296,7 +296,7 @@ def baseline_comparison(scores: dict, base: str, algos: list[str] | None = None)
                          "p": p, "p_reach": reach,
                          "methods": {stats.ci_method(stats.iqm, x), stats.ci_method(stats.iqm, y),
                                      stats.ci_method(stats.probability_of_improvement, x, y)},
-                         "verdict": stats.verdict(algo, base, name, p, reach, f"{seeds} seeds against {base_seeds}")})
+                         "verdict": stats.verdict(algo, base, name, p, reach, f"{seeds} seed{'' if str(seeds) == '1' else 's'} against {base_seeds}")})
     return rows
 
 
