@@ -324,3 +324,16 @@ def test_a_verdict_over_one_seed_says_one_seed(tmp_path):
     write_run(r, "hopper-medium-v2", "pbrs", 0, [40.0] * 10)
     (row,) = build_report([r], tmp_path / "rep")["vs_baseline"]
     assert "1 seed against 2)" in row["verdict"], row["verdict"]
+
+
+def test_figure1_of_a_grid_still_training_draws_what_there_is(tmp_path):
+    # before: a run with no evaluation yet ended bench report in a numpy traceback in figure1
+    from offline_rl_bench.report.build import build_report
+    from tests.test_report import write_run
+
+    r = tmp_path / "runs"
+    write_run(r, "walker2d-medium-v2", "cql", 0, [50.0] * 3)
+    d = write_run(r, "walker2d-medium-v2", "pbrs", 0, [])
+    assert not d.joinpath("metrics.jsonl").read_text()
+    res = build_report([r], tmp_path / "rep")
+    assert (tmp_path / "rep" / "index.html").exists() and res["table"] is not None

@@ -222,12 +222,13 @@ def figure1(runs: list[RunData], path: Path, a: str = "cql", b: str = "pbrs", ta
                     axes[i, j].plot(x, m, color=colors[algo], label=name + n)
                     axes[i, j].fill_between(x, m - sd, m + sd, color=colors[algo], alpha=0.2)
                 axes[i, j].set_ylabel(ylabel)
-            d = np.concatenate([r.evals[-1].get("action_dist_sample", []) for r in rs if r.evals])
+            # (runs still in training may have no evaluation yet: nothing of theirs to draw)
+            d = np.concatenate([r.evals[-1].get("action_dist_sample", []) for r in rs if r.evals] or [np.empty(0)])
             if len(d):
                 # the x-axis to the 99th percentile of both algorithms' distances: the long tail of a
                 # few far actions would squash the mass near 0 into one bin
                 both = np.concatenate([x.evals[-1].get("action_dist_sample", []) for al in (a, b)
-                                       for x in groups[task][al] if x.evals])
+                                       for x in groups[task][al] if x.evals] or [np.empty(0)])
                 top = float(np.percentile(both, 99)) if len(both) else float(d.max())
                 axes[2, j].hist(d, bins=40, range=(0.0, max(top, 1e-6)), histtype="step", lw=1.5,
                                 color=colors[algo], density=True, label=f"{algo} (last evaluation{n})")
