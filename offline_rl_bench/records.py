@@ -7,6 +7,8 @@ import json
 import math
 from pathlib import Path
 
+from offline_rl_bench.core.config import parse_override
+from offline_rl_bench.data.registry import recorded_task_problem
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval.scores import final_score, normalize, normalized_score
 
@@ -142,11 +144,23 @@ def config_problem(config) -> str | None:
     for mine, theirs in (("dataset_kind", "kind"), ("dataset_sha256", "sha256")):
         if config.get(mine) is not None and ds.get(theirs) is not None and config[mine] != ds[theirs]:
             return f"{mine} is {config[mine]!r}, but dataset.{theirs} is {ds[theirs]!r}"
+    label, algo, hp = config.get("label"), config.get("algo"), config.get("hparams")
+    if isinstance(label, str) and label and isinstance(algo, str) and label != algo:
+        head, _, swept = label.partition(" ")  # a sweep member's: "pbrs c=0.3"
+        if head != algo or "=" not in swept:
+            return f"label is {label!r}: neither its algo {algo!r} nor a sweep member's ('{algo} key=value')"
+        key, value = parse_override(swept)
+        if isinstance(hp, dict) and (key not in hp or hp[key] != value):
+            return (f"label is {label!r}, but its hparams have {key} = {hp.get(key, 'no such field')!r}: the label "
+                    f"or the hyperparameters were edited")
     if all(isinstance(config.get(k), str) for k in ("run_id", "task", "algo")) and _is_int(config.get("seed")):
         want = run_id(config["task"], config["algo"], config.get("label"), config["seed"])
         if config["run_id"] != want:
             return (f"run_id is {config['run_id']!r}, not {want!r} (its task, algo or label and seed): "
                     f"a field was edited")
+    why = recorded_task_problem(config)
+    if why:
+        return why
     return None
 
 

@@ -358,10 +358,10 @@ class FolderLock:
                 fcntl.flock(self.f, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 self.f.seek(0)
-                holder = self.f.read().strip() or "unknown"
+                pid, _, what = (self.f.read().strip() or "unknown").partition(" ")
                 self.f.close()
-                raise FolderLocked(f"{self.path.parent}: another process (pid {holder}) is writing this {self.what}; "
-                                   f"nothing was changed. Wait for it to finish, or stop it.") from None
+                raise FolderLocked(f"{self.path.parent}: another process (pid {pid}) is writing this "
+                                   f"{what or self.what}; nothing was changed. Wait for it to finish, or stop it.") from None
             try:  # the folder may have been moved aside (--restart) between open and lock: lock the new one
                 same = os.stat(self.path).st_ino == os.fstat(self.f.fileno()).st_ino
             except FileNotFoundError:
@@ -373,7 +373,7 @@ class FolderLock:
         try:
             self.f.seek(0)
             self.f.truncate()
-            self.f.write(str(os.getpid()))
+            self.f.write(f"{os.getpid()} {self.what}")
             self.f.flush()
         except OSError as e:  # a full disk: the lock is released and its file removed, the error names it
             self.__exit__(None, None, None)

@@ -838,7 +838,8 @@ def record_evaluation(run: Path, result: dict) -> Path:
     config = read_run_config(run)
     scores = normalized_score(config["env_id"], result["returns"])
     own = config.get("own_reference_returns")
-    rec = {"run": result["run"], "step": result["step"], "source": result["source"], "episodes": result["episodes"],
+    rec = {"run": result["run"], "run_uid": result.get("run_uid"), "step": result["step"], "source": result["source"],
+           "episodes": result["episodes"],
            "eval_seed": result["eval_seed"], "returns": result["returns"], "lengths": result["lengths"],
            "scores": None if scores is None else [float(x) for x in scores],
            "scores_own": [float(x) for x in normalize(result["returns"], *own)] if own else None,

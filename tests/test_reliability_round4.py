@@ -389,10 +389,10 @@ def test_a_config_whose_algo_or_task_was_edited_is_damage(finished_run, tmp_path
     (run / "config.json").write_text(json.dumps({**cfg, "task": "hopper-medium-v2"}))
     [r] = load_runs([run.parents[2]])  # its run id no longer follows from its task
     assert "run_id is 'hopper_tiny-v2/td3bc/seed0', not 'hopper-medium-v2/td3bc/seed0'" in r.damage, r.damage
-    (run / "config.json").write_text(json.dumps({**cfg, "task": "hopper-medium-v2",
-                                                 "run_id": "hopper-medium-v2/td3bc/seed0"}))
+    (run / "config.json").write_text(json.dumps({**cfg, "task": "hopper_other-v2",
+                                                 "run_id": "hopper_other-v2/td3bc/seed0"}))
     [r] = load_runs([run.parents[2]])  # the run id edited too: the records' own tags say whose they are
-    assert "is tagged run 'hopper_tiny-v2/td3bc/seed0', not this run's 'hopper-medium-v2/td3bc/seed0'" in r.damage, r.damage
+    assert "is tagged run 'hopper_tiny-v2/td3bc/seed0', not this run's 'hopper_other-v2/td3bc/seed0'" in r.damage, r.damage
 
 
 def test_eval_record_never_replaces_another_evaluation(finished_run, tmp_path, capsys):

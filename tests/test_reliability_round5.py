@@ -130,7 +130,8 @@ def test_a_forged_own_reference_score_is_damage(tmp_path):
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda c: c.update(label="cql"), "run_id is 'hopper_tiny-v2/td3bc/seed0', not 'hopper_tiny-v2/cql/seed0'"),
+    (lambda c: c.update(label="cql"), "label is 'cql': neither its algo 'td3bc' nor a sweep member's"),
+    (lambda c: c.update(task="hopper_other-v2"), "run_id is 'hopper_tiny-v2/td3bc/seed0', not 'hopper_other-v2/td3bc/seed0'"),
     (lambda c: c.update(made_by=[1, "x"]), "made_by[0] is 1, not an object"),
     (lambda c: c.update(made_by=[{"machine": "x"}]), "made_by[0].machine is 'x', not an object"),
     (lambda c: c.update(code={"commit": 5}), "code.commit is 5, not str or null"),
@@ -256,6 +257,9 @@ def test_two_writers_of_one_report_or_reproduction_folder_are_refused(finished_r
         assert main(["report", str(finished_run.parents[2]), "--out", str(out)]) == 75  # EX_TEMPFAIL: try later
         assert "is writing this report folder" in capsys.readouterr().err
         assert main(["reproduce", str(finished_run.parents[2]), "--steps", "100", "--out", str(out)]) == 75
+        assert "is writing this report folder" in capsys.readouterr().err  # what the holder writes
+    with FolderLock(out, "reproduction folder"):
+        assert main(["report", str(finished_run.parents[2]), "--out", str(out)]) == 75
         assert "is writing this reproduction folder" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == []
     assert main(["report", str(finished_run.parents[2]), "--out", str(out)]) == 0
@@ -337,3 +341,96 @@ def test_figure1_of_a_grid_still_training_draws_what_there_is(tmp_path):
     assert not d.joinpath("metrics.jsonl").read_text()
     res = build_report([r], tmp_path / "rep")
     assert (tmp_path / "rep" / "index.html").exists() and res["table"] is not None
+
+
+@pytest.mark.parametrize("edit, message", [
+    ({"label": "pbrs c=0.9"}, "label is 'pbrs c=0.9', but its hparams have c = 0.3"),
+    ({"label": "pbrs tau=0.3"}, "its hparams have tau = 'no such field'"),
+    ({"label": "pbrsx"}, "neither its algo 'pbrs' nor a sweep member's"),
+    ({"dataset_kind": "d4rl", "dataset": {"kind": "d4rl"}}, "registry task hopper-medium-replica is a replica task"),
+    ({"env_id": "Walker2d-v4"}, "but registry task hopper-medium-replica is Hopper-v4"),
+    ({"task": "hopper-medium-v2", "run_id": "hopper-medium-v2/pbrs-c0.3/seed0", "dataset_kind": "d4rl",
+      "dataset": {"kind": "d4rl", "transitions": 6000}}, "holds 6,000 transitions, where D4RL's hopper-medium-v2 has"),
+])
+def test_fields_edited_to_agree_with_each_other_still_contradict_the_registry_or_hparams(edit, message):
+    # before: a label, a dataset kind or a task edited together with the fields that name them
+    # passed (a sweep member reported as another c; a replica, or a custom file, as D4RL's)
+    from offline_rl_bench.records import config_problem
+
+    cfg = {"algo": "pbrs", "task": "hopper-medium-replica", "seed": 0, "label": "pbrs c=0.3",
+           "run_id": "hopper-medium-replica/pbrs-c0.3/seed0", "env_id": "Hopper-v4", "hparams": {"c": 0.3},
+           "dataset_kind": "replica", "dataset": {"kind": "replica", "transitions": 1_000_000}}
+    assert config_problem(cfg) is None
+    if "label" in edit:
+        edit = {**edit, "run_id": "hopper-medium-replica/" + edit["label"].replace(" ", "-").replace("=", "") + "/seed0"}
+    assert message in (config_problem({**cfg, **edit}) or ""), config_problem({**cfg, **edit})
+
+
+def test_own_references_edited_with_their_scores_disagree_with_the_other_runs_on_the_data(finished_run, tmp_path):
+    # before: own_reference_returns and every score_own_mean edited together passed
+    import shutil
+
+    from offline_rl_bench.records import dumps
+    from offline_rl_bench.report.runs import load_runs
+
+    runs_dir = tmp_path / "copy" / "hopper_tiny-v2" / "td3bc"
+    for seed, own in ((0, [0.0, 1000.0]), (1, [0.0, 300.0])):  # seed 1's references (and scores) edited
+        dst = runs_dir / f"seed{seed}"
+        shutil.copytree(finished_run, dst)
+        cfg = json.loads((dst / "config.json").read_text())
+        cfg.update(own_reference_returns=own, seed=seed, run_id=f"hopper_tiny-v2/td3bc/seed{seed}")
+        (dst / "config.json").write_text(json.dumps(cfg))
+        recs = read_records(dst / "metrics.jsonl")
+        for r in recs:
+            r.update(run=cfg["run_id"], seed=seed)
+            if r["type"] == "eval":
+                r["score_own_mean"] = 100 * (r["return_mean"] - own[0]) / (own[1] - own[0])
+        (dst / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
+        for f in ("policy.npz", "checkpoint.pt", "checkpoint.json"):  # (their identity names seed 0)
+            (dst / f).unlink()
+    runs = load_runs([tmp_path / "copy"])
+    assert len(runs) == 2 and all("differ from those of the other runs on the same data" in r.damage for r in runs), \
+        [r.damage for r in runs]
+
+
+def test_a_kept_evaluation_forged_with_consistent_scores_is_held_against_the_runs_own(tmp_path):
+    # before: returns and scores forged together (all 3000, their D4RL scores) at the run's own
+    # evaluation seed reached the tuning figure
+    from offline_rl_bench.eval.scores import normalized_score
+    from offline_rl_bench.report.plots import recorded_final_scores
+    from offline_rl_bench.report.runs import load_runs
+    from tests.conftest import synthetic_arrays, write_h5
+
+    data = write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+    assert main(["run", "--algo", "td3bc", "--dataset", str(data), "--steps", "100", "--eval-every", "100",
+                 "--eval-episodes", "10", "--runs-dir", str(tmp_path / "runs"), "--no-progress",
+                 "--set", "hidden=[16,16]", "--set", "batch_size=32"]) == 0
+    run = next((tmp_path / "runs").glob("*/td3bc/seed0"))
+    assert main(["eval", str(run), "--from", "policy", "--episodes", "20", "--record"]) == 0
+    [kept] = (run / "evals").glob("20ep-*.json")
+    [r] = load_runs([tmp_path / "runs"])
+    assert len(recorded_final_scores(r)) == 20  # its first 10 episodes are the final evaluation's
+    good = json.loads(kept.read_text())
+    forged = {**good, "returns": [3000.0] * 20,
+              "scores": [float(x) for x in normalized_score("Hopper-v4", [3000.0] * 20)]}
+    for bad in (forged, {**good, "run_uid": "0123456789ab"}):
+        kept.write_text(json.dumps(bad))
+        assert recorded_final_scores(r) is None
+
+
+def test_a_lock_names_what_its_holder_writes_and_a_refused_reproduction_leaves_no_folder(finished_run, tmp_path,
+                                                                                        capsys):
+    from offline_rl_bench.runfolder import FolderLock
+
+    out = tmp_path / "rep"
+    with FolderLock(out, "report folder"):  # a report holds it: a reproduction is told so
+        assert main(["reproduce", str(finished_run.parents[2]), "--steps", "100", "--out", str(out)]) == 75
+        assert "is writing this report folder" in capsys.readouterr().err
+    run = copy_run(finished_run, tmp_path)
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "label": "td3bc c=1", "run_id": "hopper_tiny-v2/td3bc-c1/seed0"}))
+    (run.parents[1] / "td3bc-c1").mkdir()  # (not a sweep member: td3bc has no c; its label refuses it)
+    run.rename(run.parents[1] / "td3bc-c1" / "seed0")
+    assert main(["reproduce", str(tmp_path / "copy"), "--steps", "100", "--out", str(tmp_path / "rp")]) == 2
+    assert "are damaged, so nothing was re-run" in capsys.readouterr().err
+    assert not (tmp_path / "rp").exists()

@@ -38,11 +38,12 @@ def cmd_reproduce(args) -> int:
                               f"{every:,}, so that the re-run stops at an evaluation the committed run made")
     if fresh.resolve() == Path(args.runs).resolve():
         raise ConfigError(f"--out {out}: its runs/ is the committed runs dir; choose another --out")
+    argvs = [rp.run_argv(r, fresh, args.steps, args.force_precision) for r in chosen]  # refusals before any write
     with FolderLock(out, "reproduction folder"):  # two reproductions into one --out would mix their runs
-        return _reproduce(args, chosen, committed, out)
+        return _reproduce(args, chosen, argvs, committed, out)
 
 
-def _reproduce(args, chosen, committed, out) -> int:
+def _reproduce(args, chosen, argvs, committed, out) -> int:
     import json
     import shlex
 
@@ -56,9 +57,8 @@ def _reproduce(args, chosen, committed, out) -> int:
     if fresh.is_dir() and any(fresh.iterdir()):
         raise ConfigError(f"--out {out}: its runs/ holds runs already (an earlier reproduction?), which would be "
                           f"taken for this one's: give another --out, or move {fresh} aside")
-    cells = [Cell(f"{r.task}/{r.algo}/seed{r.seed}", rp.run_argv(r, fresh, args.steps, args.force_precision),
-                  out=fresh / r.path.relative_to(Path(args.runs)),
-                  log=out / "logs" / f"{r.task}.{r.path.parent.name}.seed{r.seed}.log") for r in chosen]
+    cells = [Cell(f"{r.task}/{r.algo}/seed{r.seed}", argv, out=fresh / r.path.relative_to(Path(args.runs)),
+                  log=out / "logs" / f"{r.task}.{r.path.parent.name}.seed{r.seed}.log") for r, argv in zip(chosen, argvs, strict=True)]
     console.print(f"re-running {len(cells)} committed run(s) from {args.runs} into {fresh} "
                   f"({args.jobs} at a time, one torch thread each; logs in {out / 'logs'})")
 

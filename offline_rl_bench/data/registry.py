@@ -200,6 +200,29 @@ def d4rl_mismatch(ds: Dataset, task: Task) -> str | None:
     return None
 
 
+def recorded_task_problem(config: dict) -> str | None:
+    """Where a run's config.json contradicts the registry task it names, or None: another env, a
+    dataset kind other than the task's (a replica reported as D4RL's file, or the reverse), or, for
+    a D4RL task, a dataset whose size is not D4RL's (a custom file passed off as the task). Runs on
+    names that are not registry tasks are not checked."""
+    known = next((t for t in all_tasks() if t.id == config.get("task")), None)
+    if known is None:
+        return None
+    if config.get("env_id") is not None and config["env_id"] != known.gym_id:
+        return f"env_id is {config['env_id']!r}, but registry task {known.id} is {known.gym_id}"
+    ds = config.get("dataset") or {}
+    kind = config.get("dataset_kind", ds.get("kind"))
+    # a replica task's data is a replica; a D4RL task's is not (read by --dataset it is "d4rl-layout")
+    if kind is not None and (kind == "replica") != (known.kind == "replica"):
+        return f"dataset_kind is {kind!r}, but registry task {known.id} is a {known.kind} task"
+    rows = ds.get("transitions")
+    expect = _registry()["suites"]["d4rl"].get("transitions", {}).get(f"{known.env}-{known.dataset}")
+    if known.suite == "d4rl" and isinstance(rows, int) and expect and \
+            abs(rows + ds.get("dropped_transitions", 0) - expect) > SIZE_TOLERANCE * expect:
+        return f"its dataset holds {rows:,} transitions, where D4RL's {known.id} has {expect:,}: not D4RL's file"
+    return None
+
+
 def dataset_label(ds: Dataset, given: str | Path) -> tuple[str, str]:
     """The task name a ``--dataset`` is reported under, and why:
 

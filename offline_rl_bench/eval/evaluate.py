@@ -21,6 +21,11 @@ from offline_rl_bench.eval.scores import normalize, normalized_score
 EVAL_SEED = 10_000
 
 
+#: Episodes rolled out at once (one vector env): an evaluation of N episodes from seed S runs its
+#: first MAX_ENVS episodes exactly as an evaluation of MAX_ENVS from S does.
+MAX_ENVS = 10
+
+
 def run_eval_seed(train_seed: int) -> int:
     """The first evaluation seed of a run with this training seed: 10,000 + 1,000 x seed (room
     for 1,000 episodes per evaluation)."""
@@ -33,7 +38,7 @@ def evaluate(
     episodes: int,
     seed: int = EVAL_SEED,
     obs_transform: Callable[[np.ndarray], np.ndarray] | None = None,
-    max_envs: int = 10,
+    max_envs: int = MAX_ENVS,
     own_refs: tuple[float, float] | None = None,
     frames: list | None = None,
 ) -> dict:

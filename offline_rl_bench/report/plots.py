@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from offline_rl_bench.eval.evaluate import MAX_ENVS
 from offline_rl_bench.eval.scores import normalized_score
 from offline_rl_bench.report import stats
 from offline_rl_bench.report.runs import RunData, protocol_label
@@ -376,8 +377,12 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
 def recorded_final_scores(r: RunData) -> np.ndarray | None:
     """A run's longest kept evaluation of its final policy (``bench eval --record``:
     ``evals/<n>ep-...json``, at the step of its last recorded evaluation), its per-episode D4RL
-    scores; None without one. A file that is not this run's (its ``run``), holds another number of
-    episodes than its name says, or scores that are not its returns' D4RL scores is not used."""
+    scores; None without one. A file that is not this run's (its ``run`` and ``run_uid``), holds
+    another number of episodes than its name says, scores that are not its returns' D4RL scores, or,
+    from the run's own evaluation seed, first episodes other than the run's final evaluation (the
+    same seeds in the same batches of ``MAX_ENVS``: they are identical) is not used. Files from
+    other seeds have no record to hold them against: ``bench eval --episodes N --seed S`` makes
+    any of them again, episode for episode."""
     import json
 
     best = None
@@ -389,6 +394,12 @@ def recorded_final_scores(r: RunData) -> np.ndarray | None:
                 continue
             if rec.get("run") != r.config.get("run_id") or f.name.split("ep-")[0] != str(len(s)):
                 continue  # another run's, or not the episodes its name says
+            if rec.get("run_uid") != r.config.get("run_uid") and "run_uid" in rec:
+                continue  # another run in this folder (one restarted since)
+            n, final = r.config.get("eval_episodes"), r.evals[-1] if r.evals else None
+            if final is not None and rec.get("eval_seed") == r.config.get("eval_seed") and isinstance(n, int) and \
+                    n % MAX_ENVS == 0 and len(rec["returns"]) >= n and list(rec["returns"][:n]) != list(final["returns"]):
+                continue  # from the run's own evaluation seed its first episodes are the final evaluation's
             env = r.config.get("env_id")
             if env is not None:  # the scores are its returns' D4RL scores
                 want = normalized_score(env, np.asarray(rec["returns"], dtype=float))

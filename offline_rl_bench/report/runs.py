@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -133,7 +134,27 @@ def load_runs(roots: list[str | Path]) -> list[RunData]:
                 continue  # moved aside by --restart; or reached again through an overlapping root
             seen.add(folder.resolve())
             out.append(_load_one(folder))
+    _mark_disagreeing_references(out)
     return out
+
+
+def _mark_disagreeing_references(runs: list[RunData]) -> None:
+    """Runs on the same data (one dataset sha256) measure their own reference returns on it alike
+    (the replica's card): a run whose references differ from the others' has had them, and its
+    scores by them, edited. Each such run is marked damaged, naming the references the others have."""
+    by_data: dict[str, dict[tuple, list[RunData]]] = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        sha, own = r.config.get("dataset_sha256"), r.config.get("own_reference_returns")
+        if not r.damage and isinstance(sha, str) and own is not None:
+            by_data[sha][tuple(own)].append(r)
+    for groups in by_data.values():
+        if len(groups) < 2:
+            continue
+        for own, rs in groups.items():
+            others = sorted(o for o in groups if o != own)
+            for r in rs:
+                r.damage = (f"config.json: own_reference_returns {list(own)} differ from those of the other runs on "
+                            f"the same data ({', '.join(str(list(o)) for o in others)}): edited")
 
 
 def check_unique(runs: list[RunData]) -> None:

@@ -492,8 +492,11 @@ def classify(cell: Cell) -> Cell:
                 raise RunError(f"{cfg_path}: damaged: {problem}. Use --restart to move the folder aside and start "
                                f"again.")
             recs = RunFolder(cell.out, old, old.get("seed", 0)).checked_records(", so the cell is not run or counted")
-        except RunError as e:
-            cell.state, cell.reason = "mismatch", str(e)
+        except RunError as e:  # (bench sweep has no --restart: a single `bench run` of the cell has)
+            cell.state = "mismatch"
+            cell.reason = str(e).replace("Use --restart to move the folder aside and start again.",
+                                         "Move the folder aside (or run that cell alone with `bench run ... --restart`, "
+                                         "which does).")
             return cell
         evals = [r for r in recs if r.get("type") == "eval"]
         if evals and evals[-1]["step"] >= cell.expected["steps"]:  # finished, with or without its checkpoint
