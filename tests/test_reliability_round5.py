@@ -434,3 +434,17 @@ def test_a_lock_names_what_its_holder_writes_and_a_refused_reproduction_leaves_n
     assert main(["reproduce", str(tmp_path / "copy"), "--steps", "100", "--out", str(tmp_path / "rp")]) == 2
     assert "are damaged, so nothing was re-run" in capsys.readouterr().err
     assert not (tmp_path / "rp").exists()
+
+
+def test_one_seed_a_side_gives_no_verdict(tmp_path):
+    # before: "pbrs+cql is better than cql (P = 1.00 [1.00, 1.00], 1 seed against 1)" on one seed
+    # each: a degenerate interval taken for evidence
+    from offline_rl_bench.report.build import build_report
+    from tests.test_report import write_run
+
+    r = tmp_path / "runs"
+    write_run(r, "hopper-medium-v2", "cql", 0, [50.0] * 10)
+    write_run(r, "hopper-medium-v2", "pbrs", 0, [60.0] * 10)
+    (row,) = build_report([r], tmp_path / "rep")["vs_baseline"]
+    assert row["verdict"].startswith("hopper-medium-v2: no verdict between pbrs and cql: one seed a side"), row
+    assert "better" not in row["verdict"]

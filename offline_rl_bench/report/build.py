@@ -289,14 +289,20 @@ def baseline_comparison(scores: dict, base: str, algos: list[str] | None = None)
             one_seed = [(a, t) for t in tasks for a, v in ((algo, x), (base, y)) if len(v[t]) < 2]
             p = stats.stratified_bootstrap_ci(stats.probability_of_improvement, x, y)
             reach = stats.support(stats.probability_of_improvement, x, y)
+            no_interval = len(one_seed) == 2 * len(tasks)
+            said = f"{seeds} seed{'' if seeds == 1 else 's'} against {base_seeds}"
+            # one seed a side everywhere: the bootstrap has nothing to draw, and no verdict is said
+            text = (f"{name}: no verdict between {algo} and {base}: one seed a side, so there is no interval "
+                    f"(P({algo} > {base}) = {p[0]:.2f} from one seed of each)." if no_interval
+                    else stats.verdict(algo, base, name, p, reach, said))
             rows.append({"algo": algo, "base": base, "task": name, "seeds": seeds, "base_seeds": base_seeds,
-                         "no_interval": len(one_seed) == 2 * len(tasks), "one_seed": one_seed,
+                         "no_interval": no_interval, "one_seed": one_seed,
                          "iqm": stats.stratified_bootstrap_ci(stats.iqm, x),
                          "base_iqm": stats.stratified_bootstrap_ci(stats.iqm, y),
                          "p": p, "p_reach": reach,
                          "methods": {stats.ci_method(stats.iqm, x), stats.ci_method(stats.iqm, y),
                                      stats.ci_method(stats.probability_of_improvement, x, y)},
-                         "verdict": stats.verdict(algo, base, name, p, reach, f"{seeds} seed{'' if str(seeds) == '1' else 's'} against {base_seeds}")})
+                         "verdict": text})
     return rows
 
 
