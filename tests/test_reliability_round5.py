@@ -38,9 +38,10 @@ def test_eval_refuses_damaged_or_foreign_records_as_resume_does(finished_run, tm
 
 def test_eval_of_good_records_still_reproduces_the_final_record(finished_run, tmp_path, capsys):
     run = copy_run(finished_run, tmp_path)
-    assert main(["eval", str(run), "--from", "policy"]) == 0
+    assert main(["eval", str(run), "--from", "policy", "--json"]) == 0
     final = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"][-1]
-    assert f"{final['return_mean']:.1f} (identical)" in capsys.readouterr().out
+    [row] = json.loads(capsys.readouterr().out)  # (the table wraps at the terminal's width)
+    assert row["matches_record"] is True and row["recorded_return_mean"] == final["return_mean"], row
 
 
 @pytest.mark.parametrize("edit", [
