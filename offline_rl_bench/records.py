@@ -123,23 +123,23 @@ def config_problem(config) -> str | None:
         if v is not None and not (_is_int(v) and v > 0):
             return f"dataset.{k} is {v!r}, not a positive whole number"
     own = config.get("own_reference_returns")
-    if own is not None and not (isinstance(own, list) and len(own) == 2 and all(_finite(x) for x in own)
-                                and own[1] != own[0]):
+    if own is not None and _own_references(config) is None:
         return f"own_reference_returns is {own!r}, not a pair of two different finite returns"
-    stretches = config.get("made_by") or []
-    for where, d, kinds in ([("machine", config.get("machine"), _MACHINE_TYPES), ("code", config.get("code"), _CODE_TYPES)]
-                            + [(f"made_by[{i}]", m, None) for i, m in enumerate(stretches)]):
-        if kinds is None:  # one stretch of updates: the machine and code that made it, from which update
-            if not isinstance(d, dict):
-                return f"{where} is {d!r}, not an object"
-            why = (_fields_problem(f"{where}.machine", d.get("machine"), _MACHINE_TYPES)
-                   or _fields_problem(f"{where}.code", d.get("code"), _CODE_TYPES))
-            if why is None and d.get("from_update") is not None and not (_is_int(d["from_update"]) and d["from_update"] >= 0):
-                why = f"{where}.from_update is {d['from_update']!r}, not a whole number"
-        else:
-            why = _fields_problem(where, d, kinds)
+    why = _fields_problem("machine", config.get("machine"), _MACHINE_TYPES) or \
+        _fields_problem("code", config.get("code"), _CODE_TYPES)
+    if why:
+        return why
+    for i, stretch in enumerate(config.get("made_by") or []):  # the machine and code of each stretch of updates
+        where = f"made_by[{i}]"
+        if not isinstance(stretch, dict):
+            return f"{where} is {stretch!r}, not an object"
+        why = (_fields_problem(f"{where}.machine", stretch.get("machine"), _MACHINE_TYPES)
+               or _fields_problem(f"{where}.code", stretch.get("code"), _CODE_TYPES))
         if why:
             return why
+        start = stretch.get("from_update")
+        if start is not None and not (_is_int(start) and start >= 0):
+            return f"{where}.from_update is {start!r}, not a whole number"
     ds = config.get("dataset") or {}
     for mine, theirs in (("dataset_kind", "kind"), ("dataset_sha256", "sha256")):
         if config.get(mine) is not None and ds.get(theirs) is not None and config[mine] != ds[theirs]:
@@ -162,6 +162,14 @@ def config_problem(config) -> str | None:
     if why:
         return why
     return None
+
+
+def _own_references(config: dict) -> list | None:
+    """The run's own reference returns (random, expert) when config.json holds a usable pair: two
+    different finite returns; else None."""
+    own = config.get("own_reference_returns")
+    ok = isinstance(own, list) and len(own) == 2 and all(_finite(x) for x in own) and own[0] != own[1]
+    return own if ok else None
 
 
 #: The fields of a machine record (stack.cpu) and a code record (stack.code_version).
@@ -207,9 +215,7 @@ def records_config_problem(recs: list[dict], config: dict) -> str | None:
             return f"an evaluation at step {r['step']:,}, past the run's {steps:,} steps"
         if _is_int(n) and len(r["returns"]) != n:
             return f"the evaluation at step {r['step']:,} has {len(r['returns'])} episodes, not the run's {n}"
-    env, own = config.get("env_id"), config.get("own_reference_returns")
-    if not (isinstance(own, list) and len(own) == 2 and all(_finite(x) for x in own) and own[0] != own[1]):
-        own = None  # (config_problem names a malformed pair)
+    env, own = config.get("env_id"), _own_references(config)  # (config_problem names a malformed pair)
     for r in evals:  # the scores are the run's returns normalised with its env's (and its own) reference returns
         if not _finite(r["return_mean"]):
             continue  # a diverged evaluation: its scores are not finite either

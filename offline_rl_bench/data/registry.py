@@ -191,10 +191,15 @@ def d4rl_mismatch(ds: Dataset, task: Task) -> str | None:
     """Why ``ds`` is not D4RL's file of ``task`` (None when its layout and size are D4RL's): D4RL's
     -v2 files hold infos/qpos and infos/qvel and a known number of transitions
     (datasets/tasks.toml, [suites.d4rl.transitions])."""
-    known = _registry()["suites"]["d4rl"].get("transitions", {}).get(f"{task.env}-{task.dataset}")
-    rows = ds.meta.get("rows", len(ds))
     if not ds.meta.get("d4rl_infos", False):
         return f"it has no infos/qpos and infos/qvel, which D4RL's {task.id} file has"
+    return _d4rl_size_mismatch(ds.meta.get("rows", len(ds)), task)
+
+
+def _d4rl_size_mismatch(rows: int, task: Task) -> str | None:
+    """Why a file of ``rows`` transitions is not D4RL's ``task`` by its size, or None (within
+    SIZE_TOLERANCE of datasets/tasks.toml's [suites.d4rl.transitions], or no count known)."""
+    known = _registry()["suites"]["d4rl"].get("transitions", {}).get(f"{task.env}-{task.dataset}")
     if known and abs(rows - known) > SIZE_TOLERANCE * known:
         return f"it holds {rows:,} transitions, where D4RL's {task.id} has {known:,}"
     return None
@@ -216,10 +221,10 @@ def recorded_task_problem(config: dict) -> str | None:
     if kind is not None and (kind == "replica") != (known.kind == "replica"):
         return f"dataset_kind is {kind!r}, but registry task {known.id} is a {known.kind} task"
     rows = ds.get("transitions")
-    expect = _registry()["suites"]["d4rl"].get("transitions", {}).get(f"{known.env}-{known.dataset}")
-    if known.suite == "d4rl" and isinstance(rows, int) and expect and \
-            abs(rows + ds.get("dropped_transitions", 0) - expect) > SIZE_TOLERANCE * expect:
-        return f"its dataset holds {rows:,} transitions, where D4RL's {known.id} has {expect:,}: not D4RL's file"
+    if known.suite == "d4rl" and isinstance(rows, int):  # the file's rows: its transitions and those dropped
+        why = _d4rl_size_mismatch(rows + ds.get("dropped_transitions", 0), known)
+        if why:
+            return f"its dataset: {why}: not D4RL's file"
     return None
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from offline_rl_bench import stack
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval.scores import FINAL_EVALS, normalized_score
-from offline_rl_bench.records import read_records, recorded_hparams
+from offline_rl_bench.records import config_problem, read_records, recorded_hparams
 from offline_rl_bench.report.runs import RunData, load_runs
 
 #: Bootstrap draws of each interval.
@@ -89,9 +89,9 @@ def run_argv(r: RunData, runs_dir: Path, steps: int | None, force_precision: boo
     label = c.get("label") or c["algo"]
     swept = None
     if label != c["algo"]:  # a sweep member, "pbrs c=0.3"
-        if " " not in label or "=" not in label.split(" ", 1)[1]:
-            raise ConfigError(f"{r.path / 'config.json'}: its label {label!r} is neither its algo {c['algo']!r} nor a "
-                              f"sweep member's ('{c['algo']} key=value'): it cannot be re-run as recorded")
+        problem = config_problem(c)  # (its label is checked there: "<algo> key=value", naming its hparams' value)
+        if problem:
+            raise ConfigError(f"{r.path / 'config.json'}: {problem}: it cannot be re-run as recorded")
         swept = label.split(" ", 1)[1]
         argv += ["--sweep", swept]
     field = swept.split("=", 1)[0] if swept else None

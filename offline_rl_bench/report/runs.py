@@ -214,13 +214,13 @@ def _load_one(folder: Path) -> RunData:
         recs = read_records(folder / "metrics.jsonl", strict=True)
     except ValueError as e:
         return damaged(str(e).replace(str(folder / "metrics.jsonl"), "metrics.jsonl"))
-    foreign = run_records_problem(recs, cfg) or RunFolder(folder, cfg, 0).records_behind_checkpoint(recs)
-    if foreign:
-        return damaged(f"metrics.jsonl: {foreign}")
     try:
         seed = int(cfg.get("seed", 0))
     except (TypeError, ValueError):
         return damaged(f"config.json: seed {cfg.get('seed')!r} is not an integer")
+    foreign = run_records_problem(recs, cfg) or RunFolder(folder, cfg, seed).records_behind_checkpoint(recs)
+    if foreign:
+        return damaged(f"metrics.jsonl: {foreign}")
     problem = _policy_problem(folder, cfg, seed)
     if problem:
         return damaged(problem)
