@@ -69,3 +69,15 @@ def env_default_kwargs(env_id: str) -> tuple[dict, int | None] | None:
     except (ImportError, AttributeError, ValueError, TypeError):  # an entry point that cannot be inspected
         pass
     return defaults, spec.max_episode_steps
+
+
+@functools.cache
+def episode_limit(env_id: str) -> int | None:
+    """The most steps an episode of ``env_id`` lasts (its registered time limit); None for an id
+    gymnasium does not know or one without a limit."""
+    import gymnasium as gym
+
+    try:
+        return gym.spec(env_id).max_episode_steps
+    except gym.error.Error:
+        return None

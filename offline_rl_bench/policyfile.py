@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import zipfile
 from pathlib import Path
 
@@ -125,6 +126,62 @@ def load_policy(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
         raise RunError(f"{path}: its weights are not the ones it was written with (sha256 {digest[:12]}..., "
                        f"recorded {str(meta.get('weights_sha256'))[:12]}...): the file is damaged or was changed")
     return meta, data
+
+
+def missing_problem(folder: Path, config: dict, recs: list[dict]) -> str | None:
+    """Where a run folder should hold a kept policy and does not, or None. The code that records
+    itself in config.json (``code``) keeps a policy at every evaluation (both came in one
+    version), so such a run with an evaluation and no policy.npz has lost the file that lets its
+    results be evaluated again. A run made before policies were kept (no ``code``) is not held to
+    it; the report's notes count those runs."""
+    if (Path(folder) / FILENAME).exists() or config.get("code") is None:
+        return None
+    if not any(r.get("type") == "eval" for r in recs):
+        return None
+    return (f"{FILENAME}: missing, though the code that made the run (config.json's code) keeps its policy at "
+            f"every evaluation: the file was deleted, so the run cannot be evaluated again; put it back (git "
+            f"checkout) or train the run again")
+
+
+def records_problem(meta: dict, config: dict, recs: list[dict]) -> str | None:
+    """Where a kept policy's ``__meta__`` (checked by :func:`load_policy`) contradicts its run's
+    config.json and records, or None. The runner keeps a policy at every checkpoint: at each
+    evaluation (the evaluation's step and update count) and, in a pretraining phase, at step 0. So
+    the policy's step must be an evaluation's, with that evaluation's update count, or 0 in a run
+    that pretrains (with no more updates than its pretraining has); a finished run's policy is
+    its final one; and its state and action sizes and env are config.json's."""
+    dataset = config.get("dataset") or {}
+    for key, mine in (("obs_dim", dataset.get("obs_dim")), ("act_dim", dataset.get("act_dim")),
+                      ("env_id", config.get("env_id"))):  # (its algo is the agent's class: pbrs for pbrs+cql)
+        if meta.get(key) is not None and mine is not None and meta[key] != mine:
+            return f"its {key} is {meta[key]!r}, not this run's {mine!r} (config.json): the file or the folder was changed"
+    evals = {r["step"]: r for r in recs if r.get("type") == "eval"}
+    step, update = meta["main_step"], meta.get("update")
+    pretrain = (config.get("hparams") or {}).get("pretrain_steps") or 0
+    if step == 0:
+        if not (isinstance(pretrain, int) and pretrain > 0):
+            return ("it says it was written at step 0, but the run has no pretraining phase (its policy is kept at "
+                    "each evaluation): the file was changed")
+        if update is not None and update > pretrain:
+            return (f"it says it was written at step 0 after {update:,} updates, more than the run's {pretrain:,} "
+                    f"pretraining updates: the file was changed")
+    elif step not in evals:
+        return (f"it says it was written at step {step:,}, where the run has no evaluation (a policy is kept at "
+                f"each evaluation): the file was changed")
+    elif update is not None and evals[step].get("update") != update:
+        return (f"it says it was written after {update:,} updates, but the evaluation at step {step:,} was after "
+                f"{evals[step].get('update')!r}: the file was changed")
+    elif evals[step].get("policy_sha256") not in (None, meta["weights_sha256"]):
+        return (f"its weights (sha256 {meta['weights_sha256'][:12]}...) are not the ones evaluated at step {step:,} "
+                f"(the evaluation's record says {str(evals[step]['policy_sha256'])[:12]}...): a policy of another step "
+                f"or run was put back, its meta relabelled")
+    last = max(evals, default=None)
+    steps = config.get("steps")
+    if (last is not None and isinstance(steps, int) and last >= steps and step != last
+            and isinstance(evals[last].get("return_mean"), int | float) and math.isfinite(evals[last]["return_mean"])):
+        return (f"it is the policy of step {step:,}, but the run finished at step {last:,}: it is not the run's "
+                f"final policy (an older file was put back)")
+    return None
 
 
 def load_into(agent, arrays: dict[str, np.ndarray], path: Path) -> None:

@@ -7,8 +7,9 @@ import json
 import math
 from pathlib import Path
 
-from offline_rl_bench.core.config import parse_override
+from offline_rl_bench.core.config import base_algo, load_presets, parse_override
 from offline_rl_bench.data.registry import recorded_task_problem
+from offline_rl_bench.envs import episode_limit
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval.scores import final_score, normalize, normalized_score
 
@@ -52,6 +53,22 @@ def _no_bare_constants(token: str):
     raise ValueError(f"a bare {token} (records write NaN as null and infinities as \"inf\")")
 
 
+def _unique_keys(pairs: list) -> dict:
+    """A JSON object's pairs as a dict, refusing a key given twice (json keeps the last silently)."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"the key {k!r} twice")
+        out[k] = v
+    return out
+
+
+def loads_config(text: str):
+    """A config.json's text parsed as the runner writes it: JSON with no key given twice (a
+    ValueError names one)."""
+    return json.loads(text, object_pairs_hook=_unique_keys)
+
+
 def record_problem(rec) -> str | None:
     """Why ``rec`` (one parsed line of metrics.jsonl) is not a run record, or None when it is: an
     object with a string ``type`` and integer ``step`` and ``update`` (not negative); numbers where
@@ -79,6 +96,10 @@ def record_problem(rec) -> str | None:
                 return f"has {k} that is not a list of numbers"
         if not rec["returns"]:
             return "is an evaluation of no episodes (returns is empty)"
+        digest = rec.get("policy_sha256")
+        if digest is not None and not (isinstance(digest, str) and len(digest) == 64
+                                       and all(c in "0123456789abcdef" for c in digest)):
+            return f"has policy_sha256 {digest!r}, not a sha256 in hex"
         if rec.get("lengths") is not None and len(rec["lengths"]) != len(rec["returns"]):
             return f"has {len(rec['lengths'])} episode lengths for {len(rec['returns'])} returns"
         if _finite(rec["return_mean"]) and all(_finite(x) for x in rec["returns"]):
@@ -101,7 +122,8 @@ def record_problem(rec) -> str | None:
 _CONFIG_TYPES = {"algo": str, "task": str, "run_id": str, "env_id": str, "hparams": dict, "label": (str, None),
                  "preset": (str, None), "status": (str, None), "dataset": (dict, None), "dataset_kind": (str, None),
                  "machine": (dict, None), "code": (dict, None), "made_by": (list, None), "versions": (dict, None),
-                 "precision": (str, None), "checkpoint_digest": (bool, None), "run_uid": (str, None)}
+                 "precision": (str, None), "checkpoint_digest": (bool, None), "run_uid": (str, None),
+                 "hparam_sources": (dict, None)}
 _CONFIG_COUNTS = ("seed", "steps", "eval_episodes", "eval_every")
 
 
@@ -125,6 +147,9 @@ def config_problem(config) -> str | None:
     own = config.get("own_reference_returns")
     if own is not None and _own_references(config) is None:
         return f"own_reference_returns is {own!r}, not a pair of two different finite returns"
+    bad = [k for k, v in (config.get("hparam_sources") or {}).items() if not isinstance(v, str)]
+    if bad:
+        return f"hparam_sources.{bad[0]} is {config['hparam_sources'][bad[0]]!r}, not the name of a source"
     why = _fields_problem("machine", config.get("machine"), _MACHINE_TYPES) or \
         _fields_problem("code", config.get("code"), _CODE_TYPES)
     if why:
@@ -158,9 +183,36 @@ def config_problem(config) -> str | None:
         if config["run_id"] != want:
             return (f"run_id is {config['run_id']!r}, not {want!r} (its task, algo or label and seed): "
                     f"a field was edited")
-    why = recorded_task_problem(config)
+    why = recorded_task_problem(config) or _preset_problem(config)
     if why:
         return why
+    return None
+
+
+def _preset_problem(config: dict) -> str | None:
+    """Where config.json's ``preset`` contradicts the sources of its hyperparameters (the preset
+    is not in the identity digest; the hyperparameters it set are): a source naming another
+    preset, or one of the preset's departures for this algorithm (``algorithms/presets.toml``)
+    taken from a layer below the preset, as if the preset had not been applied."""
+    preset, sources, algo = config.get("preset"), config.get("hparam_sources"), config.get("algo")
+    if not isinstance(sources, dict) or not isinstance(algo, str):
+        return None
+    named = sorted({v.removeprefix("preset ") for v in sources.values()
+                    if isinstance(v, str) and v.startswith("preset ")} - {preset})
+    if named:
+        return (f"preset is {preset!r}, but hparam_sources name preset {named[0]!r}: the preset or the sources "
+                f"were edited")
+    if not isinstance(preset, str) or preset == "":  # "": a run of the Python API, given no preset
+        return None
+    presets = load_presets()
+    if preset not in presets:
+        return f"preset is {preset!r}, not a preset of algorithms/presets.toml ({', '.join(presets)})"
+    budget = presets.get(preset, {}).get("overrides", {}).get(base_algo(algo), {})
+    for key in sorted(budget):
+        src = sources.get(key)
+        if isinstance(src, str) and (src.endswith("[defaults]") or " [tasks." in src):
+            return (f"preset is {preset!r}, which sets {algo}'s {key}, but hparam_sources say {key} came from "
+                    f"{src!r}: the run was not made under that preset (the preset was edited)")
     return None
 
 
@@ -216,6 +268,12 @@ def records_config_problem(recs: list[dict], config: dict) -> str | None:
         if _is_int(n) and len(r["returns"]) != n:
             return f"the evaluation at step {r['step']:,} has {len(r['returns'])} episodes, not the run's {n}"
     env, own = config.get("env_id"), _own_references(config)  # (config_problem names a malformed pair)
+    limit = episode_limit(env) if isinstance(env, str) and any(r.get("lengths") for r in evals) else None
+    for r in evals:  # an episode lasts at least one step and at most the env's time limit
+        for x in r.get("lengths") or []:
+            if not (_is_int(x) and 1 <= x <= (limit or x)):
+                return (f"the evaluation at step {r['step']:,} has an episode of length {x!r}, not a whole number "
+                        f"of steps from 1 to {env}'s limit of {limit or 'no'} steps")
     for r in evals:  # the scores are the run's returns normalised with its env's (and its own) reference returns
         if not _finite(r["return_mean"]):
             continue  # a diverged evaluation: its scores are not finite either
@@ -276,7 +334,7 @@ def read_records(path: Path, strict: bool = False) -> list[dict]:
         rec = None
         if line is not None:
             try:
-                rec = json.loads(line, parse_constant=_no_bare_constants)
+                rec = json.loads(line, parse_constant=_no_bare_constants, object_pairs_hook=_unique_keys)
             except json.JSONDecodeError:
                 why = "is not valid JSON"
             except ValueError as e:  # NaN, Infinity: JSON has no such tokens, and dumps() never writes them

@@ -25,6 +25,7 @@ from pathlib import Path
 from offline_rl_bench.data.dataset import file_sha256
 from offline_rl_bench.errors import DatasetError, FolderLocked, RunError
 from offline_rl_bench.fsutil import atomic_write_json, named, safe_load
+from offline_rl_bench.policyfile import missing_problem as missing_policy_problem
 from offline_rl_bench.records import (
     HPARAMS_ADDED,
     DamagedRecords,
@@ -43,6 +44,11 @@ DIGEST_FILE = "checkpoint.json"
 #: Fields of config.json that must match for a folder to be resumed (steps may grow).
 MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
                "eval_seed", "precision", "precision_detail")
+
+
+#: The run folders this process has opened (made or locked) for writing, in order: what an
+#: interrupted command may have left to resume (``bench run``'s Ctrl-C message reads it).
+OPENED: list[Path] = []
 
 
 class RunFolder:
@@ -195,6 +201,7 @@ class RunFolder:
         failed before writing anything) is removed."""
         made = not self.out.exists()
         self.out.mkdir(parents=True, exist_ok=True)
+        OPENED.append(self.out)
         lock, done = FolderLock(self.out), None
         try:
             lock.__enter__()
@@ -255,6 +262,9 @@ class RunFolder:
         if problem:
             raise RunError(f"{self.metrics_path}: {problem}{so}. Use --restart to move the folder aside and start "
                            f"again.")
+        missing = missing_policy_problem(self.out, self.config, recs)  # "policy.npz: missing, ..."
+        if missing:
+            raise RunError(f"{self.out}/{missing}{so}")
         return recs
 
     def identity(self) -> dict:
@@ -289,8 +299,9 @@ class RunFolder:
         if ident != mine and not (ident.get("config_sha256") in self._older_digests()
                                   and {k: ident.get(k) for k in ("run_id", "seed")} == {k: mine[k] for k in ("run_id", "seed")}):
             what = [k for k in ("run_id", "seed", "config_sha256") if ident.get(k) != mine[k]]
-            return (f"belongs to another run (run {ident.get('run_id')}, seed {ident.get('seed')}; its "
-                    f"{', '.join(what)} differ from this folder's config.json)")
+            differ = (f"its {', '.join(what)} differ from this folder's config.json" if what else
+                      f"it holds fields a run's identity does not ({', '.join(sorted(set(ident) - set(mine)))})")
+            return f"belongs to another run (run {ident.get('run_id')}, seed {ident.get('seed')}; {differ})"
         return None
 
     def check_identity(self, ckpt: dict) -> None:

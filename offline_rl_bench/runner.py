@@ -48,7 +48,8 @@ from offline_rl_bench.eval.scores import normalize, normalized_score, ref_scores
 from offline_rl_bench.fsutil import atomic_write_json, atomic_write_text
 from offline_rl_bench.loggers import Loggers
 from offline_rl_bench.policyfile import FILENAME as POLICY_FILE
-from offline_rl_bench.policyfile import load_into, load_policy, save_policy
+from offline_rl_bench.policyfile import actor_arrays, load_into, load_policy, save_policy, weights_digest
+from offline_rl_bench.policyfile import records_problem as policy_records_problem
 from offline_rl_bench.records import (
     HPARAMS_ADDED,
     PRECISIONS,
@@ -56,6 +57,7 @@ from offline_rl_bench.records import (
     config_problem,
     dumps,
     folder_result,
+    loads_config,
     read_records,
     run_folder,
     run_id,
@@ -391,7 +393,10 @@ class Run:
                                   obs_transform=normalizer, own_refs=self.own_refs)
                     hist = diagnostics(n)["policy/action_dist_values"][:HIST_SAMPLES]
                     rec = {"type": "eval", "step": main_step, "update": n, **ev,
-                           "action_dist_sample": [round(float(x), 5) for x in hist.cpu()]}
+                           "action_dist_sample": [round(float(x), 5) for x in hist.cpu()],
+                           # the weights this evaluation saw, which policy.npz keeps: a policy put
+                           # back from an earlier step (its __meta__ relabelled) is told by them
+                           "policy_sha256": weights_digest(actor_arrays(agent))}
                     with _signals_held():  # the evaluation's record and its checkpoint, or neither
                         log.write(rec)
                         if not math.isfinite(ev["return_mean"]):
@@ -611,6 +616,16 @@ def flushes_denormals(device: torch.device) -> bool:
     return _CPU_FLUSH["supported"]
 
 
+def _compile_failure(e: Exception) -> bool:
+    """Whether ``e`` is a compiled update's refusal to compile: dynamo's or inductor's errors, or
+    ``CompileUnsupported``. Asked only of a compiled run's errors, since naming
+    ``torch._dynamo.exc`` imports torch._dynamo (and sympy): in an ``except`` clause it ran for
+    every exception, a Ctrl-C or SIGTERM included, and a signal that landed inside torch's own
+    import of sympy then ended an eager run in an AttributeError traceback (exit 1, a sweep cell
+    recorded as failed) instead of exit 130/143."""
+    return isinstance(e, CompileUnsupported) or isinstance(e, torch._dynamo.exc.TorchDynamoException)
+
+
 def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> dict:
     """Drive :meth:`Run.steps` from its first ``batch`` with the agent's own update, to the run's
     result: a run alone (update noise from the global generator), or one seed of a stack going on
@@ -629,8 +644,8 @@ def _drive(run: Run, steps, batch, generator: torch.Generator | None = None) -> 
             try:
                 with updates_flushing_denormals(run.device):
                     metrics = run.agent.update(batch, **own)
-            except (torch._dynamo.exc.TorchDynamoException, CompileUnsupported) as e:
-                if not run.compiled:
+            except Exception as e:  # (not a bare tuple of dynamo's classes: see _compile_failure)
+                if not (run.compiled and _compile_failure(e)):
                     raise
                 run.compiled = False
                 run.agent.eager_update()
@@ -648,7 +663,7 @@ def read_run_config(run: Path) -> dict:
     """A run folder's config.json, or a RunError that names it and says what is wrong."""
     path = Path(run) / "config.json"
     try:
-        config = json.loads(path.read_text())
+        config = loads_config(path.read_text())
     except FileNotFoundError:
         raise RunError(f"{run}: no config.json: not a run folder of `bench run`") from None
     except (OSError, ValueError) as e:
@@ -763,10 +778,10 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     config = read_run_config(run)
     if source == "auto":
         source = "checkpoint" if (run / "checkpoint.pt").exists() else "policy"
+    recs = RunFolder(run, config, int(config["seed"])).checked_records(", so the run is not evaluated")
     if source == "policy" and not (run / POLICY_FILE).exists():
         raise RunError(f"{run}: no checkpoint.pt and no {POLICY_FILE}: nothing to evaluate (runs made before "
                        f"policies were kept have their records only)")
-    recs = RunFolder(run, config, int(config["seed"])).checked_records(", so the run is not evaluated")
     evals = {r["step"]: r for r in recs if r["type"] == "eval"}
     _cls, _cfg, agent = built_agent(config)
     if source == "checkpoint":
@@ -785,15 +800,9 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     else:
         meta, arrays = kept_policy(run, config)
         load_into(agent, arrays, run / POLICY_FILE)
-        dataset = config.get("dataset") or {}
-        for key, mine in (("obs_dim", dataset.get("obs_dim")), ("act_dim", dataset.get("act_dim")),
-                          ("env_id", config["env_id"])):  # (its algo is the agent's class: pbrs for pbrs+cql)
-            if meta.get(key) not in (None, mine) and mine is not None:
-                raise RunError(f"{run / POLICY_FILE}: its {key} is {meta.get(key)!r}, not this run's {mine!r} "
-                               f"(config.json): the file or the folder was changed")
-        if evals and meta["main_step"] not in evals.keys() | {0}:  # 0: written during a behaviour pretraining
-            raise RunError(f"{run / POLICY_FILE}: it says it was written at step {meta['main_step']:,}, where the run "
-                           f"has no evaluation (a policy is kept at each evaluation): the file was changed")
+        problem = policy_records_problem(meta, config, recs)
+        if problem:
+            raise RunError(f"{run / POLICY_FILE}: {problem}")
         step = meta["main_step"]  # a count: load_policy checks its meta's types
     try:
         recorded_norm = json.loads((run / "transforms.json").read_text())["state_normalizer"]
@@ -819,12 +828,19 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     first = run_eval_seed(int(config["seed"])) if seed is None else seed
     ev = evaluate(agent.act, config["env_id"], n, seed=first, obs_transform=norm,
                   own_refs=tuple(own) if own else None, frames=frames)
+    bad = [i for i, x in enumerate(ev["returns"]) if not math.isfinite(x)]
+    if bad:  # training keeps a policy only after an evaluation with finite returns (else: diverged)
+        raise RunError(f"{run / ('checkpoint.pt' if source == 'checkpoint' else POLICY_FILE)}: evaluated to a "
+                       f"non-finite return in episode {bad[0] + 1} of {n} (its weights are finite, but its actions "
+                       f"or the env's state are not). A run keeps a policy only after an evaluation with finite "
+                       f"returns, so this is not the policy the run kept; nothing is recorded")
     recorded = evals.get(step)
     same_protocol = seed is None and n == int(config["eval_episodes"])
     return {"run": config["run_id"], "run_uid": config.get("run_uid"), "step": step, "source": source, "episodes": n,
             "eval_seed": first, **ev,
             "recorded_return_mean": recorded["return_mean"] if recorded else None,
-            "matches_record": (recorded["returns"] == ev["returns"]) if recorded and same_protocol else None}
+            "matches_record": (recorded["returns"] == ev["returns"] and recorded.get("lengths", ev["lengths"]) == ev["lengths"])
+            if recorded and same_protocol else None}
 
 
 def record_evaluation(run: Path, result: dict) -> Path:

@@ -70,7 +70,11 @@ def test_an_unedited_run_and_one_without_a_policy_are_reported(finished_run, tmp
     run = copy_run(finished_run, tmp_path)
     [r] = load_runs([tmp_path / "copy"])
     assert not r.damage and r.evals
-    (run / "policy.npz").unlink()  # a run made before policies were kept: records only
+    (run / "policy.npz").unlink()  # a run made before policies were kept: records only, and no code
+    cfg = json.loads((run / "config.json").read_text())
+    for k in ("code", "made_by"):  # (the code that records itself keeps policies: test_reliability_round6)
+        cfg.pop(k, None)
+    (run / "config.json").write_text(json.dumps(cfg))
     [r] = load_runs([tmp_path / "copy"])
     assert not r.damage and r.evals
 
@@ -380,6 +384,8 @@ def test_own_references_edited_with_their_scores_disagree_with_the_other_runs_on
         shutil.copytree(finished_run, dst)
         cfg = json.loads((dst / "config.json").read_text())
         cfg.update(own_reference_returns=own, seed=seed, run_id=f"hopper_tiny-v2/td3bc/seed{seed}")
+        for k in ("code", "made_by"):  # a run made before policies were kept (no policy.npz below)
+            cfg.pop(k, None)
         (dst / "config.json").write_text(json.dumps(cfg))
         recs = read_records(dst / "metrics.jsonl")
         for r in recs:

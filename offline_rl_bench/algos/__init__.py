@@ -16,26 +16,11 @@ from offline_rl_bench.algos.td3bc import TD3BC
 from offline_rl_bench.algos.td3cvae import TD3CVAE
 from offline_rl_bench.algos.uwac import UWAC
 from offline_rl_bench.core.agent import Agent
-from offline_rl_bench.core.config import algo_variants
+from offline_rl_bench.core.config import VARIANT_SEP, algo_variants, base_algo, split_variant  # noqa: F401 (re-exported)
 from offline_rl_bench.errors import ConfigError
 
 ALGORITHMS = {cls.name: cls for cls in (BC, TD3BC, CQL, IQL, TD3CVAE, ReBRAC, SACN, EDAC, UWAC, MOPO, BRS, PBRS, SACAgent)}
 
-
-#: ``<algo>+<variant>`` names a variant of an algorithm: its ``[variants.<variant>]`` table in
-#: ``algorithms/<algo>.toml`` (settings, a ``label`` and the sentence of its source it ``follows``)
-#: applied over the algorithm's defaults. Its runs are their own column (``pbrs+cql``).
-VARIANT_SEP = "+"
-
-
-def split_variant(name: str) -> tuple[str, str | None]:
-    """``"pbrs+cql"`` -> ``("pbrs", "cql")``; ``"pbrs"`` -> ``("pbrs", None)``."""
-    base, sep, variant = name.partition(VARIANT_SEP)
-    return base, (variant if sep else None)
-
-
-def base_algo(name: str) -> str:
-    return split_variant(name)[0]
 
 
 def get_algo(name: str):

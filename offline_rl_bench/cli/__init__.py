@@ -122,7 +122,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt as e:
         how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
-        if args.command in ("run", "sweep", "reproduce"):  # the commands that train, and resume
+        from offline_rl_bench.runfolder import OPENED
+
+        if args.command in ("run", "reproduce") and not OPENED:  # before a folder: nothing to resume
+            print(f"{how} before any run folder was made or opened: nothing was written, so nothing is left to "
+                  f"resume; the same command starts afresh", file=sys.stderr)
+        elif args.command in ("run", "sweep", "reproduce"):  # the commands that train, and resume
             print(f"{how}: run the same command again to resume; each run goes on from its last checkpoint "
                   f"(one cut before its first checkpoint starts again)", file=sys.stderr)
         else:

@@ -114,6 +114,22 @@ def _shown_path(path: Path) -> str:
         return str(path)
 
 
+#: ``<algo>+<variant>`` names a variant of an algorithm: its ``[variants.<variant>]`` table in
+#: ``algorithms/<algo>.toml`` (settings, a ``label`` and the sentence of its source it ``follows``)
+#: applied over the algorithm's defaults. Its runs are their own column (``pbrs+cql``).
+VARIANT_SEP = "+"
+
+
+def split_variant(name: str) -> tuple[str, str | None]:
+    """``"pbrs+cql"`` -> ``("pbrs", "cql")``; ``"pbrs"`` -> ``("pbrs", None)``."""
+    base, sep, variant = name.partition(VARIANT_SEP)
+    return base, (variant if sep else None)
+
+
+def base_algo(name: str) -> str:
+    return split_variant(name)[0]
+
+
 def preset_layers(preset: str, overrides: dict | None) -> list[tuple[str, dict]]:
     """A preset's departures for one algorithm as :func:`resolve`'s ``layers`` (none if it has none)."""
     return [(f"preset {preset}", overrides)] if overrides else []

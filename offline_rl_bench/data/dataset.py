@@ -156,9 +156,10 @@ def check_float32_range(arr: np.ndarray, key: str, source: str) -> None:
 
 
 def as_numbers(arr: np.ndarray, key: str, source: str) -> np.ndarray:
-    """``arr`` if it holds numbers (floats, integers or booleans); strings or objects, which numpy
-    would parse or refuse at the float32 cast, are an error naming the file and the key."""
-    if arr.dtype.kind not in "fiub":
+    """``arr`` if it holds numbers (floats or integers); strings or objects, which numpy would parse
+    or refuse at the float32 cast, are an error naming the file and the key, and so are booleans
+    (observations, actions and rewards are never true/false: such an array is some other data)."""
+    if arr.dtype.kind not in "fiu":
         raise DatasetError(f"{source}: key '{key}' has dtype {arr.dtype}, expected numbers")
     return arr
 

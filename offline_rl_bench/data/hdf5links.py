@@ -30,6 +30,9 @@ def check_node(f, key: str, path: Path) -> bool:
     node, where = f, ""
     for part in [p for p in key.split("/") if p]:
         name, hops = part, 0
+        if not isinstance(node, h5py.Group):  # 'metadata/env_id' with metadata an array, not a group
+            raise DatasetError(f"{path}: '{where.rstrip('/')}' is a {type(node).__name__.lower()}, not a group, so "
+                               f"'{key}' cannot be read in it (D4RL and Minari keep such keys in groups)")
         while True:
             try:
                 link = node.get(name, getlink=True)

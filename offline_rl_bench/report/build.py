@@ -291,10 +291,19 @@ def baseline_comparison(scores: dict, base: str, algos: list[str] | None = None)
             reach = stats.support(stats.probability_of_improvement, x, y)
             no_interval = len(one_seed) == 2 * len(tasks)
             said = f"{seeds} seed{'' if seeds == 1 else 's'} against {base_seeds}"
-            # one seed a side everywhere: the bootstrap has nothing to draw, and no verdict is said
-            text = (f"{name}: no verdict between {algo} and {base}: one seed a side, so there is no interval "
-                    f"(P({algo} > {base}) = {p[0]:.2f} from one seed of each)." if no_interval
-                    else stats.verdict(algo, base, name, p, reach, said))
+            # a side with one seed on a task: the interval leaves out that side's spread (and has no
+            # width at all with one seed a side everywhere), so it bears no verdict
+            sides = sorted({a for a, _ in one_seed})
+            if no_interval:
+                text = (f"{name}: no verdict between {algo} and {base}: one seed a side, so there is no interval "
+                        f"(P({algo} > {base}) = {p[0]:.2f} from one seed of each).")
+            elif one_seed:
+                where = "" if name != "all tasks" else " on " + ", ".join(sorted({t for _, t in one_seed}))
+                text = (f"{name}: no verdict between {algo} and {base} yet: {' and '.join(sides)} "
+                        f"{'has' if len(sides) == 1 else 'have'} one seed{where}, whose spread the interval leaves "
+                        f"out (P({algo} > {base}) = {p[0]:.2f} [{p[1]:.2f}, {p[2]:.2f}], {said}).")
+            else:
+                text = stats.verdict(algo, base, name, p, reach, said)
             rows.append({"algo": algo, "base": base, "task": name, "seeds": seeds, "base_seeds": base_seeds,
                          "no_interval": no_interval, "one_seed": one_seed,
                          "iqm": stats.stratified_bootstrap_ci(stats.iqm, x),
@@ -342,7 +351,8 @@ def baseline_markdown(rows: list[dict], base_column: str | None = None) -> str:
                                "bootstrap over seeds, " + BOOTSTRAP_METHOD[frozenset(methods)] + ", to which a side "
                                "with one seed on a task adds none of its spread (the row says so). Verdict: 'better' "
                                "or 'worse' where P's interval excludes 0.5, 'no evidence of a difference' where it "
-                               "holds 0.5, with a note where P cannot reach 0.5 or 1 over the seeds at hand.\n")
+                               "holds 0.5, with a note where P cannot reach 0.5 or 1 over the seeds at hand; none "
+                               "while a side has one seed on a task.\n")
 
 
 #: How the intervals of a table were computed, in words, by the set of methods its cells used.

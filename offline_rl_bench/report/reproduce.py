@@ -106,9 +106,16 @@ def _records(path: Path, steps: int) -> list[dict]:
             for rec in read_records(path / "metrics.jsonl") if rec["step"] <= steps]
 
 
+#: Record fields added since some committed runs were made: compared where both records hold them.
+ADDED_RECORD_FIELDS = ("policy_sha256",)
+
+
 def first_difference(a: list[dict], b: list[dict]) -> str | None:
     """Where two runs' records first differ (``step 1,500 train critic/loss``), None if equal."""
     for x, y in zip(a, b, strict=False):
+        late = [k for k in ADDED_RECORD_FIELDS if (k in x) != (k in y)]
+        if late:
+            x, y = ({k: v for k, v in r.items() if k not in late} for r in (x, y))
         if x != y:
             keys = sorted(k for k in set(x) | set(y) if x.get(k) != y.get(k))
             return f"step {x.get('step', y.get('step')):,} {x.get('type')} {', '.join(keys[:3])}" + \

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -15,7 +14,9 @@ from offline_rl_bench.errors import BenchError, RunError
 from offline_rl_bench.eval.scores import FINAL_EVALS
 from offline_rl_bench.policyfile import FILENAME as POLICY_FILE
 from offline_rl_bench.policyfile import load_policy
-from offline_rl_bench.records import config_problem, read_records, run_records_problem
+from offline_rl_bench.policyfile import missing_problem as missing_policy_problem
+from offline_rl_bench.policyfile import records_problem as policy_records_problem
+from offline_rl_bench.records import config_problem, loads_config, read_records, run_records_problem
 from offline_rl_bench.runfolder import RunFolder
 
 #: The paper's protocol: a cell with fewer steps is marked.
@@ -171,15 +172,18 @@ def check_unique(runs: list[RunData]) -> None:
         first[key] = r.path
 
 
-def _policy_problem(folder: Path, cfg: dict, seed: int) -> str | None:
+def _policy_problem(folder: Path, cfg: dict, seed: int, recs: list[dict]) -> str | None:
     """Where the kept policy says config.json is not the one it was trained under, or None: its
     identity (the digest of the fields a resume must match, hyperparameters included) against the
     folder's config.json, as ``bench eval`` and a resume check it. A config.json edited after the
     run (its hparams, its seed) would otherwise put the run under settings it was not trained
-    with. A run with no policy.npz (made before policies were kept) is not checked."""
+    with. A run with no policy.npz is checked only where its config.json names the code that made
+    it: that code keeps a policy at every evaluation (both came in one version), so a run of it
+    with an evaluation and no policy has lost the file that lets it be evaluated again; a run made
+    before policies were kept is marked as such in the table's notes (:func:`kept_policy_note`)."""
     path = folder / POLICY_FILE
     if not path.exists():
-        return None
+        return missing_policy_problem(folder, cfg, recs)
     try:
         meta, _ = load_policy(path)
     except RunError as e:
@@ -188,7 +192,8 @@ def _policy_problem(folder: Path, cfg: dict, seed: int) -> str | None:
     if problem:
         return (f"{POLICY_FILE}: the run's policy {problem}: config.json was edited after the run, or the "
                 f"policy is another run's")
-    return None
+    problem = policy_records_problem(meta, cfg, recs)
+    return f"{POLICY_FILE}: {problem}" if problem else None
 
 
 def _load_one(folder: Path) -> RunData:
@@ -200,7 +205,7 @@ def _load_one(folder: Path) -> RunData:
         return RunData(folder, guess[0], guess[1], int(seed) if seed.isdigit() else 0, {}, damage=why)
 
     try:
-        cfg = json.loads((folder / "config.json").read_text())
+        cfg = loads_config((folder / "config.json").read_text())
     except FileNotFoundError:
         return damaged("config.json: missing")
     except (ValueError, OSError) as e:
@@ -221,7 +226,7 @@ def _load_one(folder: Path) -> RunData:
     foreign = run_records_problem(recs, cfg) or RunFolder(folder, cfg, seed).records_behind_checkpoint(recs)
     if foreign:
         return damaged(f"metrics.jsonl: {foreign}")
-    problem = _policy_problem(folder, cfg, seed)
+    problem = _policy_problem(folder, cfg, seed, recs)
     if problem:
         return damaged(problem)
     return RunData(folder, cfg.get("label") or cfg["algo"], cfg["task"], seed, cfg,

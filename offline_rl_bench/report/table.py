@@ -20,6 +20,7 @@ from offline_rl_bench import stack
 from offline_rl_bench.core.config import algo_variants
 from offline_rl_bench.data.registry import all_tasks
 from offline_rl_bench.paths import DATASETS_DIR
+from offline_rl_bench.policyfile import FILENAME as POLICY_FILE
 from offline_rl_bench.records import HPARAMS_ADDED
 from offline_rl_bench.report.runs import PAPER_STEPS, RunData
 from offline_rl_bench.report.stats import STD_NOTE, pm, sample_std
@@ -179,6 +180,21 @@ def provenance_notes(groups: dict) -> list[str]:
     return [head, *per_cell]
 
 
+def kept_policy_note(groups: dict) -> list[str]:
+    """How many of the table's runs keep their final policy (policy.npz), so that their scores can be
+    evaluated again; the rest (made before runs kept one) can only be trained again."""
+    runs = [r for members in groups.values() for r in members]
+    kept = sum(r.path is not None and (r.path / POLICY_FILE).is_file() for r in runs)
+    if not runs:
+        return []
+    if kept == len(runs):
+        return ["kept policies: every run keeps its final policy (policy.npz; `bench eval RUN` evaluates it again)"]
+    rest = (f"the other {len(runs) - kept} were made before runs kept their policy, so their scores can be checked "
+            f"only by training them again (`bench reproduce`)")
+    return [f"kept policies: {kept} of {len(runs)} runs keep their final policy (policy.npz; `bench eval RUN` "
+            f"evaluates it again); {rest}" if kept else f"kept policies: none; {rest.replace('the other ', 'all ')}"]
+
+
 def mixed_settings(runs: list[RunData]) -> list[str]:
     """What differs between the runs averaged into one cell (hyperparameters field by field, and
     the protocol fields above), as ``field: value (seeds), value (seeds)``; [] when they agree."""
@@ -236,7 +252,10 @@ def build_table(runs: list[RunData], published: bool = True, which: str = "last"
         if mixed:
             tab.notes.append(f"{t} / {a} averages runs made with different settings: {'; '.join(mixed)}")
     tab.notes.append("a cell: the mean " + STD_NOTE + " of each seed's final score")
-    tab.notes.extend(provenance_notes(groups))
+    usable = {key: [r for r in members if not r.damage] for key, members in groups.items()}
+    usable = {key: members for key, members in usable.items() if members}  # (damaged runs: their cells say so)
+    tab.notes.extend(provenance_notes(usable))
+    tab.notes.extend(kept_policy_note(usable))
     for a in algos:  # a variant column says what it is and which sentence of its source it follows
         base, _, name = a.split()[0].partition("+")
         meta = algo_variants(base).get(name) if name else None

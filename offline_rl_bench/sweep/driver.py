@@ -152,7 +152,7 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
                   f"thread each; logs in {runs_dir / 'logs'}")
     est = {c.name: remaining_seconds(c, rates, True) for c in todo}
     starts = {c.name: c.log.stat().st_size if c.log.exists() else 0 for c in todo}
-    t0, spent, done_est, finished = time.perf_counter(), 0.0, 0.0, []
+    t0, spent, done_est, finished, ended = time.perf_counter(), 0.0, 0.0, [], set()
     bar = Progress(TextColumn("[bold]grid"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                    TextColumn("{task.fields[eta]}"), console=console, disable=not (progress and console.is_terminal))
     tid = bar.add_task("grid", total=len(todo), eta="")
@@ -160,6 +160,8 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
     def on_done(cell: Cell, rc: int, wall: float, host: str) -> None:
         nonlocal spent, done_est
         finished.append(cell)
+        if rc not in CUT_EXITS:  # finished, diverged or failed: not a cell cut by the interruption
+            ended.add(cell.name)
         head = f"[{len(finished)}/{len(todo)}] {cell.name}"
         if rc == 0:
             r = cell_result(cell)
@@ -198,8 +200,9 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
             status = executor.run(todo, on_done) if todo else {}
     except KeyboardInterrupt as e:
         how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
-        console.print(f"{how} after {len(finished)}/{len(todo)} cells: every cell keeps its last checkpoint; "
-                      f"run the same command again to continue the grid")
+        console.print(f"{how}: {len(ended)} of {len(todo)} cells ended in this sitting; every other cell keeps its last "
+                      f"checkpoint (one cut before its first starts again). Run the same command again to continue "
+                      f"the grid")
         return EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
     finally:
         executor.close()

@@ -45,6 +45,7 @@ from offline_rl_bench.records import (
     config_differences,
     config_problem,
     folder_result,
+    loads_config,
     read_records,
     recorded_precision,
     run_folder,
@@ -58,15 +59,34 @@ from offline_rl_bench.stack import PRECISION_CHOICES, resolve_precision
 MAX_CELLS = 20_000
 
 
-def csv_list(text: str) -> list[str]:
+def csv_list(text: str, top_level: bool = False) -> list[str]:
     """The items of a comma-separated option value; an empty item between commas ("bc,,td3bc") is
-    refused (ConfigError), not dropped. A trailing comma is allowed."""
-    items = [t.strip() for t in text.split(",")]
+    refused (ConfigError), not dropped. A trailing comma is allowed. ``top_level``: commas inside
+    brackets or quotes do not split (``[64,64],[128,128]`` is two items)."""
+    items = [t.strip() for t in (_top_level_split(text) if top_level else text.split(","))]
     if items and items[-1] == "":
         items.pop()
     if "" in items:
         raise ConfigError(f"{text!r}: an empty item between commas")
     return items
+
+
+def _top_level_split(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets and quotes."""
+    out, depth, quote, start = [], 0, None, 0
+    for i, ch in enumerate(text):
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+        elif ch == "," and depth == 0:
+            out.append(text[start:i])
+            start = i + 1
+    return [*out, text[start:]]
 
 
 def preset_budget(preset: dict, algo: str) -> dict:
@@ -180,7 +200,7 @@ def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list
     if "." in key:
         raise ConfigError(f"--sweep {sweep}: give the field without an algorithm ('{key.split('.', 1)[1]}=...'); "
                           f"the sweep applies to every selected algorithm that has it")
-    raws = csv_list(values)
+    raws = csv_list(values, top_level=True)
     if not raws:
         raise ConfigError(f"--sweep {sweep}: no values; give them as field=v1,v2,...")
     parsed = [parse_override(f"{key}={raw}")[1] for raw in raws]
@@ -198,6 +218,10 @@ def sweep_variants(sweep: str | None, algos: list[str], overrides: dict) -> list
             raise ConfigError(f"--sweep {sweep}: --set also sets {a}'s '{key}' (to {overrides[a][key]!r}); give the "
                               f"field in one of them")
         for raw, v in zip(raws, parsed_a, strict=True):
+            if isinstance(v, list | dict):  # its value would have to name the run's folder
+                raise ConfigError(f"--sweep {sweep}: '{raw}' is a list; a swept value names its run folder, so only "
+                                  f"numbers and words can be swept. Make one run per value with --set {key}={raw} "
+                                  f"and its own --runs-dir, or a variant in algorithms/{base_algo(a)}.toml")
             check_name(f"{key}{raw}", f"--sweep value '{raw}'", hint=" (sweep over numbers or words)")
             out.append((a, f"{a} {key}={raw}", {**overrides[a], key: v}))
     return out
@@ -466,7 +490,7 @@ def classify(cell: Cell) -> Cell:
     cell.state, cell.reason, cell.done_updates = "new", "", 0
     if cfg_path.exists():
         try:
-            old = json.loads(cfg_path.read_text())
+            old = loads_config(cfg_path.read_text())
             if not isinstance(old, dict):
                 raise ValueError("not a JSON object")
         except (OSError, ValueError) as e:
