@@ -130,16 +130,19 @@ def load_policy(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
 
 def missing_problem(folder: Path, config: dict, recs: list[dict]) -> str | None:
     """Where a run folder should hold a kept policy and does not, or None. The code that records
-    itself in config.json (``code``) keeps a policy at every evaluation (both came in one
-    version), so such a run with an evaluation and no policy.npz has lost the file that lets its
-    results be evaluated again. A run made before policies were kept (no ``code``) is not held to
-    it; the report's notes count those runs."""
-    if (Path(folder) / FILENAME).exists() or config.get("code") is None:
+    itself in config.json (``code``, and each stretch's in ``made_by``) keeps a policy at every
+    evaluation (both came in one version), and names its weights in each evaluation record
+    (``policy_sha256``), so such a run with an evaluation and no policy.npz has lost the file that
+    lets its results be evaluated again. A run made before policies were kept (none of these) is
+    not held to it; the report's notes count those runs."""
+    if (Path(folder) / FILENAME).exists() or not any(r.get("type") == "eval" for r in recs):
         return None
-    if not any(r.get("type") == "eval" for r in recs):
+    stretches = config.get("made_by") if isinstance(config.get("made_by"), list) else []
+    if (config.get("code") is None and not any(isinstance(s, dict) and s.get("code") for s in stretches)
+            and not any(r.get("policy_sha256") for r in recs)):  # no sign of the code that keeps policies
         return None
-    return (f"{FILENAME}: missing, though the code that made the run (config.json's code) keeps its policy at "
-            f"every evaluation: the file was deleted, so the run cannot be evaluated again; put it back (git "
+    return (f"{FILENAME}: missing, though the code that made the run (its config.json's code, or its "
+            f"records' policy_sha256) keeps its policy at every evaluation: the file was deleted, so the run cannot be evaluated again; put it back (git "
             f"checkout) or train the run again")
 
 

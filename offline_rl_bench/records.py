@@ -290,6 +290,11 @@ def records_config_problem(recs: list[dict], config: dict) -> str | None:
             if abs(want - r[key]) > 1e-6 * max(1.0, abs(want)):
                 return (f"the evaluation at step {r['step']:,} has {key} {r[key]!r}, not its return's {what} "
                         f"({want!r})")
+    named = [r["step"] for r in evals if r.get("policy_sha256") is not None]
+    if named and len(named) < len(evals):  # the code that names an evaluation's weights names them all
+        bare = next(r["step"] for r in evals if r.get("policy_sha256") is None)
+        return (f"the evaluation at step {bare:,} has no policy_sha256, though the run's evaluation at step "
+                f"{named[0]:,} has one (its code names the weights of every evaluation): a field was removed")
     if _is_int(every) and every > 0 and evals:
         have = {r["step"] for r in evals}
         missing = sorted(set(range(every, evals[-1]["step"] + 1, every)) - have)
@@ -379,7 +384,7 @@ def dumps(rec: dict) -> str:
 def folder_result(out: Path, config: dict | None = None) -> dict:
     """The summary row of one run folder: final score (mean of the last 10 evaluations), return,
     own-reference score, steps evaluated."""
-    config = config if config is not None else json.loads((Path(out) / "config.json").read_text())
+    config = config if config is not None else loads_config((Path(out) / "config.json").read_text())
     recs = read_records(Path(out) / "metrics.jsonl")
     evals = [r for r in recs if r.get("type") == "eval"]
     # normalised when the env has reference scores (a diverged evaluation stores null scores)

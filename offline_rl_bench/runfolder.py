@@ -25,7 +25,10 @@ from pathlib import Path
 from offline_rl_bench.data.dataset import file_sha256
 from offline_rl_bench.errors import DatasetError, FolderLocked, RunError
 from offline_rl_bench.fsutil import atomic_write_json, named, safe_load
+from offline_rl_bench.policyfile import FILENAME as POLICY_FILE
+from offline_rl_bench.policyfile import load_policy
 from offline_rl_bench.policyfile import missing_problem as missing_policy_problem
+from offline_rl_bench.policyfile import records_problem as policy_records_problem
 from offline_rl_bench.records import (
     HPARAMS_ADDED,
     DamagedRecords,
@@ -33,6 +36,7 @@ from offline_rl_bench.records import (
     config_problem,
     dumps,
     folder_result,
+    loads_config,
     read_records,
     recorded_precision,
     run_records_problem,
@@ -147,7 +151,7 @@ class RunFolder:
                                f"is unknown, so they are not replaced. {fix}")
             return None
         try:
-            old = json.loads(path.read_text())
+            old = loads_config(path.read_text())
             problem = config_problem(old)
             if problem:
                 raise ValueError(problem)
@@ -262,10 +266,35 @@ class RunFolder:
         if problem:
             raise RunError(f"{self.metrics_path}: {problem}{so}. Use --restart to move the folder aside and start "
                            f"again.")
-        missing = missing_policy_problem(self.out, self.config, recs)  # "policy.npz: missing, ..."
-        if missing:
-            raise RunError(f"{self.out}/{missing}{so}")
+        problem = self.kept_policy_problem(recs)  # "policy.npz: ..."
+        if problem:
+            raise RunError(f"{self.out}/{problem}{so}")
         return recs
+
+    def kept_policy_problem(self, recs: list[dict]) -> str | None:
+        """What is wrong with the folder's kept policy against this run, as ``"policy.npz: ..."``,
+        or None: a file that is not a policy or whose weights are not the ones it was written with
+        (:func:`~offline_rl_bench.policyfile.load_policy`), another run's (its identity), one that
+        contradicts the records (:func:`~offline_rl_bench.policyfile.records_problem`), or none
+        where the run's code keeps one (:func:`~offline_rl_bench.policyfile.missing_problem`, held
+        to the folder's own config.json). Every command that reads a run checks it here."""
+        path = self.out / POLICY_FILE
+        if not path.exists():
+            try:
+                recorded = loads_config((self.out / "config.json").read_text())
+            except (OSError, ValueError):
+                recorded = self.config
+            return missing_policy_problem(self.out, recorded if isinstance(recorded, dict) else self.config, recs)
+        try:
+            meta, _ = load_policy(path)
+        except RunError as e:
+            return f"{POLICY_FILE}: {str(e).removeprefix(f'{path}: ')}"
+        problem = self.identity_problem(meta.get("identity"))
+        if problem:
+            return (f"{POLICY_FILE}: the run's policy {problem}: config.json was edited after the run, or the "
+                    f"policy is another run's")
+        problem = policy_records_problem(meta, self.config, recs)
+        return f"{POLICY_FILE}: {problem}" if problem else None
 
     def identity(self) -> dict:
         """What a checkpoint says of the run it belongs to: run id, seed, and a digest of the

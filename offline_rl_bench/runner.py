@@ -852,6 +852,12 @@ def record_evaluation(run: Path, result: dict) -> Path:
     (and the replica's own normalisation where the run has its references), the step and what
     was evaluated, and the code and CPU that evaluated it."""
     config = read_run_config(run)
+    if result.get("matches_record") is False:  # the run's own protocol, other episodes than its record's
+        raise RunError(f"{run}: this evaluation of step {result['step']:,} (the run's own seeds and episodes) is not "
+                       f"the one the run recorded there (return {result['return_mean']:.1f} against "
+                       f"{result['recorded_return_mean']:.1f}), so it is not kept: on the CPU and stack that made the "
+                       f"run it is the same episode for episode, and a differing one says the policy or the machine "
+                       f"differs")
     scores = normalized_score(config["env_id"], result["returns"])
     own = config.get("own_reference_returns")
     rec = {"run": result["run"], "run_uid": result.get("run_uid"), "step": result["step"], "source": result["source"],

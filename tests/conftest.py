@@ -126,6 +126,21 @@ def finished_tiny_run(tmp) -> Path:
     return next((tmp / "runs").glob("*/td3bc/seed0"))
 
 
+def as_made_before_policies(run) -> None:
+    """Make run folder ``run`` look as a run of the code before runs kept their policy: no
+    policy.npz, no ``code`` or ``made_by`` in config.json, no ``policy_sha256`` in its records."""
+    from offline_rl_bench.records import dumps, read_records
+
+    (run / "policy.npz").unlink(missing_ok=True)
+    cfg = json.loads((run / "config.json").read_text())
+    for k in ("code", "made_by"):
+        cfg.pop(k, None)
+    (run / "config.json").write_text(json.dumps(cfg))
+    recs = read_records(run / "metrics.jsonl")
+    (run / "metrics.jsonl").write_text("".join(dumps({k: v for k, v in r.items() if k != "policy_sha256"}) + "\n"
+                                               for r in recs))
+
+
 def copy_run(run, tmp_path, name="copy") -> Path:
     """A copy of a run folder under ``tmp_path/name``, at the same <task>/<algo>/seed<k> path."""
     dst = tmp_path / name / run.relative_to(run.parents[2])

@@ -84,10 +84,12 @@ def test_bench_eval_refuses_another_runs_policy_or_checkpoint(tmp_path, capsys):
     import shutil
 
     s0, s1 = _two_seeds(tmp_path)
+    own = (s0 / "policy.npz").read_bytes()
     shutil.copy(s1 / "policy.npz", s0 / "policy.npz")
     assert main(["eval", str(s0), "--from", "policy"]) == 2
     err = capsys.readouterr().err
-    assert "policy.npz: belongs to another run" in err and "seed 1" in err
+    assert "policy.npz: the run's policy belongs to another run" in err and "seed 1" in err
+    (s0 / "policy.npz").write_bytes(own)  # (so that the checkpoint below is what is refused)
     shutil.copy(s1 / "checkpoint.pt", s0 / "checkpoint.pt")
     assert main(["eval", str(s0)]) == 2  # its bytes are not the ones this run wrote
     assert "are not those the run wrote" in capsys.readouterr().err

@@ -8,7 +8,7 @@ import torch
 from offline_rl_bench.cli import main
 from offline_rl_bench.records import read_records
 from offline_rl_bench.runner import FolderLock
-from tests.conftest import synthetic_arrays, write_h5
+from tests.conftest import as_made_before_policies, synthetic_arrays, write_h5
 
 TINY = ["--set", "hidden=[16,16]", "--set", "batch_size=32"]
 
@@ -376,6 +376,7 @@ def test_a_folder_from_before_precision_detail_resumes_only_under_the_same_schem
     runs = tmp_path / "runs"
     assert main(_argv(data, runs, 200, "td3bc", "--precision", precision, "--force-precision")) == 0
     cfg_path = _folder(runs, "td3bc") / "config.json"
+    as_made_before_policies(cfg_path.parent)  # (precision_detail is older than kept policies)
     cfg = json.loads(cfg_path.read_text())
     del cfg["precision_detail"]
     cfg_path.write_text(json.dumps(cfg))
@@ -474,6 +475,7 @@ def test_a_bf16_folder_from_while_autocast_wrapped_backward_counts_as_the_scheme
     runs = tmp_path / "runs"
     assert main(_argv(data, runs, 200, "td3bc", "--precision", "bf16", "--force-precision")) == 0
     cfg_path = _folder(runs, "td3bc") / "config.json"
+    as_made_before_policies(cfg_path.parent)  # (that scheme is older than kept policies)
     cfg = json.loads(cfg_path.read_text())
     cfg["precision_detail"], cfg["compile"] = BF16_NAME_BEFORE, compiled
     cfg_path.write_text(json.dumps(cfg))

@@ -14,7 +14,15 @@ from offline_rl_bench.cli import main
 from offline_rl_bench.errors import EXIT_CUT, Terminated
 from offline_rl_bench.records import DamagedRecords, read_records
 from offline_rl_bench.runner import FolderLock
-from tests.conftest import TINY_RUN, folder_files, synthetic_arrays, tiny_run_argv, tiny_run_folder, write_h5
+from tests.conftest import (
+    TINY_RUN,
+    as_made_before_policies,
+    folder_files,
+    synthetic_arrays,
+    tiny_run_argv,
+    tiny_run_folder,
+    write_h5,
+)
 
 
 @pytest.fixture
@@ -432,6 +440,7 @@ def test_a_run_recorded_before_a_field_existed_resumes_and_evaluates(tmp_path, d
     argv = [a if a != "td3bc" else "pbrs" for a in tiny_run_argv(data, runs)] + ["--set", "pretrain_steps=20"]
     assert main(argv) == 0
     folder = runs / "hopper_tiny-v2" / "pbrs" / "seed0"
+    as_made_before_policies(folder)  # (bc_warmup_until is older than kept policies)
     cfg = json.loads((folder / "config.json").read_text())
     del cfg["hparams"]["bc_warmup_until"]
     del cfg["checkpoint_digest"]  # written before checkpoints had digests too

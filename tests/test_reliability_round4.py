@@ -334,6 +334,8 @@ def test_a_policy_with_nan_weights_or_a_forged_step_or_size_is_not_evaluated(fin
             np.savez(f, __meta__=np.array(json.dumps({**meta, **forged})), **arrays)
         assert main(["eval", str(run), "--from", "policy"]) == 2
         assert message in capsys.readouterr().err
+    with open(run / "policy.npz", "wb") as f:  # the policy as written, so that the checkpoint is what is refused
+        np.savez(f, __meta__=np.array(json.dumps(meta)), **arrays)
     cfg = json.loads((run / "config.json").read_text())
     ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
     ckpt["agent"]["model"] = {k: (torch.full_like(v, float("nan")) if k.startswith("actor.") and v.is_floating_point()

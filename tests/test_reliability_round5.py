@@ -7,7 +7,7 @@ import pytest
 
 from offline_rl_bench.cli import main
 from offline_rl_bench.records import read_records
-from tests.conftest import copy_run, finished_tiny_run
+from tests.conftest import as_made_before_policies, copy_run, finished_tiny_run
 
 
 @pytest.fixture(scope="module")
@@ -70,11 +70,7 @@ def test_an_unedited_run_and_one_without_a_policy_are_reported(finished_run, tmp
     run = copy_run(finished_run, tmp_path)
     [r] = load_runs([tmp_path / "copy"])
     assert not r.damage and r.evals
-    (run / "policy.npz").unlink()  # a run made before policies were kept: records only, and no code
-    cfg = json.loads((run / "config.json").read_text())
-    for k in ("code", "made_by"):  # (the code that records itself keeps policies: test_reliability_round6)
-        cfg.pop(k, None)
-    (run / "config.json").write_text(json.dumps(cfg))
+    as_made_before_policies(run)  # records only (a run of this code without its policy: test_reliability_round6)
     [r] = load_runs([tmp_path / "copy"])
     assert not r.damage and r.evals
 
@@ -384,16 +380,15 @@ def test_own_references_edited_with_their_scores_disagree_with_the_other_runs_on
         shutil.copytree(finished_run, dst)
         cfg = json.loads((dst / "config.json").read_text())
         cfg.update(own_reference_returns=own, seed=seed, run_id=f"hopper_tiny-v2/td3bc/seed{seed}")
-        for k in ("code", "made_by"):  # a run made before policies were kept (no policy.npz below)
-            cfg.pop(k, None)
         (dst / "config.json").write_text(json.dumps(cfg))
+        as_made_before_policies(dst)  # (its policy's identity names seed 0)
         recs = read_records(dst / "metrics.jsonl")
         for r in recs:
             r.update(run=cfg["run_id"], seed=seed)
             if r["type"] == "eval":
                 r["score_own_mean"] = 100 * (r["return_mean"] - own[0]) / (own[1] - own[0])
         (dst / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
-        for f in ("policy.npz", "checkpoint.pt", "checkpoint.json"):  # (their identity names seed 0)
+        for f in ("checkpoint.pt", "checkpoint.json"):  # (their identity names seed 0)
             (dst / f).unlink()
     runs = load_runs([tmp_path / "copy"])
     assert len(runs) == 2 and all("differ from those of the other runs on the same data" in r.damage for r in runs), \

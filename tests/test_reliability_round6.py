@@ -8,7 +8,7 @@ import pytest
 
 from offline_rl_bench.cli import main
 from offline_rl_bench.records import dumps, read_records
-from tests.conftest import copy_run, finished_tiny_run
+from tests.conftest import as_made_before_policies, copy_run, finished_tiny_run
 
 
 @pytest.fixture(scope="module")
@@ -127,18 +127,34 @@ def test_the_table_says_how_many_runs_keep_their_policy(finished_run, tmp_path):
     from offline_rl_bench.report.build import build_report
 
     copy_run(finished_run, tmp_path, "kept")
-    old = copy_run(finished_run, tmp_path, "old")  # a run made before policies were kept: no code, no policy
-    (old / "policy.npz").unlink()
-    cfg = json.loads((old / "config.json").read_text())
-    for k in ("code", "made_by"):
-        cfg.pop(k, None)
-    (old / "config.json").write_text(json.dumps(cfg))
+    old = copy_run(finished_run, tmp_path, "old")
+    as_made_before_policies(old)
     assert not _loaded(tmp_path / "old").damage
     res = build_report([tmp_path / "old"], tmp_path / "rep-old")
     text = (res["out"] / "table.md").read_text()
-    assert "kept policies: none; all 1 were made before runs kept their policy" in text, text
+    assert "kept policies: none; the run was made before runs kept their policy, so its scores" in text, text
     res = build_report([tmp_path / "kept"], tmp_path / "rep-kept")
-    assert "kept policies: every run keeps its final policy" in (res["out"] / "table.md").read_text()
+    assert "kept policies: every run keeps its policy" in (res["out"] / "table.md").read_text()
+    copy_run(old, tmp_path / "kept", "x")  # (same seed: give it seed 1's folder)
+    moved = tmp_path / "kept" / "x" / old.relative_to(tmp_path / "old")
+    cfg = json.loads((moved / "config.json").read_text())
+    cfg.update(seed=1, run_id=cfg["run_id"].replace("seed0", "seed1"))
+    target = tmp_path / "kept" / old.relative_to(tmp_path / "old").parent / "seed1"
+    target.mkdir()
+    for f in moved.iterdir():
+        (target / f.name).write_bytes(f.read_bytes())
+    (target / "config.json").write_text(json.dumps(cfg))
+    recs = read_records(target / "metrics.jsonl")
+    (target / "metrics.jsonl").write_text("".join(dumps({**r, "run": cfg["run_id"], "seed": 1}) + "\n" for r in recs))
+    for f in ("checkpoint.pt", "checkpoint.json"):
+        (target / f).unlink(missing_ok=True)
+    import shutil
+
+    shutil.rmtree(tmp_path / "kept" / "x")
+    res = build_report([tmp_path / "kept"], tmp_path / "rep-mixed")
+    text = (res["out"] / "table.md").read_text()
+    assert ("kept policies: 1 of 2 runs keep their policy (policy.npz, that of their last evaluation; `bench eval "
+            "RUN` evaluates it again); the other 1 was made before runs kept their policy, so its scores") in text, text
 
 
 @pytest.mark.parametrize("edit, message", [
@@ -339,7 +355,7 @@ def test_a_damaged_run_is_not_counted_in_the_tables_provenance_notes(finished_ru
     (bad / "policy.npz").unlink()
     res = build_report([tmp_path / "mixed"], tmp_path / "rep")
     text = (res["out"] / "table.md").read_text()
-    assert "kept policies: every run keeps its final policy" in text and "CPU not recorded" not in text, text
+    assert "kept policies: every run keeps its policy" in text and "CPU not recorded" not in text, text
 
 
 def test_a_deleted_policy_is_refused_by_run_sweep_and_eval_as_by_report(finished_run, tmp_path, capsys):
@@ -405,3 +421,89 @@ def test_one_seed_on_one_side_gives_no_verdict_either(tmp_path):
     write_run(r, "hopper-medium-v2", "pbrs", 1, [42.0] * 10)
     (row,) = build_report([r], tmp_path / "rep2")["vs_baseline"]
     assert row["verdict"].startswith("hopper-medium-v2: pbrs is worse than cql"), row
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda run: (run / "policy.npz").write_bytes(b"junk"), "not a policy file"),
+    (lambda run: _rewrite_meta(run, main_step=100, update=100), "are not the ones evaluated at step 100"),
+])
+def test_bench_run_sweep_and_eval_check_the_policy_as_report_does(finished_run, tmp_path, capsys, damage, message):
+    # before: bench run read a finished run with a junk or put-back policy.npz as finished (exit
+    # 0), sweep counted it done and eval (from its checkpoint) evaluated it; report called it damaged
+    from tests.conftest import synthetic_arrays, write_h5
+
+    run = copy_run(finished_run, tmp_path)
+    damage(run)
+    data = write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+    argv = ["--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100", "--eval-episodes",
+            "2", "--runs-dir", str(tmp_path / "copy"), "--no-progress", "--set", "hidden=[32,32]", "--set",
+            "batch_size=32"]
+    before = (run / "metrics.jsonl").read_bytes()
+    assert main(["run", *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert main(["sweep", *argv, "--dry-run"]) == 2
+    assert message in capsys.readouterr().err
+    assert main(["eval", str(run)]) == 2
+    assert message in capsys.readouterr().err
+    assert (run / "metrics.jsonl").read_bytes() == before
+
+
+def test_a_policy_sha256_removed_from_some_records_only_is_damage(finished_run, tmp_path):
+    # before: removing it from the final record let a put-back policy through there
+    run = copy_run(finished_run, tmp_path)
+    recs = read_records(run / "metrics.jsonl")
+    last = max(i for i, r in enumerate(recs) if r["type"] == "eval")
+    recs[last].pop("policy_sha256")
+    (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
+    assert "at step 200 has no policy_sha256, though the run's evaluation at step 100 has one" in \
+        _loaded(tmp_path / "copy").damage
+
+
+def test_eval_record_refuses_an_evaluation_that_differs_from_the_record(finished_run, tmp_path, capsys):
+    # before: `bench eval --record` kept an evaluation it had just shown to differ from the run's
+    # record of the same step, seeds and episodes
+    run = copy_run(finished_run, tmp_path)
+    recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
+    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
+    assert main(["eval", str(run), "--record"]) == 2
+    assert "is not the one the run recorded there" in capsys.readouterr().err
+    assert not (run / "evals").exists()
+
+
+def test_bench_run_refuses_a_config_key_given_twice_and_keeps_the_file(finished_run, tmp_path, capsys):
+    # before: the one command that accepted it, and a resume then rewrote config.json without it
+    from tests.conftest import synthetic_arrays, write_h5
+
+    run = copy_run(finished_run, tmp_path)
+    text = (run / "config.json").read_text()
+    (run / "config.json").write_text(text.replace("{", '{"seed": 0, ', 1))
+    before = (run / "config.json").read_bytes()
+    data = write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+    assert main(["run", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
+                 "--eval-episodes", "2", "--runs-dir", str(tmp_path / "copy"), "--no-progress", "--set",
+                 "hidden=[32,32]", "--set", "batch_size=32"]) == 2
+    assert "the key 'seed' twice" in capsys.readouterr().err
+    assert (run / "config.json").read_bytes() == before
+
+
+def test_bench_run_reads_a_run_made_before_policies_were_kept(finished_run, tmp_path, capsys):
+    # before: refused with "the code that made the run (config.json's code) keeps its policy",
+    # read from the new run's config, not the folder's
+    from tests.conftest import synthetic_arrays, write_h5
+
+    run = copy_run(finished_run, tmp_path)
+    as_made_before_policies(run)
+    for f in ("checkpoint.pt", "checkpoint.json"):
+        (run / f).unlink(missing_ok=True)
+    data = write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+    assert main(["run", "--algo", "td3bc", "--dataset", str(data), "--steps", "200", "--eval-every", "100",
+                 "--eval-episodes", "2", "--runs-dir", str(tmp_path / "copy"), "--no-progress", "--set",
+                 "hidden=[32,32]", "--set", "batch_size=32"]) == 0, capsys.readouterr().err
+
+
+def test_parquet_export_into_a_missing_folder_is_one_line(finished_run, tmp_path, capsys):
+    pytest.importorskip("pyarrow")
+    assert main(["export", str(finished_run.parents[2]), "--format", "parquet", "--out",
+                 str(tmp_path / "nodir" / "x.parquet")]) == 2
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "Traceback" not in err, err

@@ -518,10 +518,9 @@ def test_bench_eval_reproduces_the_recorded_evaluation_and_writes_a_video(tmp_pa
     (folder / "policy.npz").unlink()  # lost: this code keeps a policy at every evaluation
     assert main(["eval", str(folder)]) == 2
     assert "policy.npz: missing" in capsys.readouterr().err
-    cfg = json.loads((folder / "config.json").read_text())
-    for k in ("code", "made_by"):  # a run made before policies were kept: its records only
-        cfg.pop(k, None)
-    (folder / "config.json").write_text(json.dumps(cfg))
+    from tests.conftest import as_made_before_policies
+
+    as_made_before_policies(folder)  # a run made before policies were kept: its records only
     assert main(["eval", str(folder)]) == 2
     assert "no checkpoint.pt and no policy.npz" in capsys.readouterr().err
 

@@ -67,6 +67,9 @@ def export(runs: list[RunData], out: Path, fmt: str) -> Path:
     if fmt == "csv":
         return write_csv(rows, out, EVAL_COLUMNS)
     if fmt == "parquet":
+        if not Path(out).parent.is_dir():  # (pandas says so in an OSError of its own, with no file named)
+            raise ConfigError(f"--out {out}: its folder {Path(out).parent} does not exist (or is not a folder); "
+                              f"make it first")
         try:
             import pandas as pd
         except ImportError:

@@ -10,12 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from offline_rl_bench.core.config import load_presets
-from offline_rl_bench.errors import BenchError, RunError
+from offline_rl_bench.errors import BenchError
 from offline_rl_bench.eval.scores import FINAL_EVALS
-from offline_rl_bench.policyfile import FILENAME as POLICY_FILE
-from offline_rl_bench.policyfile import load_policy
-from offline_rl_bench.policyfile import missing_problem as missing_policy_problem
-from offline_rl_bench.policyfile import records_problem as policy_records_problem
 from offline_rl_bench.records import config_problem, loads_config, read_records, run_records_problem
 from offline_rl_bench.runfolder import RunFolder
 
@@ -172,30 +168,6 @@ def check_unique(runs: list[RunData]) -> None:
         first[key] = r.path
 
 
-def _policy_problem(folder: Path, cfg: dict, seed: int, recs: list[dict]) -> str | None:
-    """Where the kept policy says config.json is not the one it was trained under, or None: its
-    identity (the digest of the fields a resume must match, hyperparameters included) against the
-    folder's config.json, as ``bench eval`` and a resume check it. A config.json edited after the
-    run (its hparams, its seed) would otherwise put the run under settings it was not trained
-    with. A run with no policy.npz is checked only where its config.json names the code that made
-    it: that code keeps a policy at every evaluation (both came in one version), so a run of it
-    with an evaluation and no policy has lost the file that lets it be evaluated again; a run made
-    before policies were kept is marked as such in the table's notes (:func:`kept_policy_note`)."""
-    path = folder / POLICY_FILE
-    if not path.exists():
-        return missing_policy_problem(folder, cfg, recs)
-    try:
-        meta, _ = load_policy(path)
-    except RunError as e:
-        return f"{POLICY_FILE}: {str(e).removeprefix(f'{path}: ')}"
-    problem = RunFolder(folder, cfg, seed).identity_problem(meta.get("identity"))
-    if problem:
-        return (f"{POLICY_FILE}: the run's policy {problem}: config.json was edited after the run, or the "
-                f"policy is another run's")
-    problem = policy_records_problem(meta, cfg, recs)
-    return f"{POLICY_FILE}: {problem}" if problem else None
-
-
 def _load_one(folder: Path) -> RunData:
     parts = folder.parts
     guess = (parts[-2] if len(parts) > 1 else "?", parts[-3] if len(parts) > 2 else "?")
@@ -226,7 +198,7 @@ def _load_one(folder: Path) -> RunData:
     foreign = run_records_problem(recs, cfg) or RunFolder(folder, cfg, seed).records_behind_checkpoint(recs)
     if foreign:
         return damaged(f"metrics.jsonl: {foreign}")
-    problem = _policy_problem(folder, cfg, seed, recs)
+    problem = RunFolder(folder, cfg, seed).kept_policy_problem(recs)
     if problem:
         return damaged(problem)
     return RunData(folder, cfg.get("label") or cfg["algo"], cfg["task"], seed, cfg,

@@ -188,11 +188,15 @@ def kept_policy_note(groups: dict) -> list[str]:
     if not runs:
         return []
     if kept == len(runs):
-        return ["kept policies: every run keeps its final policy (policy.npz; `bench eval RUN` evaluates it again)"]
-    rest = (f"the other {len(runs) - kept} were made before runs kept their policy, so their scores can be checked "
-            f"only by training them again (`bench reproduce`)")
-    return [f"kept policies: {kept} of {len(runs)} runs keep their final policy (policy.npz; `bench eval RUN` "
-            f"evaluates it again); {rest}" if kept else f"kept policies: none; {rest.replace('the other ', 'all ')}"]
+        return ["kept policies: every run keeps its policy (policy.npz, that of its last evaluation; `bench eval "
+                "RUN` evaluates it again)"]
+    n = len(runs) - kept
+    made = f"{'was' if n == 1 else 'were'} made before runs kept their policy, so {'its' if n == 1 else 'their'}"
+    rest = f"{n} {made} scores can be checked only by training again (`bench reproduce`)"
+    return [f"kept policies: {kept} of {len(runs)} runs keep their policy (policy.npz, that of their last "
+            f"evaluation; `bench eval RUN` evaluates it again); the other {rest}" if kept
+            else f"kept policies: none; {'the run' if n == 1 else f'all {n} runs'} {made} scores can be checked only "
+                 f"by training again (`bench reproduce`)"]
 
 
 def mixed_settings(runs: list[RunData]) -> list[str]:
