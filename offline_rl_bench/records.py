@@ -291,10 +291,12 @@ def records_config_problem(recs: list[dict], config: dict) -> str | None:
                 return (f"the evaluation at step {r['step']:,} has {key} {r[key]!r}, not its return's {what} "
                         f"({want!r})")
     named = [r["step"] for r in evals if r.get("policy_sha256") is not None]
-    if named and len(named) < len(evals):  # the code that names an evaluation's weights names them all
-        bare = next(r["step"] for r in evals if r.get("policy_sha256") is None)
-        return (f"the evaluation at step {bare:,} has no policy_sha256, though the run's evaluation at step "
-                f"{named[0]:,} has one (its code names the weights of every evaluation): a field was removed")
+    if named:  # the code that names an evaluation's weights names them all from its first (a run begun by
+        # older code and resumed by this one has them from the resume on)
+        bare = next((r["step"] for r in evals if r["step"] > named[0] and r.get("policy_sha256") is None), None)
+        if bare is not None:
+            return (f"the evaluation at step {bare:,} has no policy_sha256, though the run's evaluation at step "
+                    f"{named[0]:,} has one (its code names the weights of every evaluation): a field was removed")
     if _is_int(every) and every > 0 and evals:
         have = {r["step"] for r in evals}
         missing = sorted(set(range(every, evals[-1]["step"] + 1, every)) - have)

@@ -507,3 +507,19 @@ def test_parquet_export_into_a_missing_folder_is_one_line(finished_run, tmp_path
                  str(tmp_path / "nodir" / "x.parquet")]) == 2
     err = capsys.readouterr().err
     assert "does not exist" in err and "Traceback" not in err, err
+
+
+def test_a_run_begun_before_records_named_their_weights_resumes_and_reports(finished_run, tmp_path):
+    # the committed grid's unfinished runs (made at a commit that wrote no policy_sha256) resumed by
+    # this code: their records name the weights from the resume on, which is not damage
+    from tests.conftest import synthetic_arrays, write_h5
+
+    run = copy_run(finished_run, tmp_path)
+    _strip_policy_digests(run)
+    data = write_h5(tmp_path / "hopper_tiny-v2.hdf5", synthetic_arrays(n=400))
+    assert main(["run", "--algo", "td3bc", "--dataset", str(data), "--steps", "300", "--eval-every", "100",
+                 "--eval-episodes", "2", "--runs-dir", str(tmp_path / "copy"), "--no-progress", "--set",
+                 "hidden=[32,32]", "--set", "batch_size=32"]) == 0
+    evals = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
+    assert [("policy_sha256" in r) for r in evals] == [False, False, True]
+    assert not _loaded(tmp_path / "copy").damage
