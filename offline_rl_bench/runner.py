@@ -49,7 +49,6 @@ from offline_rl_bench.fsutil import atomic_write_json, atomic_write_text
 from offline_rl_bench.loggers import Loggers
 from offline_rl_bench.policyfile import FILENAME as POLICY_FILE
 from offline_rl_bench.policyfile import actor_arrays, load_into, load_policy, save_policy, weights_digest
-from offline_rl_bench.policyfile import records_problem as policy_records_problem
 from offline_rl_bench.records import (
     HPARAMS_ADDED,
     PRECISIONS,
@@ -799,10 +798,7 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
                            f"NaN or infinity): no policy to evaluate")
     else:
         meta, arrays = kept_policy(run, config)
-        load_into(agent, arrays, run / POLICY_FILE)
-        problem = policy_records_problem(meta, config, recs)
-        if problem:
-            raise RunError(f"{run / POLICY_FILE}: {problem}")
+        load_into(agent, arrays, run / POLICY_FILE)  # (checked_records held it to the records above)
         step = meta["main_step"]  # a count: load_policy checks its meta's types
     try:
         recorded_norm = json.loads((run / "transforms.json").read_text())["state_normalizer"]
