@@ -5,6 +5,7 @@ docs_dir: docs
 strict: true
 exclude_docs: |
   gen_cli.py
+  gen_readme_table.py
   site_hooks.py
   __pycache__/
 

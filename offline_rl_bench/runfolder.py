@@ -252,23 +252,23 @@ class RunFolder:
                     f"written after one: records are missing")
         return None
 
-    def checked_records(self, so: str = "") -> list[dict]:
+    def checked_records(self, so: str = "", fix: str | None = None) -> list[dict]:
         """The run's records, read strictly and checked against its config.json
         (:func:`~offline_rl_bench.records.run_records_problem`, its steps aside: a finished run
         asked for fewer steps reports what it has). Damaged records, or another run's, are a
-        RunError naming the file and line; ``so`` says what is then not done."""
+        RunError naming the file and line; ``so`` says what is then not done, ``fix`` what to do
+        about it (default: --restart, for the commands that train)."""
+        given, fix = fix, fix or "Use --restart to move the folder aside and start again."
         try:
             recs = read_records(self.metrics_path, strict=True)
         except DamagedRecords as e:
-            raise RunError(f"{e}. The records cannot be trusted{so}. Use --restart to move the folder aside and "
-                           f"start again.") from None
+            raise RunError(f"{e}. The records cannot be trusted{so}. {fix}") from None
         problem = run_records_problem(recs, {**self.config, "steps": None}) or self.records_behind_checkpoint(recs)
         if problem:
-            raise RunError(f"{self.metrics_path}: {problem}{so}. Use --restart to move the folder aside and start "
-                           f"again.")
+            raise RunError(f"{self.metrics_path}: {problem}{so}. {fix}")
         problem = self.kept_policy_problem(recs)  # "policy.npz: ..."
         if problem:
-            raise RunError(f"{self.out}/{problem}{so}")
+            raise RunError(f"{self.out}/{problem}{so}" + (f". {given}" if given else ""))
         return recs
 
     def kept_policy_problem(self, recs: list[dict]) -> str | None:

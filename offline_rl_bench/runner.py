@@ -764,6 +764,11 @@ def kept_policy(run: Path, config: dict) -> tuple[dict, dict]:
     return meta, arrays
 
 
+#: what to do about a damaged run folder that ``bench eval`` refuses (not --restart: eval trains nothing)
+EVAL_FIX = ("bench eval evaluates only a folder whose records, config and policy agree: put back the run's own files "
+            "(e.g. `git checkout -- FOLDER` for a committed run), or train it again with `bench run ... --restart`")
+
+
 def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None, frames: list | None = None,
                  source: str = "auto") -> dict:
     """``bench eval``: a run folder's policy evaluated again with the state normaliser the run
@@ -777,7 +782,7 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     config = read_run_config(run)
     if source == "auto":
         source = "checkpoint" if (run / "checkpoint.pt").exists() else "policy"
-    recs = RunFolder(run, config, int(config["seed"])).checked_records(", so the run is not evaluated")
+    recs = RunFolder(run, config, int(config["seed"])).checked_records(", so the run is not evaluated", fix=EVAL_FIX)
     if source == "policy" and not (run / POLICY_FILE).exists():
         raise RunError(f"{run}: no checkpoint.pt and no {POLICY_FILE}: nothing to evaluate (runs made before "
                        f"policies were kept have their records only)")
@@ -833,7 +838,10 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     recorded = evals.get(step)
     same_protocol = seed is None and n == int(config["eval_episodes"])
     return {"run": config["run_id"], "run_uid": config.get("run_uid"), "step": step, "source": source, "episodes": n,
-            "eval_seed": first, **ev,
+            "eval_seed": first, **ev, "made_here": stack.made_here(config),
+            "made_on": sorted({stack.cpu_label(m) if isinstance(m, dict) else "an unrecorded CPU" for m in
+                               [config.get("machine"), *(s.get("machine") for s in config.get("made_by") or []
+                                                         if isinstance(s, dict))]}),
             "recorded_return_mean": recorded["return_mean"] if recorded else None,
             "matches_record": (recorded["returns"] == ev["returns"] and recorded.get("lengths", ev["lengths"]) == ev["lengths"])
             if recorded and same_protocol else None}

@@ -122,6 +122,19 @@ def cpu() -> dict:
             "torch_capability": capability}
 
 
+def made_here(cfg: dict) -> bool:
+    """Whether a run (its config.json's dict) was made, every stretch of it, on this machine's kind
+    of CPU kernels (model, matmul flags, torch's capability) and with the pinned stack installed
+    here: where the suite is deterministic, so that its records can be expected to the bit."""
+    here = cpu()
+    versions = cfg.get("versions") or {}
+    if not all(_base(str(versions.get(k))) == _base(str(v or "")) for k, v in installed().items()):
+        return False
+    machines = [cfg.get("machine"), *(s.get("machine") for s in cfg.get("made_by") or [] if isinstance(s, dict))]
+    return all(isinstance(m, dict) and m.get("torch_capability") == here["torch_capability"]
+               and m.get("flags") == here["flags"] and m.get("model") == here["model"] for m in machines)
+
+
 def native_bf16() -> bool:
     """Whether this CPU multiplies bf16 matrices natively (AMX or AVX512-BF16): elsewhere torch
     emulates bf16 matmuls, measured 17x slower than fp32 for CQL (AMD EPYC, AVX2)."""

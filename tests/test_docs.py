@@ -219,3 +219,18 @@ def test_the_sites_commands_fit_its_code_column():
     assert not long, long
     css = (DOCS / "stylesheets" / "extra.css").read_text()
     assert re.search(r"pre > code \{[^}]*white-space: pre-wrap", css)
+
+
+def test_readme_results_table_is_the_committed_six_task_report():
+    """Issue 39: the README's Results show Table 1 of the committed six-task report
+    (reports/cpu-table1), number for number: docs/gen_readme_table.py renders it from the
+    report's table.csv, and a rebuilt report that changes a cell fails here until the README is
+    rewritten (`python3 docs/gen_readme_table.py --write`)."""
+    spec = importlib.util.spec_from_file_location("gen_readme_table", DOCS / "gen_readme_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    want = mod.render()
+    have = mod.readme_table((ROOT / "README.md").read_text())
+    assert have is not None, "README.md has no Results table (a row starting '| algorithm | halfcheetah-')"
+    assert have == want, f"README.md's Results table is not the committed report's; it should be:\n{want}"
+    assert want.count("\n") == len(mod.ROWS) + 2 and "± " in want

@@ -387,9 +387,11 @@ def test_eval_compares_the_episode_lengths_too(finished_run, tmp_path, capsys):
     run = copy_run(finished_run, tmp_path)
     recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
     _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
-    assert main(["eval", str(run), "--json"]) == 0
-    [row] = json.loads(capsys.readouterr().out)
+    assert main(["eval", str(run), "--json"]) == 1  # made on this CPU kind: a difference is an error (round 7)
+    out = capsys.readouterr()
+    [row] = json.loads(out.out)
     assert row["matches_record"] is False, row
+    assert "the policy, the env or the folder changed" in out.err
 
 
 def test_boolean_rewards_are_refused_by_name(tmp_path, capsys):

@@ -36,6 +36,12 @@ def cmd_reproduce(args) -> int:
         if args.steps is not None and isinstance(every, int) and every > 0 and args.steps % every:
             raise ConfigError(f"--steps {args.steps}: {r.path} evaluates every {every:,} steps; give a multiple of "
                               f"{every:,}, so that the re-run stops at an evaluation the committed run made")
+    longer = [r for r in chosen if args.steps is not None and isinstance(r.config.get("steps"), int)
+              and args.steps > r.config["steps"]]
+    if longer:  # a re-run compares with what the committed run made: never more than its steps
+        print(f"bench reproduce: --steps {args.steps:,} is more than {len(longer)} of the chosen runs made (e.g. "
+              f"{longer[0].path}: {longer[0].config['steps']:,} steps); they are re-run whole, to their own steps",
+              file=sys.stderr)
     if fresh.resolve() == Path(args.runs).resolve():
         raise ConfigError(f"--out {out}: its runs/ is the committed runs dir; choose another --out")
     argvs = [rp.run_argv(r, fresh, args.steps, args.force_precision) for r in chosen]  # refusals before any write

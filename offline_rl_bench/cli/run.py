@@ -243,12 +243,33 @@ def cmd_eval(args) -> int:
 
 
 def _eval_status(folders, rows, failed) -> int:
-    """0 when every folder was evaluated; else 1, after saying which were not."""
-    if not failed:
-        return 0
-    print(f"bench eval: {len(rows)} of {len(folders)} run folder(s) evaluated; {len(failed)} not (above)",
-          file=sys.stderr)
-    return 1
+    """0 when every folder was evaluated and none differs from its record where it must not; else
+    1, after saying which were not evaluated, and which differ.
+
+    A run's own seeds and episodes at an evaluated step give its record back episode for episode
+    on the CPU kernels and stack that made it, so a difference there says the policy, the env or
+    the folder changed: that is an error. Made on another CPU (or stack), float32 rounding may
+    change an episode, so a difference is reported, with both CPUs, and is not an error."""
+    from offline_rl_bench import stack
+
+    bad = 0
+    for r in rows:
+        if r.get("matches_record") is not False:
+            continue
+        made_on = ", ".join(r.get("made_on") or ["an unrecorded CPU"])
+        if r.get("made_here"):
+            bad += 1
+            print(f"bench eval: {r['run']}: step {r['step']:,} evaluated with the run's own seeds and episodes differs "
+                  f"from the run's record, on the CPU kind and stack that made it ({made_on}), where it is the same "
+                  f"episode for episode: the policy, the env or the folder changed", file=sys.stderr)
+        else:
+            print(f"bench eval: {r['run']}: step {r['step']:,} differs from the run's record; the run was made on "
+                  f"{made_on}, this is {stack.cpu_label()} (or another stack), where float32 rounding may change "
+                  f"episodes: not an error", file=sys.stderr)
+    if failed:
+        print(f"bench eval: {len(rows)} of {len(folders)} run folder(s) evaluated; {len(failed)} not (above)",
+              file=sys.stderr)
+    return 1 if failed or bad else 0
 
 
 def add_run(sub) -> None:

@@ -168,24 +168,13 @@ def machine_of(cfg: dict) -> str:
     return stack.cpu_label(m) if m else "an unrecorded CPU"
 
 
-def same_machine(cfg: dict) -> bool:
-    """Whether a run was made on this machine's kind of CPU kernels and the pinned stack here."""
-    here = stack.cpu()
-    m = cfg.get("machine") or {}
-    versions = cfg.get("versions") or {}
-    same_versions = all(stack._base(str(versions.get(k))) == stack._base(str(v or ""))
-                        for k, v in stack.installed().items())
-    return bool(m) and m.get("torch_capability") == here["torch_capability"] and \
-        m.get("flags") == here["flags"] and m.get("model") == here["model"] and same_versions
-
-
 def compare(committed: list[RunData], fresh_root: Path, steps: int | None) -> list[Pair]:
     fresh = {(r.task, r.algo, r.seed): r for r in load_runs([fresh_root]) if not r.damage}
     out = []
     for c in committed:
         n = int(c.config["steps"]) if steps is None else min(int(steps), int(c.config["steps"]))
         f = fresh.get((c.task, c.algo, c.seed))
-        p = Pair(c, f, n, same_stack=same_machine(c.config))
+        p = Pair(c, f, n, same_stack=stack.made_here(c.config))
         if f is None or f.steps_done < n:
             p.note = "not re-run" if f is None else f"re-run stopped at step {f.steps_done:,}"
         else:

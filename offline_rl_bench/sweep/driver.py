@@ -36,8 +36,20 @@ from offline_rl_bench.sweep.spec import (
 )
 
 
-def failure_reason(log: Path, start: int = 0) -> str:
-    """The error a cell's log ends with (its ``error:`` line, or a traceback's last line)."""
+def failure_reason(log: Path, start: int = 0, rc: int | None = None) -> str:
+    """Why a cell ended: for a process killed by a signal (a negative exit status ``rc``), the
+    signal, named (a SIGKILL's log ends wherever the process was, so its last line says nothing);
+    else the error its log ends with (its ``error:`` line, or a traceback's last line)."""
+    if rc is not None and rc < 0:
+        import signal
+
+        try:
+            name = signal.Signals(-rc).name
+        except ValueError:
+            name = f"signal {-rc}"
+        why = {"SIGKILL": ": the system ran out of memory, or it was killed by hand (kill -9)",
+               "SIGSEGV": ": a crash in native code"}.get(name, "")
+        return f"killed by {name} (exit {rc}){why}; its last checkpoint is kept"
     try:
         with open(log, "rb") as f:
             f.seek(start)
@@ -177,7 +189,7 @@ def run_grid(spec: GridSpec, executor, dry_run: bool = False, retry_failed: bool
             line = (f"{head}: cut (exit {rc}: {cell.reason}); it keeps its last checkpoint and the next run of the "
                     f"same command resumes it")
         else:
-            reason = failure_reason(cell.log, starts[cell.name])
+            reason = failure_reason(cell.log, starts[cell.name], rc)
             cell.reason = reason
             if record_failures:
                 atomic_write_json(cell.failure_path, {"cell": cell.name, "exit": rc, "reason": reason, "host": host,

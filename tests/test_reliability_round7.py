@@ -1,0 +1,102 @@
+"""The ninth sitting: points the eighth sitting's hostile passes left open. Each test failed
+before its fix."""
+
+import json
+
+import pytest
+
+from offline_rl_bench.cli import main
+from offline_rl_bench.records import dumps, read_records
+from tests.conftest import copy_run, finished_tiny_run
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    return finished_tiny_run(tmp_path_factory.mktemp("round7"))
+
+
+def _edit_final_eval(run, **fields):
+    recs = read_records(run / "metrics.jsonl")
+    last = max(i for i, r in enumerate(recs) if r["type"] == "eval")
+    recs[last].update(fields)
+    (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
+
+
+def _as_made_on(run, model):
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["machine"] = {**cfg["machine"], "model": model}
+    for stretch in cfg["made_by"]:
+        stretch["machine"] = {**stretch["machine"], "model": model}
+    (run / "config.json").write_text(json.dumps(cfg))
+
+
+def test_eval_that_differs_from_the_record_on_the_cpu_that_made_it_is_an_error(finished_run, tmp_path, capsys):
+    # before: `bench eval` printed "(differs)" in its table and exited 0, so a script could not tell a
+    # policy that no longer gives its run's record (on the very CPU kind and stack that made it)
+    # from one that does
+    run = copy_run(finished_run, tmp_path)
+    recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
+    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])  # (returns are held to the scores)
+    assert main(["eval", str(run)]) == 1
+    err = capsys.readouterr().err
+    assert "differs from the run's record, on the CPU kind and stack that made it" in err, err
+    assert "the policy, the env or the folder changed" in err
+
+
+def test_eval_that_differs_on_another_cpu_is_reported_not_an_error(finished_run, tmp_path, capsys):
+    # float32 rounding differs between CPUs: a run made elsewhere may give other episodes here
+    run = copy_run(finished_run, tmp_path)
+    _as_made_on(run, "Some Other CPU")
+    recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
+    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])  # (returns are held to the scores)
+    assert main(["eval", str(run), "--json"]) == 0
+    out = capsys.readouterr()
+    [row] = json.loads(out.out)
+    assert row["matches_record"] is False and row["made_here"] is False, row
+    assert row["made_on"] and row["made_on"][0].startswith("Some Other CPU"), row
+    assert "differs from the run's record; the run was made on Some Other CPU" in out.err
+    assert "not an error" in out.err
+
+
+def test_eval_of_an_unchanged_run_is_identical_and_made_here(finished_run, capsys):
+    assert main(["eval", str(finished_run), "--json"]) == 0
+    [row] = json.loads(capsys.readouterr().out)
+    assert row["matches_record"] is True and row["made_here"] is True, row
+
+
+def test_eval_of_damaged_records_says_what_eval_can_do_not_restart(finished_run, tmp_path, capsys):
+    # before: bench eval's refusal of damaged records ended "Use --restart to move the folder aside",
+    # an option bench eval does not have
+    run = copy_run(finished_run, tmp_path)
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"type": "eval", "step": \n')
+    assert main(["eval", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "Use --restart" not in err, err
+    assert "bench eval evaluates only a folder whose records, config and policy agree" in err, err
+
+
+def test_reproduce_says_when_steps_is_more_than_a_run_made(finished_run, tmp_path, capsys):
+    # before: --steps above a committed run's steps was capped at them without a word
+    root = finished_run.parents[2]
+    out = tmp_path / "repro"
+    code = main(["reproduce", str(root), "--steps", "400", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert "--steps 400 is more than 1 of the chosen runs made" in err, err
+    assert "200 steps); they are re-run whole" in err
+    assert code == 0, err
+    [fresh] = list((out / "runs").glob("*/td3bc/seed0"))
+    assert [r["step"] for r in read_records(fresh / "metrics.jsonl") if r["type"] == "eval"] == [100, 200]
+
+
+def test_a_cell_killed_by_a_signal_is_recorded_as_killed_by_it(tmp_path):
+    # before: a SIGKILLed cell's failure reason was the last line of its log (a progress line, or
+    # whatever it printed last), which says nothing about why it ended
+    from offline_rl_bench.sweep.driver import failure_reason
+
+    log = tmp_path / "cell.log"
+    log.write_text("td3bc hopper s0: 1,200/30,000 (4%)\n")
+    assert failure_reason(log, 0, -9).startswith("killed by SIGKILL (exit -9): the system ran out of memory")
+    assert failure_reason(log, 0, -11).startswith("killed by SIGSEGV")
+    log.write_text("noise\nerror: a real error\n")
+    assert failure_reason(log, 0, 1) == "a real error"  # an exit status: the log's error, as before
