@@ -100,3 +100,28 @@ def test_a_cell_killed_by_a_signal_is_recorded_as_killed_by_it(tmp_path):
     assert failure_reason(log, 0, -11).startswith("killed by SIGSEGV")
     log.write_text("noise\nerror: a real error\n")
     assert failure_reason(log, 0, 1) == "a real error"  # an exit status: the log's error, as before
+
+
+def test_compare_says_what_a_one_seed_side_leaves_out_of_its_interval(tmp_path, capsys):
+    # before: `bench report --compare X,Y` printed P(X > Y) with its interval and no word that a side
+    # with one seed on a task adds none of its spread to it (the baseline rows said so; this did not)
+    from tests.test_report import write_run
+
+    r = tmp_path / "runs"
+    for seed, s in enumerate([50.0, 70.0]):
+        write_run(r, "hopper-medium-v2", "cql", seed, [s] * 10)
+        write_run(r, "walker2d-medium-v2", "cql", seed, [s - 30.0] * 10)
+    for seed, s in enumerate([80.0, 40.0, 60.0]):
+        write_run(r, "hopper-medium-v2", "pbrs", seed, [s] * 10)
+    write_run(r, "walker2d-medium-v2", "pbrs", 0, [30.0] * 10)  # one seed on walker2d
+    assert main(["report", str(r), "--out", str(tmp_path / "rep"), "--compare", "pbrs,cql"]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("P(pbrs > cql) ="))
+    assert "1 seed of pbrs on walker2d-medium-v2: the interval leaves out its spread" in line, line
+    page = (tmp_path / "rep" / "index.html").read_text()
+    assert "(1 seed of pbrs on walker2d-medium-v2: the interval leaves out its spread)" in page
+    # with every seed count above one: no caveat
+    write_run(r, "walker2d-medium-v2", "pbrs", 1, [35.0] * 10)
+    assert main(["report", str(r), "--out", str(tmp_path / "rep2"), "--compare", "pbrs,cql"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("P(pbrs > cql) ="))
+    assert "1 seed" not in line

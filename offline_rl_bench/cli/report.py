@@ -53,8 +53,9 @@ def cmd_report(args) -> int:
         print_table1(res["table"])
         print(f"table: {res['out'] / 'table.md'} (markdown; also table.tex, table.csv, table_best.md, scores.csv)")
     for (x, a), (p, lo, hi) in res["prob_improvement"].items():
+        note = res.get("prob_improvement_caveats", {}).get((x, a))
         print(f"P({x} > {a}) = {p:.2f} [{lo:.2f}, {hi:.2f}] (95% stratified bootstrap over seeds, exact where the "
-              f"seeds allow: see vs_*.md)")
+              f"seeds allow: see vs_*.md" + (f"; {note})" if note else ")"))
     if res["vs_baseline"]:
         base = res["vs_baseline"][0]["base"]
         print(f"P(X > {base}) [95% CI] (seeds of X vs {base}), task by task; IQMs in {res['out'] / f'vs_{base}.md'}:")

@@ -175,7 +175,7 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
         figures.append(("figure2.png", "Figure 2 (PBRS paper): each PBRS reading's final score for each c of its "
                                        "sweep, per task (its default c hatched)."))
     agg = {}
-    pi = {}
+    pi, pi_notes = {}, {}
     scores, common, left_out = aggregate_selection(complete)
     if scores:
         agg = plots.aggregates(scores, out / "aggregates.png", out / "performance_profile.png",
@@ -192,6 +192,10 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
         if x in scores:
             for a in others:
                 pi[(x, a)] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores[x], scores[a])
+                ones = [(b, t) for t in sorted(scores[x]) for b in (x, a) if len(scores[b][t]) == 1]
+                if ones:  # as the baseline rows say it (interval_caveat)
+                    pi_notes[(x, a)] = interval_caveat({"no_interval": len(ones) == 2 * len(scores[x]), "one_seed": ones,
+                                                        "task": "all tasks"})
     vs_base = baseline_comparison(complete, baseline or "cql")
     _remove_stale(out)  # an earlier report's comparisons, against this or another baseline
     if vs_base:
@@ -224,9 +228,10 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
              for r in sorted(runs, key=lambda r: (r.task, r.algo, r.seed)) if not r.damage]
     figures = [(f, c, _png_width(out / f)) for f, c in figures]
     (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), rel, protocol_label(runs),
-                                          evals, seeds, omitted, links, vs_base))
+                                          evals, seeds, omitted, links, vs_base, pi_notes))
     figures = [(f, c) for f, c, _ in figures]
-    return {"table": tab, "aggregates": agg, "prob_improvement": pi, "vs_baseline": vs_base,
+    return {"table": tab, "aggregates": agg, "prob_improvement": pi, "prob_improvement_caveats": pi_notes,
+            "vs_baseline": vs_base,
             "figures": [f for f, _ in figures], "out": out,
             "markdown": (out / "table.md").read_text()}
 
@@ -398,7 +403,7 @@ _CSS_PER_PX = 96 / 300
 
 def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_per_run: int = 10,
           min_seeds: int = 0, omitted: list[str] | None = None, runs: list[tuple[str, str]] | None = None,
-          vs_base: list[dict] | None = None) -> str:
+          vs_base: list[dict] | None = None, pi_notes: dict | None = None) -> str:
     e = html.escape
     k = min(evals_per_run, 10)
     final_note = ("the mean of its last 10 evaluations" if k >= 10 else
@@ -426,7 +431,8 @@ def _html(tab, agg, pi, figures, common_tasks, roots, protocol: str = "", evals_
     agg_rows = "".join(
         f"<tr><td>{e(a)}</td>" + "".join(f"<td>{p:.1f} [{lo:.1f}, {hi:.1f}]</td>" for p, lo, hi in v.values()) + "</tr>"
         for a, v in agg.items())
-    pi_rows = "".join(f"<tr><td>P({e(x)} &gt; {e(a)})</td><td>{p:.2f} [{lo:.2f}, {hi:.2f}]</td></tr>"
+    pi_rows = "".join(f"<tr><td>P({e(x)} &gt; {e(a)})</td><td>{p:.2f} [{lo:.2f}, {hi:.2f}]"
+                      f"{e(f' ({n})') if (n := (pi_notes or {}).get((x, a))) else ''}</td></tr>"
                       for (x, a), (p, lo, hi) in pi.items())
     base = vs_base[0]["base"] if vs_base else ""
     base_rows = "".join(
