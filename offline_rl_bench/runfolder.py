@@ -108,14 +108,14 @@ class RunFolder:
         except (OSError, ValueError):
             return {}
 
-    def read_checkpoint(self, doing: str = "resumed", required: bool = False) -> dict:
+    def read_checkpoint(self, doing: str = "resumed", required: bool = False, fix: str | None = None) -> dict:
         """checkpoint.pt's contents, once its bytes are checked against checkpoint.json: a file
         whose sha256 is neither the one written last nor the one before it is damaged (or was
         replaced) and is refused, as is a missing checkpoint.json where the run's config says its
         checkpoints have one (``required``). Checkpoints written before digests were recorded
         (no checkpoint.json, and a config that does not ask for one) are read as before."""
-        fix = ("Use --restart to move the folder aside and start again, or put back an undamaged copy of "
-               "checkpoint.pt (one whose sha256 checkpoint.json records).")
+        fix = fix or ("Use --restart to move the folder aside and start again, or put back an undamaged copy of "
+                      "checkpoint.pt (one whose sha256 checkpoint.json records).")
         if self.ckpt_path.exists() and not self.ckpt_path.is_file():
             raise RunError(f"{self.ckpt_path}: not a file (a directory or a device), so it is not {doing}. {fix}")
         rec = self._recorded()

@@ -735,11 +735,13 @@ def checkpoint_step(ckpt: dict) -> int:
     return step
 
 
-def checked_checkpoint(run: Path, config: dict, doing: str = "used") -> dict:
+def checked_checkpoint(run: Path, config: dict, doing: str = "used", fix: str | None = None) -> dict:
     """checkpoint.pt of ``run``, refused (a RunError naming it) when it is not this run's: the same
-    identity check as a resume (:meth:`RunFolder.check_identity`)."""
+    identity check as a resume (:meth:`RunFolder.check_identity`). ``fix``: what the refusal
+    advises (default: a resume's)."""
     path = Path(run) / "checkpoint.pt"
-    ckpt = RunFolder(run, config, int(config["seed"])).read_checkpoint(doing, required=bool(config.get("checkpoint_digest")))
+    ckpt = RunFolder(run, config, int(config["seed"])).read_checkpoint(doing, required=bool(config.get("checkpoint_digest")),
+                                                                       fix=fix)
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("agent"), dict):
         raise RunError(f"{path}: not a checkpoint of `bench run` (no agent state)")
     try:
@@ -766,7 +768,7 @@ def kept_policy(run: Path, config: dict) -> tuple[dict, dict]:
 
 #: what to do about a damaged run folder that ``bench eval`` refuses (not --restart: eval trains nothing)
 EVAL_FIX = ("bench eval evaluates only a folder whose records, config and policy agree: put back the run's own files "
-            "(e.g. `git checkout -- FOLDER` for a committed run), or train it again with `bench run ... --restart`")
+            "(for a committed run, `git checkout` of its folder), or train it again with `bench run ... --restart`")
 
 
 def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None, frames: list | None = None,
@@ -789,7 +791,9 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     evals = {r["step"]: r for r in recs if r["type"] == "eval"}
     _cls, _cfg, agent = built_agent(config)
     if source == "checkpoint":
-        ckpt = checked_checkpoint(run, config, "evaluated")
+        ckpt = checked_checkpoint(run, config, "evaluated", fix=(
+            f"`bench eval --from policy` evaluates the run's kept {POLICY_FILE} instead." if (run / POLICY_FILE).exists()
+            else "Put back an undamaged copy of checkpoint.pt (one whose sha256 checkpoint.json records)."))
         try:
             agent.load_state_dict(ckpt["agent"]["model"])
         except (KeyError, RuntimeError, TypeError, AttributeError, ValueError) as e:
@@ -836,15 +840,25 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
                        f"or the env's state are not). A run keeps a policy only after an evaluation with finite "
                        f"returns, so this is not the policy the run kept; nothing is recorded")
     recorded = evals.get(step)
-    same_protocol = seed is None and n == int(config["eval_episodes"])
+    difference = None
+    if recorded:
+        what = [k for k in ("returns", "lengths") if k in recorded and recorded[k] != ev[k]]
+        if what:
+            i = next(j for j in range(n) if any(recorded[k][j] != ev[k][j] for k in what)) if \
+                all(len(recorded[k]) == n for k in what) else None
+            difference = (f"its {' and '.join(what)} differ" + (f", first in episode {i + 1} of {n}" if i is not None
+                                                                 else "") +
+                          f"; return {ev['return_mean']:.1f} against {recorded['return_mean']:.1f}")
+    problem = stack.made_here_problem(config)
+    same_protocol = first == run_eval_seed(int(config["seed"])) and n == int(config["eval_episodes"])
     return {"run": config["run_id"], "run_uid": config.get("run_uid"), "step": step, "source": source, "episodes": n,
-            "eval_seed": first, **ev, "made_here": stack.made_here(config),
+            "eval_seed": first, **ev, "made_here": not problem, "not_made_here": problem or None,
             "made_on": sorted({stack.cpu_label(m) if isinstance(m, dict) else "an unrecorded CPU" for m in
                                [config.get("machine"), *(s.get("machine") for s in config.get("made_by") or []
                                                          if isinstance(s, dict))]}),
             "recorded_return_mean": recorded["return_mean"] if recorded else None,
             "matches_record": (recorded["returns"] == ev["returns"] and recorded.get("lengths", ev["lengths"]) == ev["lengths"])
-            if recorded and same_protocol else None}
+            if recorded and same_protocol else None, "difference": difference if same_protocol else None}
 
 
 def record_evaluation(run: Path, result: dict) -> Path:
@@ -857,11 +871,12 @@ def record_evaluation(run: Path, result: dict) -> Path:
     was evaluated, and the code and CPU that evaluated it."""
     config = read_run_config(run)
     if result.get("matches_record") is False:  # the run's own protocol, other episodes than its record's
+        where = ("it was made on this CPU kind and stack" if result.get("made_here") else
+                 f"{result.get('not_made_here') or 'it was made elsewhere'}")
         raise RunError(f"{run}: this evaluation of step {result['step']:,} (the run's own seeds and episodes) is not "
-                       f"the one the run recorded there (return {result['return_mean']:.1f} against "
-                       f"{result['recorded_return_mean']:.1f}), so it is not kept: on the CPU and stack that made the "
-                       f"run it is the same episode for episode, and a differing one says the policy or the machine "
-                       f"differs")
+                       f"the one the run recorded there ({result.get('difference') or 'other episodes'}), so it is "
+                       f"not kept: on the CPU and stack that made the run it is the same episode for episode, and a "
+                       f"differing one says the policy or the machine differs ({where})")
     scores = normalized_score(config["env_id"], result["returns"])
     own = config.get("own_reference_returns")
     rec = {"run": result["run"], "run_uid": result.get("run_uid"), "step": result["step"], "source": result["source"],

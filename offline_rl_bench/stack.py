@@ -122,17 +122,31 @@ def cpu() -> dict:
             "torch_capability": capability}
 
 
-def made_here(cfg: dict) -> bool:
-    """Whether a run (its config.json's dict) was made, every stretch of it, on this machine's kind
-    of CPU kernels (model, matmul flags, torch's capability) and with the pinned stack installed
-    here: where the suite is deterministic, so that its records can be expected to the bit."""
+def made_here_problem(cfg: dict) -> str:
+    """Why a run (its config.json's dict) was not made, every stretch of it, on this machine's kind
+    of CPU kernels (model, matmul flags, torch's capability) with the versions installed here, in
+    words; "" when it was: where the suite is deterministic, so that its records can be expected
+    to the bit."""
     here = cpu()
-    versions = cfg.get("versions") or {}
-    if not all(_base(str(versions.get(k))) == _base(str(v or "")) for k, v in installed().items()):
-        return False
+    versions = cfg.get("versions")
+    if not isinstance(versions, dict) or not versions:
+        return "its package versions are not recorded"
+    diffs = [f"{k} {versions.get(k) or 'not recorded'} against {v} here" for k, v in installed().items()
+             if _base(str(versions.get(k))) != _base(str(v or ""))]
+    if diffs:
+        return "made with " + ", ".join(diffs)
     machines = [cfg.get("machine"), *(s.get("machine") for s in cfg.get("made_by") or [] if isinstance(s, dict))]
-    return all(isinstance(m, dict) and m.get("torch_capability") == here["torch_capability"]
-               and m.get("flags") == here["flags"] and m.get("model") == here["model"] for m in machines)
+    other = sorted({cpu_label(m) if isinstance(m, dict) else "an unrecorded CPU" for m in machines
+                    if not (isinstance(m, dict) and m.get("torch_capability") == here["torch_capability"]
+                            and m.get("flags") == here["flags"] and m.get("model") == here["model"])})
+    if other:
+        return f"made on {', '.join(other)}; this is {cpu_label()}"
+    return ""
+
+
+def made_here(cfg: dict) -> bool:
+    """Whether :func:`made_here_problem` finds nothing: the run was made on this CPU kind and stack."""
+    return not made_here_problem(cfg)
 
 
 def native_bf16() -> bool:

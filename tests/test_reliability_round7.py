@@ -39,7 +39,9 @@ def test_eval_that_differs_from_the_record_on_the_cpu_that_made_it_is_an_error(f
     _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])  # (returns are held to the scores)
     assert main(["eval", str(run)]) == 1
     err = capsys.readouterr().err
-    assert "differs from the run's record, on the CPU kind and stack that made it" in err, err
+    assert f"bench eval: {run}: step 200 evaluated" in err, err  # the folder, not the run id (copies share one)
+    assert "differs from the run's record (its lengths differ, first in episode 1 of 2;" in err, err
+    assert ", on the CPU kind and stack that made it" in err, err
     assert "the policy, the env or the folder changed" in err
 
 
@@ -54,7 +56,8 @@ def test_eval_that_differs_on_another_cpu_is_reported_not_an_error(finished_run,
     [row] = json.loads(out.out)
     assert row["matches_record"] is False and row["made_here"] is False, row
     assert row["made_on"] and row["made_on"][0].startswith("Some Other CPU"), row
-    assert "differs from the run's record; the run was made on Some Other CPU" in out.err
+    assert "differs from the run's record (its lengths differ, first in episode 1 of 2;" in out.err, out.err
+    assert "the run was made on Some Other CPU" in out.err and "this is " in out.err
     assert "not an error" in out.err
 
 
@@ -125,3 +128,74 @@ def test_compare_says_what_a_one_seed_side_leaves_out_of_its_interval(tmp_path, 
     assert main(["report", str(r), "--out", str(tmp_path / "rep2"), "--compare", "pbrs,cql"]) == 0
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("P(pbrs > cql) ="))
     assert "1 seed" not in line
+
+
+def test_eval_with_the_runs_own_seed_given_still_compares(finished_run, tmp_path, capsys):
+    # before: `--seed <the run's own evaluation seed>` turned the comparison with the record off
+    from offline_rl_bench.eval import run_eval_seed
+
+    run = copy_run(finished_run, tmp_path)
+    recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
+    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
+    own = run_eval_seed(json.loads((run / "config.json").read_text())["seed"])
+    assert main(["eval", str(run), "--seed", str(own), "--json"]) == 1
+    [row] = json.loads(capsys.readouterr().out)
+    assert row["matches_record"] is False, row
+    assert main(["eval", str(run), "--seed", str(own + 1), "--json"]) == 0  # other episodes: nothing to compare
+    [row] = json.loads(capsys.readouterr().out)
+    assert row["matches_record"] is None
+
+
+def test_eval_made_with_another_stack_names_the_version(finished_run, tmp_path, capsys):
+    # before: "made on AMD EPYC (...), this is AMD EPYC (...) (or another stack)": two identical CPUs
+    run = copy_run(finished_run, tmp_path)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["versions"]["numpy"] = "2.0.0"
+    (run / "config.json").write_text(json.dumps(cfg))
+    recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
+    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
+    assert main(["eval", str(run)]) == 0
+    err = capsys.readouterr().err
+    assert "the run was made with numpy 2.0.0 against " in err and " here: float32 rounding" in err, err
+
+
+def test_eval_of_a_damaged_checkpoint_points_to_the_kept_policy(finished_run, tmp_path, capsys):
+    # before: "Use --restart to move the folder aside", an option bench eval does not have; the
+    # folder's kept policy.npz was there to evaluate all along
+    run = copy_run(finished_run, tmp_path)
+    data = bytearray((run / "checkpoint.pt").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (run / "checkpoint.pt").write_bytes(bytes(data))
+    assert main(["eval", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "Use --restart" not in err and "`bench eval --from policy` evaluates the run's kept policy.npz" in err, err
+    assert main(["eval", str(run), "--from", "policy"]) == 0
+
+
+def test_reproduce_steps_at_or_above_a_run_need_not_be_a_multiple_of_its_evaluations(finished_run, tmp_path, capsys):
+    # before: --steps 250 for a run of 200 steps evaluated every 100 was refused as "not a multiple
+    # of 100", though it asks for the whole run
+    root = finished_run.parents[2]
+    assert main(["reproduce", str(root), "--steps", "250", "--out", str(tmp_path / "repro")]) == 0
+    assert "--steps 250 is more than 1 of the chosen runs made" in capsys.readouterr().err
+    assert main(["reproduce", str(root), "--steps", "150", "--out", str(tmp_path / "repro2")]) == 2
+    assert "give a multiple of 100" in capsys.readouterr().err
+
+
+def test_compare_a_pair_with_no_common_task_is_an_error_and_one_with_some_says_over_which(tmp_path, capsys):
+    # before: no P(X > Y) and not a word when the pair shared no task; and P over the aggregates'
+    # tasks only, so that a pair sharing tasks got nothing while another algorithm lacked them
+    from tests.test_report import write_run
+
+    r = tmp_path / "runs"
+    for seed in (0, 1):
+        write_run(r, "hopper-medium-v2", "cql", seed, [50.0 + seed] * 10)
+        write_run(r, "walker2d-medium-v2", "pbrs", seed, [30.0 + seed] * 10)
+    assert main(["report", str(r), "--out", str(tmp_path / "rep"), "--compare", "cql,pbrs"]) == 2
+    assert "no task has complete runs of both" in capsys.readouterr().err
+    for seed in (0, 1):
+        write_run(r, "walker2d-medium-v2", "cql", seed, [20.0 + seed] * 10)
+        write_run(r, "walker2d-medium-v2", "iql", seed, [25.0 + seed] * 10)
+    assert main(["report", str(r), "--out", str(tmp_path / "rep2"), "--compare", "pbrs,cql"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("P(pbrs > cql) ="))
+    assert line.startswith("P(pbrs > cql) = 1.00") and "over the 1 task(s) both have: walker2d-medium-v2" in line, line

@@ -33,7 +33,8 @@ def cmd_reproduce(args) -> int:
     fresh = out / "runs"
     for r in chosen:  # a capped re-run compares up to an evaluation both runs made
         every = r.config.get("eval_every")
-        if args.steps is not None and isinstance(every, int) and every > 0 and args.steps % every:
+        if args.steps is not None and isinstance(every, int) and every > 0 and args.steps % every and \
+                not (isinstance(r.config.get("steps"), int) and args.steps >= r.config["steps"]):
             raise ConfigError(f"--steps {args.steps}: {r.path} evaluates every {every:,} steps; give a multiple of "
                               f"{every:,}, so that the re-run stops at an evaluation the committed run made")
     longer = [r for r in chosen if args.steps is not None and isinstance(r.config.get("steps"), int)

@@ -220,6 +220,7 @@ def cmd_eval(args) -> int:
             images[0].save(path, save_all=True, append_images=images[1:], duration=32, loop=0)
             r["video"] = str(path)
             console.print(f"video: {path} (the first episode, {len(frames)} steps)")
+        r["folder"] = str(f)
         rows.append(r)
     if args.json:
         from offline_rl_bench.records import jsonable  # strict JSON: a diverged policy's NaN return is null
@@ -250,22 +251,21 @@ def _eval_status(folders, rows, failed) -> int:
     on the CPU kernels and stack that made it, so a difference there says the policy, the env or
     the folder changed: that is an error. Made on another CPU (or stack), float32 rounding may
     change an episode, so a difference is reported, with both CPUs, and is not an error."""
-    from offline_rl_bench import stack
-
     bad = 0
     for r in rows:
         if r.get("matches_record") is not False:
             continue
         made_on = ", ".join(r.get("made_on") or ["an unrecorded CPU"])
+        what = f" ({r['difference']})" if r.get("difference") else ""
         if r.get("made_here"):
             bad += 1
-            print(f"bench eval: {r['run']}: step {r['step']:,} evaluated with the run's own seeds and episodes differs "
-                  f"from the run's record, on the CPU kind and stack that made it ({made_on}), where it is the same "
-                  f"episode for episode: the policy, the env or the folder changed", file=sys.stderr)
+            print(f"bench eval: {r.get('folder', r['run'])}: step {r['step']:,} evaluated with the run's own seeds and "
+                  f"episodes differs from the run's record{what}, on the CPU kind and stack that made it ({made_on}), "
+                  f"where it is the same episode for episode: the policy, the env or the folder changed", file=sys.stderr)
         else:
-            print(f"bench eval: {r['run']}: step {r['step']:,} differs from the run's record; the run was made on "
-                  f"{made_on}, this is {stack.cpu_label()} (or another stack), where float32 rounding may change "
-                  f"episodes: not an error", file=sys.stderr)
+            print(f"bench eval: {r.get('folder', r['run'])}: step {r['step']:,} differs from the run's record{what}; "
+                  f"the run was {r.get('not_made_here') or 'made elsewhere'}: float32 rounding may differ between "
+                  f"the two and change episodes, so this is not an error", file=sys.stderr)
     if failed:
         print(f"bench eval: {len(rows)} of {len(folders)} run folder(s) evaluated; {len(failed)} not (above)",
               file=sys.stderr)

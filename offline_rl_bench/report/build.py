@@ -184,18 +184,23 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
                                           "stratified-bootstrap confidence intervals (Agarwal et al. 2021)."))
         figures.append(("performance_profile.png", "Performance profile: fraction of runs above each score, with "
                                                    "its pointwise 95% stratified-bootstrap band."))
-        x, others = (compare[0], [compare[1]]) if compare else ("pbrs", [a for a in scores if a != "pbrs"])
-        missing = [a for a in (x, *others) if a not in scores and compare]
+        if not compare and "pbrs" in scores:  # by default PBRS against each other algorithm, on the aggregates' tasks
+            for a in [a for a in scores if a != "pbrs"]:
+                _improvement(pi, pi_notes, "pbrs", a, scores["pbrs"], scores[a])
+    if compare:  # the pair asked for, over every task both have complete runs on
+        x, y = compare
+        missing = [a for a in compare if a not in complete]
         if missing:
-            raise BenchError(f"--compare {','.join(compare)}: no complete runs of {', '.join(missing)} on the tasks the "
-                             f"aggregates use ({', '.join(sorted(common))}); algorithms there: {', '.join(scores)}")
-        if x in scores:
-            for a in others:
-                pi[(x, a)] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, scores[x], scores[a])
-                ones = [(b, t) for t in sorted(scores[x]) for b in (x, a) if len(scores[b][t]) == 1]
-                if ones:  # as the baseline rows say it (interval_caveat)
-                    pi_notes[(x, a)] = interval_caveat({"no_interval": len(ones) == 2 * len(scores[x]), "one_seed": ones,
-                                                        "task": "all tasks"})
+            raise BenchError(f"--compare {','.join(compare)}: no complete runs of {', '.join(missing)}; algorithms with "
+                             f"complete runs: {', '.join(sorted(complete)) or 'none'}")
+        shared = sorted(set(complete[x]) & set(complete[y]))
+        if not shared:
+            raise BenchError(f"--compare {','.join(compare)}: no task has complete runs of both ({x}: "
+                             f"{', '.join(sorted(complete[x]))}; {y}: {', '.join(sorted(complete[y]))}), so P({x} > {y}) "
+                             f"has nothing to compare")
+        fewer = len(shared) < len(set(complete[x]) | set(complete[y]))
+        _improvement(pi, pi_notes, x, y, {t: complete[x][t] for t in shared}, {t: complete[y][t] for t in shared},
+                     f"over the {len(shared)} task(s) both have: {', '.join(shared)}" if fewer else "")
     vs_base = baseline_comparison(complete, baseline or "cql")
     _remove_stale(out)  # an earlier report's comparisons, against this or another baseline
     if vs_base:
@@ -318,6 +323,19 @@ def baseline_comparison(scores: dict, base: str, algos: list[str] | None = None)
                                      stats.ci_method(stats.probability_of_improvement, x, y)},
                          "verdict": text})
     return rows
+
+
+def _improvement(pi: dict, notes: dict, x: str, a: str, sx: dict, sa: dict, where: str = "") -> None:
+    """P(x > a) over the tasks of ``sx``/``sa`` (task -> seeds' scores) into ``pi``, and into
+    ``notes`` what its interval leaves out (a side with one seed on a task, as the baseline rows
+    say it) and, in ``where``, the tasks it is over when they are fewer than the report's."""
+    pi[(x, a)] = stats.stratified_bootstrap_ci(stats.probability_of_improvement, sx, sa)
+    ones = [(b, t) for t in sorted(sx) for b, s in ((x, sx), (a, sa)) if len(s[t]) == 1]
+    said = [where] if where else []
+    if ones:
+        said.append(interval_caveat({"no_interval": len(ones) == 2 * len(sx), "one_seed": ones, "task": "all tasks"}))
+    if said:
+        notes[(x, a)] = "; ".join(said)
 
 
 def interval_caveat(row: dict) -> str:

@@ -49,7 +49,7 @@ def failure_reason(log: Path, start: int = 0, rc: int | None = None) -> str:
             name = f"signal {-rc}"
         why = {"SIGKILL": ": the system ran out of memory, or it was killed by hand (kill -9)",
                "SIGSEGV": ": a crash in native code"}.get(name, "")
-        return f"killed by {name} (exit {rc}){why}; its last checkpoint is kept"
+        return f"killed by {name} (exit {rc}){why}; a checkpoint it wrote before, if any, is kept"
     try:
         with open(log, "rb") as f:
             f.seek(start)
