@@ -9,8 +9,8 @@ number of its own.
 A row per algorithm (its id in backticks), a column per task (the replica's task id without its
 "-replica"), in the report's order. A cell: the mean ± the sample standard deviation (n - 1) over
 seeds of each seed's final score, and the seed count in brackets; the mean alone for one seed;
-bold where the report marks the task's best; "running" for a cell whose first seed is still
-training; "–" where there is no run yet. tests/test_docs.py checks that README.md holds it.
+bold where the report marks the task's best; "running" for a cell with a seed still training
+(the report says which and how far); "–" where there is no run yet. tests/test_docs.py checks that README.md holds it.
 """
 
 from __future__ import annotations
