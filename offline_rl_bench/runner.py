@@ -840,25 +840,22 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
                        f"or the env's state are not). A run keeps a policy only after an evaluation with finite "
                        f"returns, so this is not the policy the run kept; nothing is recorded")
     recorded = evals.get(step)
-    difference = None
-    if recorded:
-        what = [k for k in ("returns", "lengths") if k in recorded and recorded[k] != ev[k]]
-        if what:
-            i = next(j for j in range(n) if any(recorded[k][j] != ev[k][j] for k in what)) if \
-                all(len(recorded[k]) == n for k in what) else None
-            difference = (f"its {' and '.join(what)} differ" + (f", first in episode {i + 1} of {n}" if i is not None
-                                                                 else "") +
-                          f"; return {ev['return_mean']:.1f} against {recorded['return_mean']:.1f}")
-    problem = stack.made_here_problem(config)
     same_protocol = first == run_eval_seed(int(config["seed"])) and n == int(config["eval_episodes"])
+    difference = None  # against the record of the run's own protocol (a record without lengths: returns only)
+    what = [k for k in ("returns", "lengths") if k in recorded and recorded[k] != ev[k]] if recorded and same_protocol \
+        else []
+    if what:
+        i = next(j for j in range(n) if any(recorded[k][j] != ev[k][j] for k in what)) if \
+            all(len(recorded[k]) == n for k in what) else None
+        difference = (f"its {' and '.join(what)} differ" + (f", first in episode {i + 1} of {n}" if i is not None
+                                                             else "") +
+                      f"; return {ev['return_mean']:.1f} against {recorded['return_mean']:.1f}")
+    problem = stack.made_here_problem(config)
     return {"run": config["run_id"], "run_uid": config.get("run_uid"), "step": step, "source": source, "episodes": n,
             "eval_seed": first, **ev, "made_here": not problem, "not_made_here": problem or None,
-            "made_on": sorted({stack.cpu_label(m) if isinstance(m, dict) else "an unrecorded CPU" for m in
-                               [config.get("machine"), *(s.get("machine") for s in config.get("made_by") or []
-                                                         if isinstance(s, dict))]}),
+            "made_on": sorted({stack.machine_label(m) for m in stack.run_machines(config)}),
             "recorded_return_mean": recorded["return_mean"] if recorded else None,
-            "matches_record": (recorded["returns"] == ev["returns"] and recorded.get("lengths", ev["lengths"]) == ev["lengths"])
-            if recorded and same_protocol else None, "difference": difference if same_protocol else None}
+            "matches_record": difference is None if recorded and same_protocol else None, "difference": difference}
 
 
 def record_evaluation(run: Path, result: dict) -> Path:

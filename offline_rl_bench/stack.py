@@ -122,6 +122,17 @@ def cpu() -> dict:
             "torch_capability": capability}
 
 
+def run_machines(cfg: dict) -> list:
+    """The machines a run (its config.json's dict) records: config.json's ``machine`` (where it
+    began) and each stretch's of ``made_by``, as recorded (a dict, or None where none is)."""
+    return [cfg.get("machine"), *(s.get("machine") for s in cfg.get("made_by") or [] if isinstance(s, dict))]
+
+
+def machine_label(machine) -> str:
+    """:func:`cpu_label` of a recorded machine, or "an unrecorded CPU" where there is none."""
+    return cpu_label(machine) if isinstance(machine, dict) and machine else "an unrecorded CPU"
+
+
 def made_here_problem(cfg: dict) -> str:
     """Why a run (its config.json's dict) was not made, every stretch of it, on this machine's kind
     of CPU kernels (model, matmul flags, torch's capability) with the versions installed here, in
@@ -135,8 +146,7 @@ def made_here_problem(cfg: dict) -> str:
              if _base(str(versions.get(k))) != _base(str(v or ""))]
     if diffs:
         return "made with " + ", ".join(diffs)
-    machines = [cfg.get("machine"), *(s.get("machine") for s in cfg.get("made_by") or [] if isinstance(s, dict))]
-    other = sorted({cpu_label(m) if isinstance(m, dict) else "an unrecorded CPU" for m in machines
+    other = sorted({machine_label(m) for m in run_machines(cfg)
                     if not (isinstance(m, dict) and m.get("torch_capability") == here["torch_capability"]
                             and m.get("flags") == here["flags"] and m.get("model") == here["model"])})
     if other:

@@ -31,14 +31,15 @@ def cmd_reproduce(args) -> int:
     out = Path(args.out or Path("reports") / "reproduce" / Path(args.runs).resolve().name)
     check_output_folder(out, "--out", reads=[args.runs])
     fresh = out / "runs"
+    longer = []  # runs that --steps asks more of than they made: re-run whole
     for r in chosen:  # a capped re-run compares up to an evaluation both runs made
-        every = r.config.get("eval_every")
-        if args.steps is not None and isinstance(every, int) and every > 0 and args.steps % every and \
-                not (isinstance(r.config.get("steps"), int) and args.steps >= r.config["steps"]):
+        every, total = r.config.get("eval_every"), r.config.get("steps")
+        whole = args.steps is not None and isinstance(total, int) and args.steps >= total
+        if args.steps is not None and isinstance(every, int) and every > 0 and args.steps % every and not whole:
             raise ConfigError(f"--steps {args.steps}: {r.path} evaluates every {every:,} steps; give a multiple of "
                               f"{every:,}, so that the re-run stops at an evaluation the committed run made")
-    longer = [r for r in chosen if args.steps is not None and isinstance(r.config.get("steps"), int)
-              and args.steps > r.config["steps"]]
+        if whole and args.steps > total:
+            longer.append(r)
     if longer:  # a re-run compares with what the committed run made: never more than its steps
         print(f"bench reproduce: --steps {args.steps:,} is more than {len(longer)} of the chosen runs made (e.g. "
               f"{longer[0].path}: {longer[0].config['steps']:,} steps); they are re-run whole, to their own steps",

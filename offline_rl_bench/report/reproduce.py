@@ -164,8 +164,7 @@ class Pair:
 
 
 def machine_of(cfg: dict) -> str:
-    m = cfg.get("machine")
-    return stack.cpu_label(m) if m else "an unrecorded CPU"
+    return stack.machine_label(cfg.get("machine"))
 
 
 def compare(committed: list[RunData], fresh_root: Path, steps: int | None) -> list[Pair]:
