@@ -110,10 +110,11 @@ def report(paths: list[str | Path], out: str | Path, committed: bool = False, **
 
 
 def evaluate(run: str | Path, episodes: int | None = None, seed: int | None = None, source: str = "auto",
-             record: bool = False, frames: list | None = None) -> dict:
+             record: bool = False, frames: list | None = None, on_episodes=None) -> dict:
     """``bench eval RUN``: a run's checkpoint or kept policy evaluated again (checked to be the
     run's), by default with the run's own episodes and evaluation seeds; with ``record``, kept in
-    the run folder episode by episode (the result's ``recorded_to`` names the file)."""
+    the run folder episode by episode (the result's ``recorded_to`` names the file).
+    ``on_episodes(done, total)`` is called as each batch of episodes finishes (progress)."""
     from offline_rl_bench.errors import ConfigError
     from offline_rl_bench.runner import evaluate_run, record_evaluation
 
@@ -121,7 +122,7 @@ def evaluate(run: str | Path, episodes: int | None = None, seed: int | None = No
         raise ConfigError(f"episodes {episodes}: must be >= 1")
     if source not in ("auto", "checkpoint", "policy"):
         raise ConfigError(f"source {source!r}: choose auto, checkpoint or policy")
-    result = evaluate_run(Path(run), episodes, seed, frames, source=source)
+    result = evaluate_run(Path(run), episodes, seed, frames, source=source, on_episodes=on_episodes)
     if record:
         result["recorded_to"] = str(record_evaluation(Path(run), result))
     return result

@@ -37,20 +37,25 @@ def summary_line(doc: str | None) -> str:
 
 
 class RateColumn(ProgressColumn):
-    """Steps per second, measured by rich over its recent window."""
+    """Steps (or another ``unit``) per second, measured by rich over its recent window."""
+
+    def __init__(self, unit: str = "steps"):
+        super().__init__()
+        self.unit = unit
 
     def render(self, task) -> Text:
         speed = task.speed
-        return Text(f"{speed:,.0f} steps/s" if speed else "-- steps/s")
+        return Text(f"{speed:,.{0 if self.unit == 'steps' else 1}f} {self.unit}/s" if speed else f"-- {self.unit}/s")
 
 
-def progress_bar(enabled: bool = True, *fields: str) -> Progress:
-    """A rich Progress with steps/s and ETA; each name in ``fields`` is a task field shown last."""
+def progress_bar(enabled: bool = True, *fields: str, unit: str = "steps") -> Progress:
+    """A rich Progress with ``unit``/s (steps by default) and ETA; each name in ``fields`` is a task
+    field shown last."""
     columns = [
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        RateColumn(),
+        RateColumn(unit),
         TimeElapsedColumn(),
         TextColumn("eta"),
         TimeRemainingColumn(),
@@ -63,11 +68,12 @@ class PlainProgress:
     """The same interface as a rich Progress for logs and pipes: one plain line per task every
     10% of its total or every 30 s, whichever comes first, and one at the end."""
 
-    def __init__(self, stream=None, every_s: float = 30.0):
+    def __init__(self, stream=None, every_s: float = 30.0, unit: str = "steps"):
         import sys
 
         self.stream = stream or sys.stderr
         self.every_s = every_s
+        self.unit = unit
         self.tasks: dict[int, dict] = {}
 
     def __enter__(self):
@@ -101,17 +107,17 @@ class PlainProgress:
             rate = (completed - t["start"]) / max(now - t["t0"], 1e-9)
             eta = (t["total"] - completed) / rate if rate > 0 else float("nan")
             extra = " ".join(str(v) for v in t["fields"].values())
-            self.stream.write(f"{t['desc']}: {completed:,}/{t['total']:,} ({100 * frac:.0f}%), {rate:,.1f} steps/s, "
+            self.stream.write(f"{t['desc']}: {completed:,}/{t['total']:,} ({100 * frac:.0f}%), {rate:,.1f} {self.unit}/s, "
                               f"eta {eta / 60:.1f} min {extra}\n")
             self.stream.flush()
             t["last_t"], t["last_frac"] = now, frac
             t["finished"] = completed >= t["total"]
 
 
-def run_progress(enabled: bool, *fields: str):
+def run_progress(enabled: bool, *fields: str, unit: str = "steps"):
     """Bars on a terminal; plain lines (every 10% or 30 s) when stderr is a log or a pipe."""
     import sys
 
     if enabled and not sys.stderr.isatty():
-        return PlainProgress()
-    return progress_bar(enabled, *fields)
+        return PlainProgress(unit=unit)
+    return progress_bar(enabled, *fields, unit=unit)

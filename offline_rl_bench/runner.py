@@ -772,14 +772,15 @@ EVAL_FIX = ("bench eval evaluates only a folder whose records, config and policy
 
 
 def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None, frames: list | None = None,
-                 source: str = "auto") -> dict:
+                 source: str = "auto", on_episodes=None) -> dict:
     """``bench eval``: a run folder's policy evaluated again with the state normaliser the run
     recorded (transforms.json): ``episodes`` (default: the run's) from evaluation seed ``seed``
     (default: the run's own, so that a policy saved at an evaluation reproduces that evaluation's
     record). ``source``: ``checkpoint`` (checkpoint.pt), ``policy`` (the kept policy.npz, all a
     finished committed run has) or ``auto`` (the checkpoint where there is one, else the policy).
     Either is checked to be this run's, as a resume checks a checkpoint. The dataset is not read.
-    ``frames``: the first episode rendered into it."""
+    ``frames``: the first episode rendered into it; ``on_episodes(done, total)``: called as batches of
+    episodes finish (see :func:`~offline_rl_bench.eval.evaluate.evaluate`)."""
     run = Path(run)
     config = read_run_config(run)
     if source == "auto":
@@ -832,7 +833,7 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     n = episodes or int(config["eval_episodes"])
     first = run_eval_seed(int(config["seed"])) if seed is None else seed
     ev = evaluate(agent.act, config["env_id"], n, seed=first, obs_transform=norm,
-                  own_refs=tuple(own) if own else None, frames=frames)
+                  own_refs=tuple(own) if own else None, frames=frames, on_episodes=on_episodes)
     bad = [i for i, x in enumerate(ev["returns"]) if not math.isfinite(x)]
     if bad:  # training keeps a policy only after an evaluation with finite returns (else: diverged)
         raise RunError(f"{run / ('checkpoint.pt' if source == 'checkpoint' else POLICY_FILE)}: evaluated to a "

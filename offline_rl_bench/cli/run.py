@@ -202,16 +202,37 @@ def cmd_eval(args) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
         Path(args.video).mkdir(parents=True, exist_ok=True)
     rows, failed = [], []
+    from offline_rl_bench.eval.evaluate import MAX_ENVS
+    from offline_rl_bench.progress import run_progress
+
     for f in folders:
         frames = [] if args.video else None
+        bar, tid = None, None
+
+        def on_episodes(done, total, f=f):  # a bar where the evaluation takes more than one batch
+            nonlocal bar, tid
+            if total <= MAX_ENVS or args.no_progress:
+                return
+            if bar is None:
+                bar = run_progress(True, unit="episodes").__enter__()
+                tid = bar.add_task(f"eval {f}", total=total)
+            bar.update(tid, completed=done)
+
         try:
-            r = api.evaluate(f, args.episodes, args.seed, source=args.source, record=args.record, frames=frames)
+            r = api.evaluate(f, args.episodes, args.seed, source=args.source, record=args.record, frames=frames,
+                             on_episodes=on_episodes)
         except BenchError as e:  # the other folders are still evaluated, and this one named at the end
+            if bar is not None:
+                bar.__exit__(None, None, None)
+                bar = None
             if len(folders) == 1:
                 raise
             failed.append(str(e))
             print(f"bench eval: {f}: not evaluated: {e}", file=sys.stderr)
             continue
+        finally:
+            if bar is not None:
+                bar.__exit__(None, None, None)
         if frames:
             from PIL import Image
 
@@ -342,5 +363,7 @@ def add_eval(sub) -> None:
     ev.add_argument("--video", metavar="DIR", help="write the first episode as an animated GIF into DIR "
                                                    "(headless rendering: MUJOCO_GL=egl unless set)")
     ev.add_argument("--json", action="store_true", help="print the results as JSON")
+    ev.add_argument("--no-progress", action="store_true",
+                    help="no progress bar (shown on stderr where an evaluation has more than 10 episodes)")
     ev.set_defaults(func=cmd_eval)
 

@@ -41,15 +41,20 @@ def evaluate(
     max_envs: int = MAX_ENVS,
     own_refs: tuple[float, float] | None = None,
     frames: list | None = None,
+    on_episodes: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Returns ``{"returns", "lengths", "return_mean", "return_std", "score_mean", "score_std"}``
     (scores are D4RL-normalised x 100, None when the env has no reference scores). With
     ``own_refs`` (a replica's own measured random and expert returns) also
     ``score_own_mean`` / ``score_own_std``, normalised against those. With ``frames`` (a list),
     the first episode is rendered (``rgb_array``) into it, one frame per step; rendering changes
-    nothing of the episodes (the same seeds, actions and returns)."""
+    nothing of the episodes (the same seeds, actions and returns). ``on_episodes(done, episodes)``
+    is called at the start and after each batch of ``max_envs`` episodes with the number finished (a progress
+    bar's hook; it changes nothing of the episodes)."""
     returns, lengths = [], []
     done_eps = 0
+    if on_episodes is not None:
+        on_episodes(0, episodes)
     while done_eps < episodes:
         n = min(max_envs, episodes - done_eps)
         record = frames is not None and done_eps == 0
@@ -73,6 +78,8 @@ def evaluate(
         returns += ret.tolist()
         lengths += length.tolist()
         done_eps += n
+        if on_episodes is not None:
+            on_episodes(done_eps, episodes)
     scores = normalized_score(env_id, returns)
     own = {}
     if own_refs is not None:
