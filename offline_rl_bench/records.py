@@ -165,6 +165,10 @@ def config_problem(config) -> str | None:
         start = stretch.get("from_update")
         if start is not None and not (_is_int(start) and start >= 0):
             return f"{where}.from_update is {start!r}, not a whole number"
+        versions = stretch.get("versions")
+        if versions is not None and not (isinstance(versions, dict) and
+                                         all(isinstance(k, str) and isinstance(v, (str, type(None))) for k, v in versions.items())):
+            return f"{where}.versions is {versions!r}, not an object of package names and versions"
     ds = config.get("dataset") or {}
     for mine, theirs in (("dataset_kind", "kind"), ("dataset_sha256", "sha256")):
         if config.get(mine) is not None and ds.get(theirs) is not None and config[mine] != ds[theirs]:

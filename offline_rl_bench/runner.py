@@ -971,18 +971,26 @@ class FiniteWatch:
         return None
 
 
+#: What names a stretch of a run's updates: the code, the CPU and the package versions that made it.
+STRETCH_KEYS = ("code", "machine", "versions")
+
+
 def made_by(old: dict | None, update: int, config: dict) -> list[dict]:
-    """config.json's ``made_by``: the code and machine of each stretch of a run's updates, one entry
-    per (re)start whose code or machine differs from the one before (``from_update``: the update it
-    started from). A run begun before this was recorded starts with an entry of its old config's
-    machine and ``code`` None (not recorded)."""
+    """config.json's ``made_by``: the code, machine and package versions of each stretch of a run's
+    updates, one entry per (re)start whose code, machine or versions differ from the one before
+    (``from_update``: the update it started from). A run begun before this was recorded starts
+    with an entry of its old config's machine and ``code`` None (not recorded). A stretch recorded
+    before stretches named their versions takes the old config's ``versions``: those of the
+    (re)start that wrote it last, which began that stretch or continued it unchanged."""
+    now = {"from_update": update, **{k: config[k] for k in STRETCH_KEYS}}
     if update == 0:  # a start from scratch: nothing before it
-        return [{"from_update": 0, "code": config["code"], "machine": config["machine"]}]
-    before = list((old or {}).get("made_by") or [])
+        return [now]
+    before = [dict(s) for s in (old or {}).get("made_by") or []]
     if old and not before:
         before = [{"from_update": 0, "code": old.get("code"), "machine": old.get("machine")}]
-    now = {"from_update": update, "code": config["code"], "machine": config["machine"]}
-    if before and {k: before[-1].get(k) for k in ("code", "machine")} == {k: now[k] for k in ("code", "machine")}:
+    if before and "versions" not in before[-1] and isinstance((old or {}).get("versions"), dict):
+        before[-1]["versions"] = old["versions"]
+    if before and {k: before[-1].get(k) for k in STRETCH_KEYS} == {k: now[k] for k in STRETCH_KEYS}:
         return before
     return [*before, now]
 

@@ -142,8 +142,11 @@ def made_here_problem(cfg: dict) -> str:
     versions = cfg.get("versions")
     if not isinstance(versions, dict) or not versions:
         return "its package versions are not recorded"
-    diffs = [f"{k} {versions.get(k) or 'not recorded'} against {v} here" for k, v in installed().items()
-             if _base(str(versions.get(k))) != _base(str(v or ""))]
+    stretches = [s for s in cfg.get("made_by") or [] if isinstance(s, dict)]
+    diffs = []  # the versions of the last (re)start, and those of every stretch that records them
+    for vs in (versions, *(s["versions"] for s in stretches if isinstance(s.get("versions"), dict))):
+        diffs += [d for d in (f"{k} {vs.get(k) or 'not recorded'} against {v} here" for k, v in installed().items()
+                              if _base(str(vs.get(k))) != _base(str(v or ""))) if d not in diffs]
     if diffs:
         return "made with " + ", ".join(diffs)
     other = sorted({machine_label(m) for m in run_machines(cfg)

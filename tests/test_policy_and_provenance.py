@@ -56,7 +56,8 @@ def test_config_records_the_code_and_each_stretch_of_machines(finished_run):
     code = config["code"]
     assert code["package_version"] and len(code["tree_sha256"]) == 64
     assert code["commit"] is None or len(code["commit"]) == 40
-    assert config["made_by"] == [{"from_update": 0, "code": code, "machine": config["machine"]}]
+    assert config["made_by"] == [{"from_update": 0, "code": code, "machine": config["machine"],
+                                  "versions": config["versions"]}]
 
 
 def test_tree_digest_names_the_files_not_where_they_are(tmp_path):

@@ -150,10 +150,21 @@ def made_on(r: RunData) -> str:
     def one(machine, code) -> str:
         return f"{stack.cpu_label(machine) if machine else 'CPU not recorded'}, {stack.code_label(code)}"
 
-    stretches = r.config.get("made_by") or []
+    stretches = [s for s in r.config.get("made_by") or [] if isinstance(s, dict)]
     if len(stretches) > 1:
-        return " then ".join(f"{one(s.get('machine'), s.get('code'))} (from update {s.get('from_update', 0):,})"
-                             for s in stretches)
+        recorded = [s["versions"] for s in stretches if isinstance(s.get("versions"), dict)]
+        differ = sorted({k for vs in recorded for k in vs if len({str(v.get(k)) for v in recorded}) > 1})
+
+        def versions(s) -> str:  # the packages whose versions differ between the stretches
+            vs = s.get("versions")
+            if not differ:
+                return ""
+            if not isinstance(vs, dict):
+                return ", versions not recorded"
+            return ", " + ", ".join(f"{k} {vs.get(k) or 'not installed'}" for k in differ)
+
+        return " then ".join(f"{one(s.get('machine'), s.get('code'))}{versions(s)} (from update "
+                             f"{s.get('from_update', 0):,})" for s in stretches)
     return one(r.config.get("machine"), r.config.get("code"))
 
 
