@@ -16,6 +16,7 @@ import errno
 import fcntl
 import hashlib
 import json
+import math
 import os
 import sys
 import time
@@ -23,6 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from offline_rl_bench.data.dataset import file_sha256
+from offline_rl_bench.data.transforms import REWARD_KINDS
 from offline_rl_bench.errors import DatasetError, FolderLocked, RunError
 from offline_rl_bench.fsutil import atomic_write_json, named, safe_load
 from offline_rl_bench.policyfile import FILENAME as POLICY_FILE
@@ -44,6 +46,58 @@ from offline_rl_bench.records import (
 
 #: Beside checkpoint.pt: the sha256 of each checkpoint as written (RunFolder.write_checkpoint).
 DIGEST_FILE = "checkpoint.json"
+
+#: The state normaliser and reward transform a run fitted on its data (evaluation applies them).
+TRANSFORMS_FILE = "transforms.json"
+
+
+def layout_problem(folder: Path, config: dict) -> str | None:
+    """Where ``folder`` is not the folder of the run its config.json describes, in words, or None:
+    a link (a run keeps its files in a folder of its own, which every command reads alike), or a
+    path that does not end in the config's run id (``<task>/<algo or label>/seed<k>``: the folder
+    was renamed, or another run's files were copied into it, as ``bench run`` refuses too)."""
+    folder = Path(folder)
+    if folder.is_symlink():
+        return (f"a link (to {os.readlink(folder)}), not a run folder: a run keeps its files in a folder of its "
+                f"own; copy the folder rather than link it")
+    rid = config.get("run_id")
+    if isinstance(rid, str) and rid:
+        want = tuple(rid.split("/"))
+        have = Path(os.path.abspath(folder)).parts[-len(want):]
+        if have != want:
+            return (f"config.json is run {rid}'s, but the folder is .../{'/'.join(have)}: a run's folder is <runs "
+                    f"dir>/<run id>, so the folder was renamed or another run's files were copied into it")
+    return None
+
+
+def transforms_problem(folder: Path) -> str | None:
+    """What is wrong with a run folder's transforms.json, as ``"transforms.json: ..."``, or None:
+    missing, not JSON, or not the two transforms the runner writes (a state normaliser of as many
+    means as stds, all numbers, stds positive; a reward transform of a known kind)."""
+    path = Path(folder) / TRANSFORMS_FILE
+    try:
+        t = json.loads(path.read_text())
+    except FileNotFoundError:
+        return f"{TRANSFORMS_FILE}: missing: the run's state normaliser is lost, so its policy cannot be evaluated"
+    except (OSError, ValueError) as e:
+        return f"{TRANSFORMS_FILE}: cannot be read ({type(e).__name__}: {e})"
+    sn = t.get("state_normalizer") if isinstance(t, dict) else None
+    rt = t.get("reward_transform") if isinstance(t, dict) else None
+    if not isinstance(sn, dict) or not isinstance(rt, dict):
+        return f"{TRANSFORMS_FILE}: not a run's transforms (an object with a state_normalizer and a reward_transform)"
+
+    def numbers(x) -> bool:
+        return isinstance(x, list) and all(isinstance(v, int | float) and not isinstance(v, bool)
+                                           and math.isfinite(v) for v in x)
+
+    if set(sn) != {"mean", "std"} or not (numbers(sn["mean"]) and numbers(sn["std"])) \
+            or len(sn["mean"]) != len(sn["std"]) or not all(v > 0 for v in sn["std"]):
+        return (f"{TRANSFORMS_FILE}: its state_normalizer is not a normaliser (mean and std, lists of finite numbers "
+                f"of one length, every std positive)")
+    if rt.get("kind") not in REWARD_KINDS or not all(isinstance(rt.get(k), int | float) and not isinstance(rt.get(k), bool)
+                                                     and math.isfinite(rt[k]) for k in ("scale", "shift")):
+        return f"{TRANSFORMS_FILE}: its reward_transform is not one ({', '.join(REWARD_KINDS)}, with finite scale and shift)"
+    return None
 
 #: Fields of config.json that must match for a folder to be resumed (steps may grow).
 MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
@@ -266,10 +320,24 @@ class RunFolder:
         problem = run_records_problem(recs, {**self.config, "steps": None}) or self.records_behind_checkpoint(recs)
         if problem:
             raise RunError(f"{self.metrics_path}: {problem}{so}. {fix}")
-        problem = self.kept_policy_problem(recs)  # "policy.npz: ..."
+        problem = self.folder_problem(recs)  # "policy.npz: ...", "transforms.json: ..." or "folder: ..."
         if problem:
-            raise RunError(f"{self.out}/{problem}{so}" + (f". {given}" if given else ""))
+            where = f"{self.out}: {problem.removeprefix('folder: ')}" if problem.startswith("folder: ") else \
+                f"{self.out}/{problem}"
+            raise RunError(f"{where}{so}" + (f". {given}" if given else ""))
         return recs
+
+    def folder_problem(self, recs: list[dict]) -> str | None:
+        """What is wrong with the folder beside its records, or None, named by file (``folder: ``
+        for the folder itself): its place (:func:`layout_problem`), its transforms.json (where it
+        has records: :func:`transforms_problem`) and its kept policy (:meth:`kept_policy_problem`).
+        Every command that reads a run (run, sweep, eval, report, export, reproduce) checks it here."""
+        problem = layout_problem(self.out, self.config)
+        if problem:
+            return f"folder: {problem}"
+        if recs and (problem := transforms_problem(self.out)):
+            return problem
+        return self.kept_policy_problem(recs)
 
     def kept_policy_problem(self, recs: list[dict]) -> str | None:
         """What is wrong with the folder's kept policy against this run, as ``"policy.npz: ..."``,
@@ -293,8 +361,27 @@ class RunFolder:
         if problem:
             return (f"{POLICY_FILE}: the run's policy {problem}: config.json was edited after the run, or the "
                     f"policy is another run's")
+        evals = [r["step"] for r in recs if r.get("type") == "eval"]
+        step = meta.get("main_step")
+        if isinstance(step, int) and step > 0 and (not evals or step > max(evals)):  # records cut, not the policy
+            held = f"end at step {max(evals):,} (their last evaluation)" if evals else \
+                ("hold no evaluation" if recs else "are missing or empty")
+            return (f"metrics.jsonl: its records {held}, but {POLICY_FILE} was kept at step {step:,}, after an "
+                    f"evaluation there: the records were cut short or lost (put them back: git checkout), or the "
+                    f"policy is a later one")
         problem = policy_records_problem(meta, self.config, recs)
-        return f"{POLICY_FILE}: {problem}" if problem else None
+        if problem:
+            return f"{POLICY_FILE}: {problem}"
+        trained_with = meta.get("state_normalizer")
+        if trained_with is not None:
+            try:
+                recorded = json.loads((self.out / TRANSFORMS_FILE).read_text()).get("state_normalizer")
+            except (OSError, ValueError, AttributeError):
+                recorded = None  # (transforms_problem names it)
+            if recorded is not None and recorded != trained_with:
+                return (f"{TRANSFORMS_FILE}: its state normaliser is not the one the policy was trained with "
+                        f"(recorded in {POLICY_FILE}): the folder was changed")
+        return None
 
     def identity(self) -> dict:
         """What a checkpoint says of the run it belongs to: run id, seed, and a digest of the

@@ -44,6 +44,7 @@ from offline_rl_bench.data.registry import get_task, load_path, load_task
 from offline_rl_bench.data.transforms import RewardTransform, StateNormalizer
 from offline_rl_bench.errors import ConfigError, DatasetError, RunError
 from offline_rl_bench.eval import evaluate, run_eval_seed
+from offline_rl_bench.eval.evaluate import MAX_ENVS
 from offline_rl_bench.eval.scores import normalize, normalized_score, ref_scores_for
 from offline_rl_bench.fsutil import atomic_write_json, atomic_write_text
 from offline_rl_bench.loggers import Loggers
@@ -786,6 +787,10 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
     if source == "auto":
         source = "checkpoint" if (run / "checkpoint.pt").exists() else "policy"
     recs = RunFolder(run, config, int(config["seed"])).checked_records(", so the run is not evaluated", fix=EVAL_FIX)
+    if source == "checkpoint" and not (run / "checkpoint.pt").exists():
+        raise RunError(f"{run}: no checkpoint.pt (a finished run keeps its policy only" +
+                       (f": `bench eval --from policy` evaluates its {POLICY_FILE})" if (run / POLICY_FILE).exists()
+                        else ")"))
     if source == "policy" and not (run / POLICY_FILE).exists():
         raise RunError(f"{run}: no checkpoint.pt and no {POLICY_FILE}: nothing to evaluate (runs made before "
                        f"policies were kept have their records only)")
@@ -841,22 +846,31 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
                        f"or the env's state are not). A run keeps a policy only after an evaluation with finite "
                        f"returns, so this is not the policy the run kept; nothing is recorded")
     recorded = evals.get(step)
-    same_protocol = first == run_eval_seed(int(config["seed"])) and n == int(config["eval_episodes"])
+    # The run's own protocol (its first evaluation seed and episode count) gives its record back. So
+    # does the start of a longer evaluation from the same seed, where the run's episodes fill whole
+    # batches of MAX_ENVS (evaluate() runs the first batches of N episodes as it runs them alone):
+    # a 100-episode final evaluation is then held to the run's 10-episode record too.
+    m = int(config["eval_episodes"])
+    same_protocol = first == run_eval_seed(int(config["seed"])) and (n == m or (n > m and m % MAX_ENVS == 0))
     difference = None  # against the record of the run's own protocol (a record without lengths: returns only)
-    what = [k for k in ("returns", "lengths") if k in recorded and recorded[k] != ev[k]] if recorded and same_protocol \
-        else []
+    what = [k for k in ("returns", "lengths") if k in recorded and recorded[k] != ev[k][:m]] \
+        if recorded and same_protocol else []
     if what:
-        i = next(j for j in range(n) if any(recorded[k][j] != ev[k][j] for k in what)) if \
-            all(len(recorded[k]) == n for k in what) else None
-        difference = (f"its {' and '.join(what)} differ" + (f", first in episode {i + 1} of {n}" if i is not None
-                                                             else "") +
-                      f"; return {ev['return_mean']:.1f} against {recorded['return_mean']:.1f}")
+        i = next(j for j in range(m) if any(recorded[k][j] != ev[k][j] for k in what)) if \
+            all(len(recorded[k]) == m for k in what) else None
+        head = f"its {' and '.join(what)}" if n == m else f"its first {m} episodes' {' and '.join(what)}"
+        mean = float(np.mean(ev["returns"][:m]))
+        difference = (f"{head} differ" + (f", first in episode {i + 1} of {m}" if i is not None else "") +
+                      f"; return {mean:.1f} against {recorded['return_mean']:.1f}")
     problem = stack.made_here_problem(config)
     return {"run": config["run_id"], "run_uid": config.get("run_uid"), "step": step, "source": source, "episodes": n,
             "eval_seed": first, **ev, "made_here": not problem, "not_made_here": problem or None,
             "made_on": sorted({stack.machine_label(m) for m in stack.run_machines(config)}),
             "recorded_return_mean": recorded["return_mean"] if recorded else None,
-            "matches_record": difference is None if recorded and same_protocol else None, "difference": difference}
+            "matches_record": difference is None if recorded and same_protocol else None, "difference": difference,
+            # whether transforms.json's normaliser is the policy's: named by the policy or checkpoint (newer
+            # runs), or borne out by the run's own record (the evaluation above starts with its episodes)
+            "normaliser_checked": trained_with is not None or bool(recorded and same_protocol), "own_episodes": m}
 
 
 def record_evaluation(run: Path, result: dict) -> Path:
@@ -868,13 +882,19 @@ def record_evaluation(run: Path, result: dict) -> Path:
     (and the replica's own normalisation where the run has its references), the step and what
     was evaluated, and the code and CPU that evaluated it."""
     config = read_run_config(run)
-    if result.get("matches_record") is False:  # the run's own protocol, other episodes than its record's
-        where = ("it was made on this CPU kind and stack" if result.get("made_here") else
-                 f"{result.get('not_made_here') or 'it was made elsewhere'}")
-        raise RunError(f"{run}: this evaluation of step {result['step']:,} (the run's own seeds and episodes) is not "
-                       f"the one the run recorded there ({result.get('difference') or 'other episodes'}), so it is "
-                       f"not kept: on the CPU and stack that made the run it is the same episode for episode, and a "
-                       f"differing one says the policy or the machine differs ({where})")
+    m = result.get("own_episodes")
+    hint = f"at least its {m:,}" if isinstance(m, int) and m % MAX_ENVS == 0 else f"its {m}"
+    if result.get("normaliser_checked") is False:
+        raise RunError(f"{run}: its {result.get('source', 'policy')} does not name the state normaliser it was trained "
+                       f"with (made before policies did), and this evaluation does not begin with the run's own "
+                       f"recorded episodes, so nothing shows that transforms.json is the run's: it is not kept. "
+                       f"Evaluate from the run's own seed (leave --seed out) with {hint} episodes, whose first ones "
+                       f"are then checked against its record")
+    if result.get("matches_record") is False and result.get("made_here"):  # its own seeds, other episodes
+        raise RunError(f"{run}: this evaluation of step {result['step']:,} (from the run's own seeds) is not the "
+                       f"one the run recorded there ({result.get('difference') or 'other episodes'}), so it is not "
+                       f"kept: on the CPU kind and stack that made the run it is the same episode for episode, so "
+                       f"the policy, its state normaliser (transforms.json) or the env changed")
     scores = normalized_score(config["env_id"], result["returns"])
     own = config.get("own_reference_returns")
     rec = {"run": result["run"], "run_uid": result.get("run_uid"), "step": result["step"], "source": result["source"],
@@ -884,6 +904,8 @@ def record_evaluation(run: Path, result: dict) -> Path:
            "scores_own": [float(x) for x in normalize(result["returns"], *own)] if own else None,
            "return_mean": result["return_mean"], "score_mean": result["score_mean"],
            "code": stack.code_version(), "machine": stack.cpu()}
+    if result.get("matches_record") is False:  # made elsewhere: float32 rounding may part the episodes
+        rec["record_difference"] = f"{result.get('difference')} ({result.get('not_made_here') or 'made elsewhere'})"
     evals = Path(run) / "evals"
     if evals.is_symlink() or (evals.exists() and evals.resolve().parent != Path(run).resolve()):
         raise RunError(f"{evals}: a link to another folder; a run keeps its evaluations in its own folder, so none "

@@ -175,7 +175,7 @@ def test_report_labels_damaged_folders_and_goes_on(tmp_path, data, capsys):
     lines = (base / "seed0/metrics.jsonl").read_text().splitlines()
     (base / "seed0/metrics.jsonl").write_text("\n".join([lines[0], "[1, 2, 3]", *lines[1:]]) + "\n")
     (base / "seed1/config.json").write_text('{"algo": "bc", "ta')
-    assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
+    assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 1  # written, damage named, exit 1
     md = (tmp_path / "rep/table.md").read_text()
     assert "damaged: hopper_tiny-v2/bc/seed" in md, md
     assert "is not a run record" in md or "config.json" in md

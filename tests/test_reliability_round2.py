@@ -123,7 +123,7 @@ def test_duplicate_or_out_of_order_evaluations_are_damage(tmp_path, data, capsys
     m.write_text("\n".join(lines + [first_eval] * 5) + "\n")
     with pytest.raises(DamagedRecords, match="evaluation at step 100 after one at step 200"):
         read_records(m, strict=True)
-    assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 0
+    assert main(["report", str(runs), "--out", str(tmp_path / "rep")]) == 1  # written, the damage named
     assert "damaged" in capsys.readouterr().out
     assert main(tiny_run_argv(data, runs, 300)) == 2  # and a resume refuses it
     assert "a duplicate or out of order" in capsys.readouterr().err

@@ -128,7 +128,15 @@ def test_a_checkpoint_whose_step_is_not_a_count_is_refused_by_eval_and_resume(fi
 
 
 def test_a_changed_transforms_json_is_refused_on_the_checkpoint_path_too(finished_run, tmp_path, capsys):
+    import numpy as np
+
+    from offline_rl_bench.policyfile import load_policy
+
     run = copy_run(finished_run, tmp_path)
+    meta, arrays = load_policy(run / "policy.npz")  # a policy that names no normaliser: only the checkpoint can
+    meta.pop("state_normalizer", None)
+    with open(run / "policy.npz", "wb") as f:
+        np.savez(f, __meta__=np.array(json.dumps(meta)), **arrays)
     t = json.loads((run / "transforms.json").read_text())
     t["state_normalizer"]["mean"] = [x + 1.0 for x in t["state_normalizer"]["mean"]]
     (run / "transforms.json").write_text(json.dumps(t))

@@ -152,7 +152,7 @@ def test_a_config_json_whose_fields_contradict_each_other_is_damage(finished_run
     (run / "config.json").write_text(json.dumps(cfg))
     [r] = load_runs([tmp_path / "copy"])
     assert message in r.damage, r.damage
-    assert main(["report", str(tmp_path / "copy"), "--out", str(tmp_path / "rep")]) in (0, 2)
+    assert main(["report", str(tmp_path / "copy"), "--out", str(tmp_path / "rep")]) in (1, 2)  # labelled, or refused
     assert "Traceback" not in capsys.readouterr().err
     assert main(["eval", str(run)]) == 2
     assert message in capsys.readouterr().err

@@ -33,6 +33,8 @@ def write_run(root, task, algo, seed, scores, steps=None, every=1000, kind="d4rl
             rec["score_own_mean"] = s + own
         lines.append(rec)
     (d / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in lines))  # as the runner writes them
+    (d / "transforms.json").write_text(json.dumps({"state_normalizer": {"mean": [0.0], "std": [1.0]},
+                                                   "reward_transform": {"kind": "none", "scale": 1.0, "shift": 0.0}}))
     return d
 
 

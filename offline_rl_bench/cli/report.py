@@ -68,6 +68,12 @@ def cmd_report(args) -> int:
         for algo, cells in by_algo.items():
             print(f"  {algo}: " + "; ".join(cells))
     print(f"report: {res['out'] / 'index.html'} ({', '.join(res['figures']) or 'no figures'})")
+    for path, why in res.get("damaged", []):  # labelled in the table, counted nowhere: as export leaves them out
+        print(f"bench report: damaged, labelled in the table and not counted: {path}: {why}", file=sys.stderr)
+    if res.get("damaged"):
+        print(f"bench report: {len(res['damaged'])} damaged run folder(s) (above); the report was written without "
+              f"them", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -180,7 +180,13 @@ def cmd_eval(args) -> int:
         raise ConfigError(f"--episodes {args.episodes}: at most {MAX_EPISODES:,}")
     if args.seed is not None and not 0 <= args.seed < 2**31:
         raise ConfigError(f"--seed {args.seed}: an evaluation seed is a whole number from 0 to 2**31 - 1")
-    folders = [Path(r) for r in args.runs]
+    folders, given = [], set()
+    for r in args.runs:  # each folder once, however it is spelled
+        if (key := os.path.abspath(r)) in given:
+            print(f"bench eval: {r}: given twice, evaluated once", file=sys.stderr)
+            continue
+        given.add(key)
+        folders.append(Path(r))
     for f in folders:  # every folder checked before any is evaluated
         if not (f / "config.json").is_file():
             raise ConfigError(f"{f}: no config.json: bench eval takes run folders of `bench run`, e.g. "

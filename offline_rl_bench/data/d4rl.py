@@ -36,7 +36,8 @@ def _open(path: Path):
     if not path.exists():
         raise DatasetError(f"{path}: no such file")
     if path.is_dir():
-        raise DatasetError(f"{path}: is a directory, expected a D4RL .hdf5 file (for a Minari dataset pass its directory with --dataset and it is detected)")
+        raise DatasetError(f"{path}: is a directory, and neither a D4RL .hdf5 file nor a Minari dataset (no "
+                           f"metadata.json in it or in its data/ folder, where Minari keeps one)")
     try:
         return h5py.File(path, "r")
     except OSError as e:

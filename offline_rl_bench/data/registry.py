@@ -96,6 +96,13 @@ def check_task_name_for_data(task_name: str, env_id: str, source: str | Path, ds
         raise ConfigError(f"--task {task_name} is a registry task on {known.gym_id}, but {source} is {env_id} data: "
                           f"its results would be filed, normalised and compared as {task_name}'s. Leave --task out "
                           f"(the file's name is used) or give a name that is not a registry task's")
+    if known is not None and ds is not None and (ds.kind == "replica") != (known.kind == "replica"):
+        what = "one of this suite's replicas" if ds.kind == "replica" else f"a {ds.kind} file, not that replica"
+        raise ConfigError(f"--task {task_name} is a {known.kind} task, but {source} is {what}: its results would be "
+                          f"filed and normalised as {task_name}'s, and every other command would then read the run as "
+                          f"damaged. Leave --task out (the file's name is used), give a name that is not a registry "
+                          f"task's" + (f", or run the replica itself with --task {task_name} alone"
+                                       if known.kind == "replica" else ""))
     if known is not None and known.suite == "d4rl" and ds is not None and (why := d4rl_mismatch(ds, known)):
         raise ConfigError(f"--task {task_name} is D4RL's task, but {source} is not D4RL's file ({why}): its results "
                           f"would be set against published D4RL scores. Give a name that is not a registry task's")

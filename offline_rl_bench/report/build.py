@@ -47,11 +47,93 @@ def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | N
     ``curves``: the learning curves' band, ``band`` (mean ± std) or ``iqm`` (IQM with a 95% CI).
     ``baseline``: every algorithm's IQM and P(X > baseline), task by task, into ``vs_<baseline>.md``
     (default: CQL where it has complete runs; one named here must have them)."""
+    import shutil
+    import tempfile
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # Built in a folder beside ``out`` (its links to the runs made relative to ``out``), then put in
+    # place whole: a report that fails leaves the one in ``out`` as it was.
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.building-", dir=out.parent))
     plots.PDF_TITLES["on"] = pdf_titles
     try:
-        return _build_report(roots, out, compare, draw, curves, baseline)
+        res = _build_report(roots, staging, compare, draw, curves, baseline, page=out)
+        install_report(staging, out)
     finally:
         plots.PDF_TITLES["on"] = True
+        shutil.rmtree(staging, ignore_errors=True)
+    return {**res, "out": out}
+
+
+def _report_owned(out: Path) -> list[Path]:
+    """The files in ``out`` that an earlier report wrote and a new one replaces or removes: its
+    Figure 1 panels (figure1_*) and comparison pages (vs_*.md, variants.md, told by their first
+    bytes; a file of such a name that the report did not write is kept)."""
+    owned = [*out.glob("figure1_*.png"), *out.glob("figure1_*.pdf")]
+    for page in [*out.glob("vs_*.md"), out / "variants.md"]:
+        marker = _WRITTEN_BY_REPORT["vs_" if page.name.startswith("vs_") else "variants.md"]
+        try:
+            with open(page, "rb") as f:
+                if f.read(len(marker)) == marker:
+                    owned.append(page)
+        except OSError:
+            continue
+    return owned
+
+
+def install_report(built: Path, out: Path) -> None:
+    """Put the report files of folder ``built`` into ``out`` all or none: every file they replace,
+    and every file an earlier report wrote that this one has not (:func:`_report_owned`), is moved
+    aside first; if any cannot be, those moved are put back and ``out`` is as it was (an error
+    names the file). Other files in ``out`` (a runs folder beside the report, a lock) are left."""
+    import os
+    import shutil
+
+    out.mkdir(parents=True, exist_ok=True)
+    new = sorted(p.name for p in built.iterdir() if p.is_file())
+    try:  # copied in beside their places first (``built`` may be on another file system)
+        for n in new:
+            shutil.copyfile(built / n, out / f".{n}.new")
+    except OSError as e:
+        for m in new:
+            (out / f".{m}.new").unlink(missing_ok=True)
+        raise BenchError(f"{out}: the report cannot be written there ({e.strerror or e}); the report in {out} is "
+                         f"left as it was") from None
+    old = sorted({n for n in new if (out / n).exists()} | {p.name for p in _report_owned(out)})
+    aside: list[str] = []
+
+    def put_back() -> None:
+        for n in reversed(aside):
+            try:
+                os.replace(out / f".{n}.replaced", out / n)
+            except OSError:
+                pass
+
+    try:
+        for n in old:
+            os.replace(out / n, out / f".{n}.replaced")
+            aside.append(n)
+    except OSError as e:
+        put_back()
+        for m in new:
+            (out / f".{m}.new").unlink(missing_ok=True)
+        raise BenchError(f"{out / n}: cannot be replaced ({e.strerror or e}); the report in {out} is left as it "
+                         f"was") from None
+    placed: list[str] = []
+    try:
+        for n in new:
+            os.replace(out / f".{n}.new", out / n)
+            placed.append(n)
+    except OSError as e:
+        for m in placed:
+            (out / m).unlink(missing_ok=True)
+        put_back()
+        for m in new:
+            (out / f".{m}.new").unlink(missing_ok=True)
+        raise BenchError(f"{out / n}: cannot be written ({e.strerror or e}); the report in {out} is left as it "
+                         f"was") from None
+    for n in aside:
+        (out / f".{n}.replaced").unlink(missing_ok=True)
 
 
 #: The first bytes of the pages a report writes and a later report replaces: a file of that name
@@ -93,7 +175,6 @@ def build_committed_report(roots: list[str], out: str | Path, **kw) -> dict:
     report's links are the ones a report built in the checkout has; errors name the checkout's
     paths, not the scratch tree's."""
     import io
-    import shutil
     import subprocess
     import tarfile
     import tempfile
@@ -120,15 +201,14 @@ def build_committed_report(roots: list[str], out: str | Path, **kw) -> dict:
             res = build_report([str(tmp / r) for r in rel_roots], tmp / rel_out, **kw)
         except BenchError as e:
             raise BenchError(str(e).replace(str(tmp), str(ROOT))) from None
-        out.mkdir(parents=True, exist_ok=True)
-        _remove_stale(out)
-        for p in (tmp / rel_out).iterdir():
-            if p.is_file():
-                shutil.copyfile(p, out / p.name)
+        install_report(tmp / rel_out, out)
     return {**res, "out": out}
 
 
-def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> dict:
+def _build_report(roots, out, compare, draw, curves="band", baseline=None, page: Path | None = None) -> dict:
+    """The report's files into ``out``; ``page``: the folder they will be read from (their links
+    to the runs are relative to it; default ``out``)."""
+    page = Path(page or out)
     runs = load_runs(roots)
     if not runs:
         raise BenchError(f"no run folders (config.json + metrics.jsonl) under {', '.join(map(str, roots))}")
@@ -212,7 +292,7 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
     if variants:
         (out / "variants.md").write_text("# Each variant against the algorithm it varies\n\n"
                                          + baseline_markdown(variants, base_column="base"))
-    rel = [os.path.relpath(Path(r).resolve(), out.resolve()) for r in roots]  # no machine-specific paths
+    rel = [os.path.relpath(Path(r).resolve(), page.resolve()) for r in roots]  # no machine-specific paths
     evals = min((len(r.evals) for r in main_runs if r.evals), default=10)
     seeds = min((c.seeds for (_, a), c in tab.cells.items() if c.status == "ok" and (a in scores or not scores)),
                 default=0)  # of the algorithms the aggregates keep
@@ -229,14 +309,14 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None) -> di
     if left_out:
         omitted.append("Aggregates and P(improvement) leave out " + ", ".join(left_out) +
                        ": aggregates need every algorithm on the same tasks")
-    links = [(f"{r.task} / {r.algo} / seed {r.seed}", os.path.relpath(r.path.resolve(), out.resolve()))
+    links = [(f"{r.task} / {r.algo} / seed {r.seed}", os.path.relpath(r.path.resolve(), page.resolve()))
              for r in sorted(runs, key=lambda r: (r.task, r.algo, r.seed)) if not r.damage]
     figures = [(f, c, _png_width(out / f)) for f, c in figures]
     (out / "index.html").write_text(_html(tab, agg, pi, figures, sorted(common), rel, protocol_label(runs),
                                           evals, seeds, omitted, links, vs_base, pi_notes))
     figures = [(f, c) for f, c, _ in figures]
     return {"table": tab, "aggregates": agg, "prob_improvement": pi, "prob_improvement_caveats": pi_notes,
-            "vs_baseline": vs_base,
+            "vs_baseline": vs_base, "damaged": [(r.path, r.damage) for r in runs if r.damage],
             "figures": [f for f, _ in figures], "out": out,
             "markdown": (out / "table.md").read_text()}
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -118,20 +119,59 @@ def protocol_label(runs: list[RunData]) -> str:
     return f"{p}, {st}, {se}"
 
 
-def load_runs(roots: list[str | Path]) -> list[RunData]:
-    """Every run folder under ``roots`` (a folder with config.json or metrics.jsonl). A folder
-    that cannot be read is kept, labelled ``damaged`` with the file and the reason, so that a
-    report never crashes on it and never silently drops it."""
-    out, seen = [], set()
+RUN_FILES = ("config.json", "metrics.jsonl")
+
+
+def run_folders(root: str | Path, skipped: list | None = None) -> list[Path]:
+    """The run folders under ``root`` (each folder holding config.json or metrics.jsonl), links
+    followed, so that a linked task folder's runs are read and a run folder that is itself a link
+    is found (and then refused by name: :func:`~offline_rl_bench.runfolder.layout_problem`). A
+    folder inside a run folder is not a run: it is left out, and named in ``skipped`` as
+    ``(path, why)``."""
+    found, walked = [], set()
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        here = Path(dirpath)
+        real = os.path.realpath(dirpath)
+        if real in walked:  # reached again through a link (or a loop of links): its contents were walked
+            dirnames[:] = []
+        walked.add(real)
+        if any(f in filenames for f in RUN_FILES):
+            found.append(here)
+    found.sort()
+    out, runs_above = [], []
+    for folder in found:
+        outer = next((r for r in runs_above if folder.is_relative_to(r)), None)
+        if outer is not None:
+            if skipped is not None:
+                skipped.append((folder, f"inside run folder {outer}: a run folder holds no runs, so it is not read"))
+            continue
+        runs_above.append(folder)
+        out.append(folder)
+    return out
+
+
+def load_runs(roots: list[str | Path], skipped: list | None = None) -> list[RunData]:
+    """Every run folder under ``roots`` (:func:`run_folders`). A folder that cannot be read is
+    kept, labelled ``damaged`` with the file and the reason, so that a report never crashes on it
+    and never silently drops it; folders that are not runs (inside a run folder) are named in
+    ``skipped`` as ``(path, why)``, or, without it, on stderr."""
+    import sys
+
+    out, seen, passed = [], set(), []
     for root in roots:
-        folders = sorted({p.parent for p in Path(root).rglob("config.json")}
-                         | {p.parent for p in Path(root).rglob("metrics.jsonl")})
-        for folder in folders:
-            if ".old-" in folder.name or folder.resolve() in seen:
-                continue  # moved aside by --restart; or reached again through an overlapping root
-            seen.add(folder.resolve())
+        for folder in run_folders(root, passed):
+            if ".old-" in folder.name:
+                continue  # moved aside by --restart
+            if not folder.is_symlink():
+                if folder.resolve() in seen:
+                    continue  # reached again through an overlapping root or a linked parent
+                seen.add(folder.resolve())
             out.append(_load_one(folder))
     _mark_disagreeing_references(out)
+    if skipped is not None:
+        skipped.extend(passed)
+    for folder, why in passed if skipped is None else []:
+        print(f"bench: not read: {folder}: {why}", file=sys.stderr)
     return out
 
 
@@ -198,7 +238,7 @@ def _load_one(folder: Path) -> RunData:
     foreign = run_records_problem(recs, cfg) or RunFolder(folder, cfg, seed).records_behind_checkpoint(recs)
     if foreign:
         return damaged(f"metrics.jsonl: {foreign}")
-    problem = RunFolder(folder, cfg, seed).kept_policy_problem(recs)
+    problem = RunFolder(folder, cfg, seed).folder_problem(recs)
     if problem:
         return damaged(problem)
     return RunData(folder, cfg.get("label") or cfg["algo"], cfg["task"], seed, cfg,

@@ -263,7 +263,7 @@ def build_table(runs: list[RunData], published: bool = True, which: str = "last"
         else:
             tab.totals[a] = Cell("incomplete", detail="incomplete")
     for (t, a), members in sorted(groups.items()):
-        mixed = mixed_settings(members)
+        mixed = mixed_settings([r for r in members if not r.damage])  # (a damaged run's cell says so)
         if mixed:
             tab.notes.append(f"{t} / {a} averages runs made with different settings: {'; '.join(mixed)}")
     tab.notes.append("a cell: the mean " + STD_NOTE + " of each seed's final score")
