@@ -326,3 +326,20 @@ def test_a_longer_final_evaluation_is_held_to_the_runs_record_by_its_first_episo
     out = capsys.readouterr()
     assert json.loads(out.out)[0]["matches_record"] is False
     assert "its first 10 episodes' lengths differ, first in episode 1 of 10" in out.err, out.err
+
+
+def test_an_unfinished_run_without_a_checkpoint_is_called_stopped_not_running(finished_run, tmp_path, capsys):
+    # before: a finished run whose config.json's steps was raised (30,000 to 60,000), its checkpoint
+    # gone, showed "running (30,000/60,000 steps)", though nothing could go on with it
+    run = _copy(finished_run, tmp_path)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["steps"] = 400
+    (run / "config.json").write_text(json.dumps(cfg))
+    code, err = _report(tmp_path / "copy", tmp_path / "rep", capsys)
+    assert code == 0, err
+    assert "running (200/400 steps)" in (tmp_path / "rep" / "table.md").read_text()  # its checkpoint is there
+    (run / "checkpoint.pt").unlink()
+    (run / "checkpoint.json").unlink(missing_ok=True)
+    code, err = _report(tmp_path / "copy", tmp_path / "rep2", capsys)
+    md = (tmp_path / "rep2" / "table.md").read_text()
+    assert "stopped (200/400 steps; no checkpoint.pt to go on from" in md, md

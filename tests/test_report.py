@@ -35,6 +35,8 @@ def write_run(root, task, algo, seed, scores, steps=None, every=1000, kind="d4rl
     (d / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in lines))  # as the runner writes them
     (d / "transforms.json").write_text(json.dumps({"state_normalizer": {"mean": [0.0], "std": [1.0]},
                                                    "reward_transform": {"kind": "none", "scale": 1.0, "shift": 0.0}}))
+    if total > every * len(scores):  # a run still going keeps the checkpoint it goes on from (the report only sees it)
+        (d / "checkpoint.pt").write_bytes(b"")
     return d
 
 

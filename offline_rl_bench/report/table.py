@@ -111,6 +111,9 @@ def make_cell(runs: list[RunData], which: str = "last") -> Cell:
         r = going[0]
         seed_tag = f"s{r.seed} " if done or len(going) > 1 else ""
         at = f"{seed_tag}{r.steps_done:,}/{r.target_steps:,} steps"
+        if not (r.path / "checkpoint.pt").exists():  # a run goes on from its checkpoint: without one it cannot
+            return Cell("running", seeds=len(runs), detail=f"stopped ({'; '.join([at, *finished])}; no checkpoint.pt "
+                                                           f"to go on from, so `bench run` cannot resume it)")
         return Cell("running", seeds=len(runs), detail=f"running ({'; '.join([at, *finished])})")
     if any(r.status == "no evaluations" for r in runs):
         return Cell("no evaluations", seeds=len(runs),
