@@ -343,3 +343,12 @@ def test_an_unfinished_run_without_a_checkpoint_is_called_stopped_not_running(fi
     code, err = _report(tmp_path / "copy", tmp_path / "rep2", capsys)
     md = (tmp_path / "rep2" / "table.md").read_text()
     assert "stopped (200/400 steps; no checkpoint.pt to go on from" in md, md
+
+
+def test_export_of_only_damaged_runs_writes_nothing_to_stdout_as_to_a_file(finished_run, tmp_path, capsys):
+    # before: `--out -` printed a header-only CSV and exited 1, `--out FILE` wrote nothing and exited 2
+    run = _copy(finished_run, tmp_path)
+    (run / "transforms.json").unlink()
+    assert main(["export", str(tmp_path / "copy"), "--out", "-"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and "nothing written" in out.err, out

@@ -103,6 +103,9 @@ def cmd_export(args) -> int:
     kept = [r for r in runs if not r.damage]
     for r in left_out:
         print(f"bench export: left out {r.path}: {r.damage}", file=sys.stderr)
+    if not kept:  # to a file or to standard output alike: nothing, not an empty table
+        raise ConfigError(f"no run could be read under {', '.join(args.runs)} ({len(left_out)} damaged, named "
+                          f"above); nothing written")
     if to_stdout:
         export(kept, None, fmt)
         return 1 if left_out else 0
@@ -118,9 +121,6 @@ def cmd_export(args) -> int:
         raise ConfigError(f"--out {out}: inside {inside or out.parent}, a run folder or a runs dir it reads (or named "
                           f"like a run's file); bench export writes only outside the runs it reads: give a path "
                           f"elsewhere")
-    if not kept:
-        raise ConfigError(f"no run could be read under {', '.join(args.runs)} ({len(left_out)} damaged, named "
-                          f"above); nothing written")
     export(kept, out, fmt)
     print(f"wrote {out}: one row per (task, algorithm, seed, evaluation step) of {len(kept)} run(s)"
           + (f"; {len(left_out)} left out (named above)" if left_out else ""))
