@@ -870,7 +870,8 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
             "matches_record": difference is None if recorded and same_protocol else None, "difference": difference,
             # whether transforms.json's normaliser is the policy's: named by the policy or checkpoint (newer
             # runs), or borne out by the run's own record (the evaluation above starts with its episodes)
-            "normaliser_checked": trained_with is not None or bool(recorded and same_protocol), "own_episodes": m}
+            "normaliser_checked": trained_with is not None or bool(recorded and same_protocol and difference is None),
+            "own_episodes": m}
 
 
 def record_evaluation(run: Path, result: dict) -> Path:
@@ -885,11 +886,17 @@ def record_evaluation(run: Path, result: dict) -> Path:
     m = result.get("own_episodes")
     hint = f"at least its {m:,}" if isinstance(m, int) and m % MAX_ENVS == 0 else f"its {m}"
     if result.get("normaliser_checked") is False:
+        if result.get("matches_record") is False:
+            why = f"this evaluation's first episodes are not the run's recorded ones ({result.get('difference')})"
+            fix = ("On the CPU kind and stack that made the run they would be, unless the policy or transforms.json "
+                   "changed")
+        else:
+            why = "this evaluation does not begin with the run's own recorded episodes"
+            fix = (f"Evaluate from the run's own seed (leave --seed out) with {hint} episodes, whose first ones are "
+                   f"then checked against its record")
         raise RunError(f"{run}: its {result.get('source', 'policy')} does not name the state normaliser it was trained "
-                       f"with (made before policies did), and this evaluation does not begin with the run's own "
-                       f"recorded episodes, so nothing shows that transforms.json is the run's: it is not kept. "
-                       f"Evaluate from the run's own seed (leave --seed out) with {hint} episodes, whose first ones "
-                       f"are then checked against its record")
+                       f"with (made before policies did), and {why}, so nothing shows that transforms.json is the "
+                       f"run's: it is not kept. {fix}")
     if result.get("matches_record") is False and result.get("made_here"):  # its own seeds, other episodes
         raise RunError(f"{run}: this evaluation of step {result['step']:,} (from the run's own seeds) is not the "
                        f"one the run recorded there ({result.get('difference') or 'other episodes'}), so it is not "

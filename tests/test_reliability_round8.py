@@ -305,7 +305,8 @@ def test_a_policy_that_names_no_normaliser_is_recorded_only_from_the_runs_own_ep
     t["state_normalizer"]["mean"] = [x + 5.0 for x in t["state_normalizer"]["mean"]]
     (run / "transforms.json").write_text(json.dumps(t))
     assert main(["eval", str(run), "--record"]) == 2  # its own episodes bear the edit out
-    assert "so it is not kept" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "first episodes are not the run's recorded ones" in err and "it is not kept" in err, err
 
 
 def test_a_longer_final_evaluation_is_held_to_the_runs_record_by_its_first_episodes(tmp_path, capsys):
