@@ -70,21 +70,22 @@ def layout_problem(folder: Path, config: dict) -> str | None:
     return None
 
 
-def transforms_problem(folder: Path) -> str | None:
-    """What is wrong with a run folder's transforms.json, as ``"transforms.json: ..."``, or None:
-    missing, not JSON, or not the two transforms the runner writes (a state normaliser of as many
-    means as stds, all numbers, stds positive; a reward transform of a known kind)."""
+def read_transforms(folder: Path) -> tuple[dict | None, str | None]:
+    """A run folder's transforms.json, read once: ``(its dict, None)``, or ``(None, what is wrong,
+    as "transforms.json: ...")``: missing, not JSON, or not the two transforms the runner writes (a
+    state normaliser of as many means as stds, all numbers, stds positive; a reward transform of a
+    known kind)."""
     path = Path(folder) / TRANSFORMS_FILE
     try:
         t = json.loads(path.read_text())
     except FileNotFoundError:
-        return f"{TRANSFORMS_FILE}: missing: the run's state normaliser is lost, so its policy cannot be evaluated"
+        return None, f"{TRANSFORMS_FILE}: missing: the run's state normaliser is lost, so its policy cannot be evaluated"
     except (OSError, ValueError) as e:
-        return f"{TRANSFORMS_FILE}: cannot be read ({type(e).__name__}: {e})"
+        return None, f"{TRANSFORMS_FILE}: cannot be read ({type(e).__name__}: {e})"
     sn = t.get("state_normalizer") if isinstance(t, dict) else None
     rt = t.get("reward_transform") if isinstance(t, dict) else None
     if not isinstance(sn, dict) or not isinstance(rt, dict):
-        return f"{TRANSFORMS_FILE}: not a run's transforms (an object with a state_normalizer and a reward_transform)"
+        return None, f"{TRANSFORMS_FILE}: not a run's transforms (an object with a state_normalizer and a reward_transform)"
 
     def numbers(x) -> bool:
         return isinstance(x, list) and all(isinstance(v, int | float) and not isinstance(v, bool)
@@ -92,12 +93,14 @@ def transforms_problem(folder: Path) -> str | None:
 
     if set(sn) != {"mean", "std"} or not (numbers(sn["mean"]) and numbers(sn["std"])) \
             or len(sn["mean"]) != len(sn["std"]) or not all(v > 0 for v in sn["std"]):
-        return (f"{TRANSFORMS_FILE}: its state_normalizer is not a normaliser (mean and std, lists of finite numbers "
-                f"of one length, every std positive)")
+        return None, (f"{TRANSFORMS_FILE}: its state_normalizer is not a normaliser (mean and std, lists of finite "
+                      f"numbers of one length, every std positive)")
     if rt.get("kind") not in REWARD_KINDS or not all(isinstance(rt.get(k), int | float) and not isinstance(rt.get(k), bool)
                                                      and math.isfinite(rt[k]) for k in ("scale", "shift")):
-        return f"{TRANSFORMS_FILE}: its reward_transform is not one ({', '.join(REWARD_KINDS)}, with finite scale and shift)"
-    return None
+        return None, (f"{TRANSFORMS_FILE}: its reward_transform is not one ({', '.join(REWARD_KINDS)}, with finite "
+                      f"scale and shift)")
+    return t, None
+
 
 #: Fields of config.json that must match for a folder to be resumed (steps may grow).
 MUST_MATCH = ("algo", "task", "seed", "env_id", "hparams", "eval_every", "eval_episodes", "dataset_sha256",
@@ -330,16 +333,17 @@ class RunFolder:
     def folder_problem(self, recs: list[dict]) -> str | None:
         """What is wrong with the folder beside its records, or None, named by file (``folder: ``
         for the folder itself): its place (:func:`layout_problem`), its transforms.json (where it
-        has records: :func:`transforms_problem`) and its kept policy (:meth:`kept_policy_problem`).
+        has records: :func:`read_transforms`) and its kept policy (:meth:`kept_policy_problem`).
         Every command that reads a run (run, sweep, eval, report, export, reproduce) checks it here."""
         problem = layout_problem(self.out, self.config)
         if problem:
             return f"folder: {problem}"
-        if recs and (problem := transforms_problem(self.out)):
+        transforms, problem = read_transforms(self.out)
+        if recs and problem:
             return problem
-        return self.kept_policy_problem(recs)
+        return self.kept_policy_problem(recs, transforms)
 
-    def kept_policy_problem(self, recs: list[dict]) -> str | None:
+    def kept_policy_problem(self, recs: list[dict], transforms: dict | None = None) -> str | None:
         """What is wrong with the folder's kept policy against this run, as ``"policy.npz: ..."``,
         or None: a file that is not a policy or whose weights are not the ones it was written with
         (:func:`~offline_rl_bench.policyfile.load_policy`), another run's (its identity), one that
@@ -373,12 +377,8 @@ class RunFolder:
         if problem:
             return f"{POLICY_FILE}: {problem}"
         trained_with = meta.get("state_normalizer")
-        if trained_with is not None:
-            try:
-                recorded = json.loads((self.out / TRANSFORMS_FILE).read_text()).get("state_normalizer")
-            except (OSError, ValueError, AttributeError):
-                recorded = None  # (transforms_problem names it)
-            if recorded is not None and recorded != trained_with:
+        if trained_with is not None and transforms is not None:  # (folder_problem names a damaged transforms.json)
+            if transforms["state_normalizer"] != trained_with:
                 return (f"{TRANSFORMS_FILE}: its state normaliser is not the one the policy was trained with "
                         f"(recorded in {POLICY_FILE}): the folder was changed")
         return None

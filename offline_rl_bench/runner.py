@@ -62,7 +62,7 @@ from offline_rl_bench.records import (
     run_folder,
     run_id,
 )
-from offline_rl_bench.runfolder import FolderLock, RecordLog, RunFolder, move_aside
+from offline_rl_bench.runfolder import FolderLock, RecordLog, RunFolder, move_aside, read_transforms
 
 #: States used for the property metrics, and how many per-state action distances each
 #: evaluation record keeps for the Figure 1 histograms.
@@ -815,11 +815,11 @@ def evaluate_run(run: Path, episodes: int | None = None, seed: int | None = None
         meta, arrays = kept_policy(run, config)
         load_into(agent, arrays, run / POLICY_FILE)  # (checked_records held it to the records above)
         step = meta["main_step"]  # a count: load_policy checks its meta's types
-    try:
-        recorded_norm = json.loads((run / "transforms.json").read_text())["state_normalizer"]
-        norm = StateNormalizer(**recorded_norm)
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise RunError(f"{run / 'transforms.json'}: cannot read the run's state normaliser ({e})") from None
+    transforms, problem = read_transforms(run)  # (checked_records checked it already where the run has records)
+    if problem:
+        raise RunError(f"{run}/{problem}")
+    recorded_norm = transforms["state_normalizer"]
+    norm = StateNormalizer(**recorded_norm)
     if source == "checkpoint":  # the normaliser the checkpoint was written with, or its policy file's
         trained_with, what = ckpt.get("state_normalizer"), "checkpoint.pt"
         if trained_with is None and (run / POLICY_FILE).exists():

@@ -65,6 +65,11 @@ def build_report(roots: list[str], out: str | Path, compare: tuple[str, str] | N
     return {**res, "out": out}
 
 
+#: The first bytes of the pages a report writes and a later report replaces: a file of that name
+#: that does not start so is someone else's, and is left where it is.
+_WRITTEN_BY_REPORT = {"vs_": b"| algorithm | task | seeds | IQM", "variants.md": b"# Each variant against"}
+
+
 def _report_owned(out: Path) -> list[Path]:
     """The files in ``out`` that an earlier report wrote and a new one replaces or removes: its
     Figure 1 panels (figure1_*) and comparison pages (vs_*.md, variants.md, told by their first
@@ -91,12 +96,16 @@ def install_report(built: Path, out: Path) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     new = sorted(p.name for p in built.iterdir() if p.is_file())
+
+    def discard_copies() -> None:
+        for m in new:
+            (out / f".{m}.new").unlink(missing_ok=True)
+
     try:  # copied in beside their places first (``built`` may be on another file system)
         for n in new:
             shutil.copyfile(built / n, out / f".{n}.new")
     except OSError as e:
-        for m in new:
-            (out / f".{m}.new").unlink(missing_ok=True)
+        discard_copies()
         raise BenchError(f"{out}: the report cannot be written there ({e.strerror or e}); the report in {out} is "
                          f"left as it was") from None
     old = sorted({n for n in new if (out / n).exists()} | {p.name for p in _report_owned(out)})
@@ -115,8 +124,7 @@ def install_report(built: Path, out: Path) -> None:
             aside.append(n)
     except OSError as e:
         put_back()
-        for m in new:
-            (out / f".{m}.new").unlink(missing_ok=True)
+        discard_copies()
         raise BenchError(f"{out / n}: cannot be replaced ({e.strerror or e}); the report in {out} is left as it "
                          f"was") from None
     placed: list[str] = []
@@ -128,31 +136,11 @@ def install_report(built: Path, out: Path) -> None:
         for m in placed:
             (out / m).unlink(missing_ok=True)
         put_back()
-        for m in new:
-            (out / f".{m}.new").unlink(missing_ok=True)
+        discard_copies()
         raise BenchError(f"{out / n}: cannot be written ({e.strerror or e}); the report in {out} is left as it "
                          f"was") from None
     for n in aside:
         (out / f".{n}.replaced").unlink(missing_ok=True)
-
-
-#: The first bytes of the pages a report writes and a later report replaces: a file of that name
-#: that does not start so is someone else's, and is left where it is.
-_WRITTEN_BY_REPORT = {"vs_": b"| algorithm | task | seeds | IQM", "variants.md": b"# Each variant against"}
-
-
-def _remove_stale(out: Path) -> None:
-    """An earlier report's comparison pages (vs_*.md, variants.md) in ``out``, which this report
-    writes again if it has them; a file of such a name that the report did not write is kept."""
-    for stale in [*out.glob("vs_*.md"), out / "variants.md"]:
-        marker = _WRITTEN_BY_REPORT["vs_" if stale.name.startswith("vs_") else "variants.md"]
-        try:
-            with open(stale, "rb") as f:
-                ours = f.read(len(marker)) == marker
-        except OSError:
-            continue
-        if ours:
-            stale.unlink()
 
 
 def _tracked(rel: Path, what: str) -> list[str]:
@@ -243,9 +231,6 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None, page:
     for name, a, b, tasks, what in figure1_panels(main_runs):
         if plots.figure1(main_runs, out / name, a, b, tasks):
             figures.append((name, f"Figure 1 (PBRS paper){what}: {a} vs {b}. " + f1_rows))
-    for stale in [f for f in out.glob("figure1_*.png")] + [f for f in out.glob("figure1_*.pdf")]:
-        if not any(n == stale.with_suffix(".png").name for n, _ in figures):
-            stale.unlink()
     if plots.tuning_budget(runs, out / "tuning_budget.png"):
         figures.append(("tuning_budget.png", "What tuning costs (Unifloral's protocol): for each algorithm whose runs "
                                              "sweep a hyperparameter, the expected score of the policy a UCB bandit "
@@ -282,7 +267,6 @@ def _build_report(roots, out, compare, draw, curves="band", baseline=None, page:
         _improvement(pi, pi_notes, x, y, {t: complete[x][t] for t in shared}, {t: complete[y][t] for t in shared},
                      f"over the {len(shared)} task(s) both have: {', '.join(shared)}" if fewer else "")
     vs_base = baseline_comparison(complete, baseline or "cql")
-    _remove_stale(out)  # an earlier report's comparisons, against this or another baseline
     if vs_base:
         (out / f"vs_{vs_base[0]['base']}.md").write_text(baseline_markdown(vs_base))
     # each variant (pbrs+cql, pbrs+tanh, brs+cql) against the algorithm it varies, task by task
