@@ -141,6 +141,17 @@ def as_made_before_policies(run) -> None:
                                                for r in recs))
 
 
+def edit_final_eval(run, **fields) -> None:
+    """Set ``fields`` in the last evaluation record of run folder ``run``'s metrics.jsonl (as the
+    runner writes records), for the tests that damage a copy of a run."""
+    from offline_rl_bench.records import dumps, read_records
+
+    recs = read_records(run / "metrics.jsonl")
+    last = max(i for i, r in enumerate(recs) if r["type"] == "eval")
+    recs[last].update(fields)
+    (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
+
+
 def copy_run(run, tmp_path, name="copy") -> Path:
     """A copy of a run folder under ``tmp_path/name``, at the same <task>/<algo>/seed<k> path."""
     dst = tmp_path / name / run.relative_to(run.parents[2])

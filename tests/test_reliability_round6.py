@@ -8,7 +8,7 @@ import pytest
 
 from offline_rl_bench.cli import main
 from offline_rl_bench.records import dumps, read_records
-from tests.conftest import as_made_before_policies, copy_run, finished_tiny_run
+from tests.conftest import as_made_before_policies, copy_run, edit_final_eval, finished_tiny_run
 
 
 @pytest.fixture(scope="module")
@@ -23,12 +23,6 @@ def _loaded(root):
     return r
 
 
-def _edit_final_eval(run, **fields):
-    recs = read_records(run / "metrics.jsonl")
-    last = max(i for i, r in enumerate(recs) if r["type"] == "eval")
-    recs[last].update(fields)
-    (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
-
 
 @pytest.mark.parametrize("length", [1001, 0, 2.5])
 def test_an_episode_longer_than_the_envs_limit_or_of_no_steps_is_damage(finished_run, tmp_path, capsys, length):
@@ -36,7 +30,7 @@ def test_an_episode_longer_than_the_envs_limit_or_of_no_steps_is_damage(finished
     # episodes end at 1,000 steps, so a length of 1,001 (or 0, or 2.5) cannot be a record's
     run = copy_run(finished_run, tmp_path)
     recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
-    _edit_final_eval(run, lengths=[length] + recs[-1]["lengths"][1:])
+    edit_final_eval(run, lengths=[length] + recs[-1]["lengths"][1:])
     r = _loaded(tmp_path / "copy")
     assert "an episode of length" in r.damage and "limit of 1000 steps" in r.damage, r.damage
     assert main(["eval", str(run)]) == 2
@@ -45,7 +39,7 @@ def test_an_episode_longer_than_the_envs_limit_or_of_no_steps_is_damage(finished
 
 def test_lengths_within_the_limit_are_not_damage(finished_run, tmp_path):
     run = copy_run(finished_run, tmp_path)
-    _edit_final_eval(run)  # rewritten as it was
+    edit_final_eval(run)  # rewritten as it was
     assert not _loaded(tmp_path / "copy").damage
 
 
@@ -386,7 +380,7 @@ def test_eval_compares_the_episode_lengths_too(finished_run, tmp_path, capsys):
     # before: lengths edited to other values (within the limit) still "matched the record"
     run = copy_run(finished_run, tmp_path)
     recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
-    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
+    edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
     assert main(["eval", str(run), "--json"]) == 1  # made on this CPU kind: a difference is an error (round 7)
     out = capsys.readouterr()
     [row] = json.loads(out.out)
@@ -466,7 +460,7 @@ def test_eval_record_refuses_an_evaluation_that_differs_from_the_record(finished
     # record of the same step, seeds and episodes
     run = copy_run(finished_run, tmp_path)
     recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
-    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
+    edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
     assert main(["eval", str(run), "--record"]) == 2
     assert "is not the one the run recorded there" in capsys.readouterr().err
     assert not (run / "evals").exists()

@@ -6,20 +6,14 @@ import json
 import pytest
 
 from offline_rl_bench.cli import main
-from offline_rl_bench.records import dumps, read_records
-from tests.conftest import copy_run, finished_tiny_run
+from offline_rl_bench.records import read_records
+from tests.conftest import copy_run, edit_final_eval, finished_tiny_run
 
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     return finished_tiny_run(tmp_path_factory.mktemp("round7"))
 
-
-def _edit_final_eval(run, **fields):
-    recs = read_records(run / "metrics.jsonl")
-    last = max(i for i, r in enumerate(recs) if r["type"] == "eval")
-    recs[last].update(fields)
-    (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
 
 
 def _as_made_on(run, model):
@@ -36,7 +30,7 @@ def test_eval_that_differs_from_the_record_on_the_cpu_that_made_it_is_an_error(f
     # from one that does
     run = copy_run(finished_run, tmp_path)
     recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
-    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])  # (returns are held to the scores)
+    edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])  # (returns are held to the scores)
     assert main(["eval", str(run)]) == 1
     err = capsys.readouterr().err
     assert f"bench eval: {run}: step 200 evaluated" in err, err  # the folder, not the run id (copies share one)
@@ -50,7 +44,7 @@ def test_eval_that_differs_on_another_cpu_is_reported_not_an_error(finished_run,
     run = copy_run(finished_run, tmp_path)
     _as_made_on(run, "Some Other CPU")
     recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
-    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])  # (returns are held to the scores)
+    edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])  # (returns are held to the scores)
     assert main(["eval", str(run), "--json"]) == 0
     out = capsys.readouterr()
     [row] = json.loads(out.out)
@@ -136,7 +130,7 @@ def test_eval_with_the_runs_own_seed_given_still_compares(finished_run, tmp_path
 
     run = copy_run(finished_run, tmp_path)
     recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
-    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
+    edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
     own = run_eval_seed(json.loads((run / "config.json").read_text())["seed"])
     assert main(["eval", str(run), "--seed", str(own), "--json"]) == 1
     [row] = json.loads(capsys.readouterr().out)
@@ -153,7 +147,7 @@ def test_eval_made_with_another_stack_names_the_version(finished_run, tmp_path, 
     cfg["versions"]["numpy"] = "2.0.0"
     (run / "config.json").write_text(json.dumps(cfg))
     recs = [r for r in read_records(run / "metrics.jsonl") if r["type"] == "eval"]
-    _edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
+    edit_final_eval(run, lengths=[x + 1 for x in recs[-1]["lengths"]])
     assert main(["eval", str(run)]) == 0
     err = capsys.readouterr().err
     assert "the run was made with numpy 2.0.0 against " in err and " here: float32 rounding" in err, err

@@ -6,7 +6,7 @@ import json
 import pytest
 
 from offline_rl_bench.cli import main
-from tests.conftest import finished_tiny_run
+from tests.conftest import edit_final_eval, finished_tiny_run
 
 
 @pytest.fixture(scope="module")
@@ -242,7 +242,7 @@ def test_a_report_that_fails_leaves_the_earlier_report_whole(finished_run, tmp_p
 
     monkeypatch.setattr(os, "replace", refuse)
     run = _copy(finished_run, tmp_path)
-    _edit_final_eval(run, return_mean=1.0)  # (damage: so that the new report would differ)
+    edit_final_eval(run, return_mean=1.0)  # (damage: so that the new report would differ)
     assert main(["report", str(finished_run.parents[2]), str(tmp_path / "copy"), "--out", str(out)]) in (1, 2)
     err = capsys.readouterr().err
     assert "table.csv: cannot be replaced" in err and "left as it was" in err, err
@@ -250,14 +250,6 @@ def test_a_report_that_fails_leaves_the_earlier_report_whole(finished_run, tmp_p
     assert after == {**before, "mine.txt": b"not the report's"}
     assert not [p for p in out.iterdir() if p.name.endswith((".new", ".replaced"))]
 
-
-def _edit_final_eval(run, **fields):
-    from offline_rl_bench.records import dumps, read_records
-
-    recs = read_records(run / "metrics.jsonl")
-    last = max(i for i, r in enumerate(recs) if r["type"] == "eval")
-    recs[last].update(fields)
-    (run / "metrics.jsonl").write_text("".join(dumps(r) + "\n" for r in recs))
 
 
 def test_a_custom_file_under_a_replica_tasks_name_is_refused(tmp_path, capsys):
@@ -322,7 +314,7 @@ def test_a_longer_final_evaluation_is_held_to_the_runs_record_by_its_first_episo
     assert main(["eval", str(run), "--episodes", "20", "--json", "--no-progress"]) == 0
     [row] = json.loads(capsys.readouterr().out)
     assert row["matches_record"] is True and row["normaliser_checked"] is True, row
-    _edit_final_eval(run, lengths=[x + 1 for x in row["lengths"][:10]])
+    edit_final_eval(run, lengths=[x + 1 for x in row["lengths"][:10]])
     assert main(["eval", str(run), "--episodes", "20", "--json", "--no-progress"]) == 1
     out = capsys.readouterr()
     assert json.loads(out.out)[0]["matches_record"] is False
