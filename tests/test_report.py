@@ -164,9 +164,13 @@ def test_bench_report_writes_the_folder(runs, tmp_path, capsys, monkeypatch):
     assert "| hopper-medium-v2 |" in capsys.readouterr().out  # the markdown, for piping
 
 
-def test_report_on_nothing_is_a_clear_error(tmp_path, capsys):
-    assert main(["report", str(tmp_path)]) == 2
+def test_report_on_nothing_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    runs = tmp_path / "empty"
+    runs.mkdir()
+    monkeypatch.chdir(tmp_path)  # the default --out is reports/<name>, under the working folder
+    assert main(["report", str(runs)]) == 2
     assert "no run folders" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]  # no reports/empty left behind, nor reports/
 
 
 def test_prob_improvement_from_report(runs, tmp_path):

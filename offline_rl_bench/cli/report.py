@@ -12,6 +12,30 @@ from offline_rl_bench.errors import (
 from offline_rl_bench.fsutil import check_output_folder, run_folder_at_or_above
 
 
+def _first_missing(folder: Path) -> Path | None:
+    """The outermost of ``folder`` and its parents that does not exist yet (None: it exists)."""
+    if folder.exists():
+        return None
+    top = folder
+    while not top.parent.exists() and top.parent != top:
+        top = top.parent
+    return top
+
+
+def _remove_empty_chain(folder: Path, top: Path | None) -> None:
+    """Remove ``folder`` and its parents up to ``top``, each only while it is empty."""
+    if top is None:
+        return
+    here = folder
+    while True:
+        if not here.is_dir() or any(here.iterdir()):
+            return
+        here.rmdir()
+        if here == top:
+            return
+        here = here.parent
+
+
 def cmd_report(args) -> int:
     from offline_rl_bench.report.build import interval_caveat
     from offline_rl_bench.report.summary import print_table1
@@ -38,14 +62,13 @@ def cmd_report(args) -> int:
     from offline_rl_bench import api
     from offline_rl_bench.runfolder import FolderLock
 
-    made = not Path(out).exists()
+    made = _first_missing(Path(out))  # the outermost folder this report would create
     try:
         with FolderLock(Path(out), "report folder"):  # two reports into one --out would mix their files
             res = api.report(args.runs, out, committed=args.committed, compare=compare, draw=draw,
                              pdf_titles=not args.no_titles, curves=args.curves, baseline=args.baseline)
     except BaseException:
-        if made and Path(out).is_dir() and not any(Path(out).iterdir()):
-            Path(out).rmdir()  # refused before anything was written: the lock's folder goes too
+        _remove_empty_chain(Path(out), made)  # refused before anything was written: its folders go too
         raise
     if args.markdown:
         print(res["markdown"])
