@@ -40,6 +40,11 @@ def atomic_write_text(path: Path, text: str) -> None:
     _replace_or_clean(path.with_name(path.name + ".tmp"), path, lambda t: t.write_text(text))
 
 
+def atomic_write_with(path: Path, write) -> None:
+    """``write(tmp)`` for any writer (an open-and-save), moved over ``path`` when complete."""
+    _replace_or_clean(path.with_name(path.name + ".tmp"), path, write)
+
+
 def atomic_write_json(path: Path, obj, **kw) -> None:
     atomic_write_text(path, json.dumps(obj, **kw))
 

@@ -182,3 +182,109 @@ def test_behaviour_training_resumes_from_its_checkpoint(tmp_path):
                            eval_episodes=1, progress=False, overrides={"hidden": [32, 32], "batch_size": 32})
     assert again == longer  # a finished training is not trained further when asked again
     assert (tmp_path / "policy_00000600.pt").read_bytes() == final
+
+
+_TINY_SAC = {"hidden": [32, 32], "batch_size": 32}
+
+
+def _train(path, steps, **kw):
+    from offline_rl_bench.replicas.behavior import train_behavior
+
+    return train_behavior("Hopper-v4", path, steps=steps, checkpoint_every=200, start_steps=100, eval_episodes=1,
+                          progress=False, overrides=_TINY_SAC, **kw)
+
+
+def test_behaviour_training_resumes_exactly_from_a_small_committable_state(tmp_path):
+    import torch
+
+    from offline_rl_bench.fsutil import safe_load
+    from offline_rl_bench.replicas.behavior import STATE_DIR, load_replay
+
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    _train(whole, 600)
+    _train(parts, 400)
+    st = safe_load(parts / STATE_DIR / "state.pt")
+    assert st["step"] == 400 and st["ep_len"] > 0  # saved mid-episode, not cut back to the last episode's end
+    assert not (parts / "train_state.pt").exists()  # no replay buffer on disk: only the actions taken
+    _train(parts, 600)  # resumed: the replay re-simulated from the actions, then 200 more steps
+    for name in ("policy_00000400.pt", "policy_00000600.pt"):
+        a, b = safe_load(whole / name)["actor"], safe_load(parts / name)["actor"]
+        assert all(torch.equal(a[k], b[k]) for k in a), name  # the same run, bit for bit
+    assert sorted(p.name for p in (parts / STATE_DIR).iterdir()) == [
+        "actions_00000000_00000200.npz", "actions_00000200_00000400.npz", "actions_00000400_00000600.npz",
+        "state.pt"]
+    rw, rp = load_replay(whole, "Hopper-v4", 0, progress=False), load_replay(parts, "Hopper-v4", 0, progress=False)
+    assert len(rw["observations"]) == 600
+    for k in rw:
+        np.testing.assert_array_equal(rw[k], rp[k], err_msg=k)
+
+
+def test_behaviour_state_damage_is_named(tmp_path):
+    from offline_rl_bench.errors import DatasetError
+    from offline_rl_bench.replicas.behavior import STATE_DIR, train_behavior
+
+    _train(tmp_path, 400)
+    sdir = tmp_path / STATE_DIR
+    with pytest.raises(DatasetError, match="a training state of Hopper-v4 seed 0, not of Hopper-v4 seed 3"):
+        train_behavior("Hopper-v4", tmp_path, steps=600, seed=3, checkpoint_every=200, start_steps=100,
+                       eval_episodes=1, progress=False, overrides=_TINY_SAC)
+    chunk = sdir / "actions_00000200_00000400.npz"
+    good = chunk.read_bytes()
+    with np.load(chunk) as f:
+        acts, logps = f["actions"].copy(), f["action_log_probs"]
+    acts[0, 0] = -acts[0, 0]
+    with open(chunk, "wb") as f:
+        np.savez(f, actions=acts, action_log_probs=logps)
+    with pytest.raises(DatasetError, match="actions_00000200_00000400.npz: changed since"):
+        _train(tmp_path, 600)
+    chunk.unlink()
+    with pytest.raises(DatasetError, match="actions_00000200_00000400.npz: missing"):
+        _train(tmp_path, 600)
+    chunk.write_bytes(good)
+    log = _train(tmp_path, 600)  # restored: resumes
+    assert [e["step"] for e in log] == [200, 400, 600]
+
+
+def test_behaviour_training_keeps_the_best_and_latest_policies(tmp_path):
+    log = _train(tmp_path, 800, keep_policies="best")
+    kept = sorted(p.name for p in tmp_path.glob("policy_*.pt"))
+    best = max(log, key=lambda e: (e["return_mean"], e["step"]))
+    assert kept == sorted({best["path"], "policy_00000800.pt"})
+    assert [e["step"] for e in log if not e.get("dropped")] == sorted({best["step"], 800})
+
+
+def test_behaviour_state_that_another_mujoco_would_not_reproduce_is_refused(tmp_path):
+    import torch
+
+    from offline_rl_bench.errors import DatasetError
+    from offline_rl_bench.fsutil import safe_load
+    from offline_rl_bench.replicas.behavior import STATE_DIR
+
+    _train(tmp_path, 400)
+    path = tmp_path / STATE_DIR / "state.pt"
+    st = safe_load(path)
+    st["rewards_sha256"] = "0" * 64  # as if this MuJoCo stepped the saved actions to other rewards
+    torch.save(st, path)
+    with pytest.raises(DatasetError, match="re-simulating its actions does not give the saved replay"):
+        _train(tmp_path, 600)
+
+
+def test_bench_data_expert_trains_resumes_and_refuses_another_run_in_its_folder(tmp_path, capsys):
+    from offline_rl_bench.cli import main
+    from offline_rl_bench.replicas.behavior import STATE_DIR
+
+    d = tmp_path / "expert-run"
+    argv = ["data", "expert", "--env", "hopper", "--checkpoint-every", "200", "--dir", str(d), "--no-progress"]
+    assert main([*argv, "--train-steps", "400"]) == 0
+    out = capsys.readouterr().out
+    assert "hopper expert SAC, seed 1: 400 of 400 steps" in out and "target: an expert returning at least" in out
+    assert main([*argv, "--train-steps", "600"]) == 0  # goes on from step 400
+    assert "600 of 600 steps" in capsys.readouterr().out
+    log = json.loads((d / "checkpoints.json").read_text())
+    assert [e["step"] for e in log] == [200, 400, 600] and all(e["machine"] and e["code"] for e in log)
+    assert len(list(d.glob("policy_*.pt"))) <= 2 and (d / STATE_DIR / "state.pt").exists()
+    run = json.loads((d / "run.json").read_text())
+    assert run["seed"] == 1 and run["start_steps"] == 100  # a quarter of the first --train-steps, kept on resume
+    assert main([*argv, "--train-steps", "800", "--seed", "2"]) == 2
+    assert "trains Hopper-v4 seed 1" in capsys.readouterr().err
+    assert main(["data", "expert", "--env", "cheetah", "--dir", str(d)]) == 2

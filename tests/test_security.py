@@ -37,7 +37,7 @@ def test_run_checkpoint_with_code_is_refused(tmp_path):
     assert not marker.exists()
 
 
-@pytest.mark.parametrize("loader", ["load_actor", "safe_load", "train_behavior"])
+@pytest.mark.parametrize("loader", ["load_actor", "safe_load", "train_behavior", "behaviour_state"])
 def test_policy_and_train_state_with_code_are_refused(tmp_path, loader):
     marker = tmp_path / "pwned"
     if loader == "load_actor":
@@ -50,10 +50,17 @@ def test_policy_and_train_state_with_code_are_refused(tmp_path, loader):
 
         with pytest.raises(DatasetError, match="only weights are loaded, never code"):
             safe_load(_craft(tmp_path / "x.pt", marker))
+    elif loader == "behaviour_state":
+        from offline_rl_bench.replicas.behavior import STATE_DIR, train_behavior
+
+        (tmp_path / STATE_DIR).mkdir()
+        _craft(tmp_path / STATE_DIR / "state.pt", marker)
+        with pytest.raises(DatasetError, match="state.pt: refused to load"):
+            train_behavior("Hopper-v4", tmp_path, steps=10, progress=False, overrides={"hidden": [8]})
     else:
         from offline_rl_bench.replicas.behavior import train_behavior
 
-        _craft(tmp_path / "train_state.pt", marker)
+        _craft(tmp_path / "train_state.pt", marker)  # an earlier version's state
         with pytest.raises(DatasetError, match="train_state.pt: refused to load"):
             train_behavior("Hopper-v4", tmp_path, steps=10, progress=False, overrides={"hidden": [8]})
     assert not marker.exists()

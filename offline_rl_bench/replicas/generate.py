@@ -35,6 +35,7 @@ from offline_rl_bench.envs import make_env, make_vec_env
 from offline_rl_bench.errors import DatasetError
 from offline_rl_bench.eval import evaluate
 from offline_rl_bench.progress import progress_bar
+from offline_rl_bench.replicas.behavior import float32_sha256 as _digest
 from offline_rl_bench.replicas.behavior import load_actor
 from offline_rl_bench.replicas.policies import policy_dir, read_manifest
 
@@ -248,10 +249,6 @@ def pack_replay(arrays: dict, env_seed: int) -> dict[str, np.ndarray]:
             "episode_seeds": (env_seed + np.arange(len(lengths))).astype(np.int64),
             "observations_sha256": np.array(_digest(arrays["observations"])),
             "rewards_sha256": np.array(_digest(arrays["rewards"]))}
-
-
-def _digest(x: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(x, dtype=np.float32).tobytes()).hexdigest()
 
 
 def unpack_replay(env_id: str, pack, source: str = "<pack>", progress: bool = True,

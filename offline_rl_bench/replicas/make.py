@@ -19,8 +19,8 @@ from offline_rl_bench.data.registry import get_task, replica_targets
 from offline_rl_bench.envs import make_env
 from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval import evaluate
-from offline_rl_bench.fsutil import atomic_write_json, safe_load
-from offline_rl_bench.replicas.behavior import load_actor, train_behavior
+from offline_rl_bench.fsutil import atomic_write_json
+from offline_rl_bench.replicas.behavior import load_actor, load_replay, train_behavior
 from offline_rl_bench.replicas.generate import D4RL_SIZE, card_paths, make_kind, pack_replay
 from offline_rl_bench.replicas.policies import SHIPPED_FILES, made_dir, read_manifest, shipped_dir
 
@@ -105,9 +105,9 @@ def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_e
     shutil.copyfile(bdir / expert["path"], bdir / "expert.pt")
     refs = measure_references(env_id, bdir / "expert.pt")
     atomic_write_json(bdir / "references.json", refs, indent=2)
-    st = safe_load(bdir / "train_state.pt")
-    n = min(medium["step"], st["size"])
-    replay = {k: v[:n].numpy() for k, v in st["replay"].items()}
+    full = load_replay(bdir, env_id, seed, progress=progress)
+    n = min(medium["step"], len(full["actions"]))
+    replay = {k: v[:n] for k, v in full.items()}
     if not (replay["terminals"][-1] or replay["timeouts"][-1]):
         replay["timeouts"][-1] = True  # the replay is cut at the medium checkpoint: an episode cut
     pack = pack_replay(replay, env_seed=seed)
@@ -199,3 +199,47 @@ def _measured(cards: dict) -> str:
         lines.append(f"| {c['name']} | {c['transitions']:,} | {c['episodes']:,} | {c['dataset_episode_return_mean']:.0f} | "
                      f"{pol} | {tgt} |")
     return "\n".join(lines) + "\n"
+
+
+def expert_run_dir(family: str, seed: int) -> Path:
+    """Where ``bench data expert`` trains by default: inside the env's shipped policy folder, so
+    that its small resumable state is committed with the repository and a later sitting (on
+    another machine) goes on from it."""
+    return shipped_dir(family) / f"expert-run-seed{seed}"
+
+
+def train_expert(family: str, env_id: str, train_steps: int, seed: int, out_dir: Path,
+                 checkpoint_every: int = 10_000, device: str = "cpu", progress: bool = True,
+                 command: str = "") -> dict:
+    """Train (or resume) a separate behaviour SAC for the env's expert policy, D4RL's "trained to
+    completion", keeping only the best and the latest actors. The medium and medium-replay
+    replicas come from the shipped seed-0 run and are not touched. Returns a summary against the
+    env's targets (``datasets/tasks.toml``)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    info = out_dir / "run.json"
+    start_steps = min(5_000, train_steps // 4)
+    if not info.exists():
+        atomic_write_json(info, {
+            "env": family, "env_id": env_id, "seed": seed, "checkpoint_every": checkpoint_every,
+            "start_steps": start_steps,
+            "purpose": "a separate behaviour SAC for the expert policy (D4RL: a policy trained to completion); "
+                       "the medium and medium-replay replicas come from the shipped seed-0 run",
+            "settings": "algorithms/sac.toml (D4RL's behaviour SAC: 2x256, lr 3e-4, batch 256, tau 5e-3, automatic "
+                        "entropy), 5k uniform start steps, one update per env step",
+            "command": command,
+            "versions": {"gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__, "torch": torch.__version__}},
+            indent=2)
+    else:
+        old = json.loads(info.read_text())
+        if (old.get("env_id"), old.get("seed"), old.get("checkpoint_every")) != (env_id, seed, checkpoint_every):
+            raise ConfigError(f"{info}: this folder trains {old.get('env_id')} seed {old.get('seed')} with "
+                              f"checkpoints every {old.get('checkpoint_every')}; it cannot go on as {env_id} seed "
+                              f"{seed} every {checkpoint_every} (give another --dir)")
+        start_steps = old.get("start_steps", start_steps)  # as the run began, however far it now goes
+    log = train_behavior(env_id, out_dir, train_steps, seed=seed, checkpoint_every=checkpoint_every,
+                         start_steps=start_steps, device=device, progress=progress,
+                         keep_policies="best")
+    targets = replica_targets(family) or {}
+    best = max(log, key=lambda e: (e["return_mean"], e["step"]))
+    return {"dir": out_dir, "log": log, "best": best, "final": log[-1], "targets": targets,
+            "done": log[-1]["step"] >= train_steps}
