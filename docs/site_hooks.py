@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 #: The reports the docs show, each published whole.
 REPORTS = ("cpu-table1", "cpu-hopper", "cpu-walker-cheetah", "cpu-long", "conformance", "precision", "theorem1",
-           "sac-online", "reproduce")
+           "sac-online", "reproduce", "diagnostics")
 #: Files no page links, left out of the site.
 SKIP = ("checkpoint.pt", "checkpoint.json", "policy.npz")
 

@@ -288,3 +288,41 @@ def test_bench_data_expert_trains_resumes_and_refuses_another_run_in_its_folder(
     assert main([*argv, "--train-steps", "800", "--seed", "2"]) == 2
     assert "trains Hopper-v4 seed 1" in capsys.readouterr().err
     assert main(["data", "expert", "--env", "cheetah", "--dir", str(d)]) == 2
+
+
+def test_adopting_an_expert_run_changes_only_the_expert_replicas(made, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    from offline_rl_bench.data.dataset import file_sha256
+    from offline_rl_bench.replicas.generate import make_kind
+
+    cache = tmp_path / "cache"
+    shutil.copytree(made, cache)
+    monkeypatch.setenv("OFFLINE_RL_BENCH_CACHE", str(cache))
+    pdir = cache / "behavior" / "hopper_seed0"
+    refs_before = json.loads((pdir / "references.json").read_text())
+    before = {k: make_kind("Hopper-v4", k, tmp_path / f"before-{k}.hdf5", pdir, progress=False)
+              for k in ("random", "medium", "medium-replay", "expert")}
+    run = tmp_path / "expert-run"
+    assert main(["data", "expert", "--env", "hopper", "--train-steps", "400", "--checkpoint-every", "200",
+                 "--dir", str(run), "--no-progress"]) == 0
+    argv = ["data", "expert", "--env", "hopper", "--adopt", "--dir", str(run), "--policies", str(pdir)]
+    assert main([*argv, "--step", "300"]) == 2
+    assert "--step 300: no kept actor at that step" in capsys.readouterr().err
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "hopper: expert policy = expert-run step" in out and "bench data digests --env hopper --write" in out
+    man = json.loads((pdir / "manifest.json").read_text())
+    assert man["expert"]["run"] == "expert-run" and man["expert"]["seed"] == 1 and man["expert"]["episodes"] == 10
+    assert (pdir / "expert.pt").read_bytes() == (run / f"policy_{man['expert']['step']:08d}.pt").read_bytes()
+    assert len(man["expert_history"]) == 1 and man["medium"]["expert_rule"] == man["expert_history"][0]["rule"]
+    refs = json.loads((pdir / "references.json").read_text())
+    assert {k: refs[k] for k in ("random_return_mean", "expert_return_mean")} == \
+        {k: refs_before[k] for k in ("random_return_mean", "expert_return_mean")}  # one normaliser for the env
+    for kind in ("expert", "medium-expert"):  # the cached replicas of the old expert are set aside
+        assert not get_task(f"hopper-{kind}-replica").path.exists()
+    after = {k: make_kind("Hopper-v4", k, tmp_path / f"after-{k}.hdf5", pdir, progress=False)
+             for k in ("random", "medium", "medium-replay", "expert")}
+    for k in ("random", "medium", "medium-replay"):
+        assert file_sha256(after[k]) == file_sha256(before[k]), k  # the same bytes, attributes included
+    assert file_sha256(after["expert"]) != file_sha256(before["expert"])

@@ -7,6 +7,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+from offline_rl_bench.cli import expert
 from offline_rl_bench.errors import (
     ConfigError,
 )
@@ -177,35 +178,6 @@ def cmd_data_make(args) -> int:
     return 0
 
 
-def cmd_data_expert(args) -> int:
-    from offline_rl_bench.data.registry import env_families
-    from offline_rl_bench.replicas.make import expert_run_dir, train_expert
-    from offline_rl_bench.threads import choose_threads
-
-    if args.env not in env_families():
-        raise ConfigError(f"--env {args.env}: unknown env family; choose from {', '.join(env_families())}")
-    if args.train_steps < 1 or args.checkpoint_every < 1:
-        raise ConfigError("--train-steps and --checkpoint-every must be positive")
-    choose_threads(args.threads)
-    out = Path(args.dir) if args.dir else expert_run_dir(args.env, args.seed)
-    command = (f"bench data expert --env {args.env} --train-steps {args.train_steps} --seed {args.seed}"
-               + (f" --checkpoint-every {args.checkpoint_every}" if args.checkpoint_every != 10_000 else ""))
-    r = train_expert(args.env, env_families()[args.env], args.train_steps, args.seed, out,
-                     checkpoint_every=args.checkpoint_every, device=args.device, progress=not args.no_progress,
-                     command=command)
-    b, f, t = r["best"], r["final"], r["targets"]
-    print(f"{args.env} expert SAC, seed {args.seed}: {f['step']:,} of {args.train_steps:,} steps; final checkpoint "
-          f"returns {f['return_mean']:.0f}, best {b['return_mean']:.0f} at step {b['step']:,} (5 deterministic "
-          f"episodes each)")
-    if t:
-        met = "met" if b["return_mean"] >= t["expert_min_return"] else "not met yet"
-        print(f"  target: an expert returning at least {t['expert_min_return']:,} ({met}); D4RL's expert level "
-              f"{t['d4rl_expert_return']:,}")
-    print(f"  folder {out}: checkpoints.json (the curve), run.json, the best and latest actors, state/ (resumable: "
-          f"run the same command again to go on)")
-    return 0
-
-
 def cmd_data_ship(args) -> int:
     from offline_rl_bench.data.registry import env_families
     from offline_rl_bench.replicas.make import ship
@@ -345,19 +317,7 @@ def add_data(sub) -> None:
     dm.add_argument("--no-progress", action="store_true")
     dm.set_defaults(func=cmd_data_make)
 
-    dx = dsub.add_parser("expert", help="train (or resume) a separate, longer behaviour SAC for an env's expert "
-                                        "policy; its resumable state is small enough to commit")
-    dx.add_argument("--env", required=True, help="env family (hopper, halfcheetah, walker2d)")
-    dx.add_argument("--train-steps", type=int, default=1_000_000, help="online SAC steps in all (default 1M, as "
-                    "D4RL's); a larger number later goes on from where the run stopped")
-    dx.add_argument("--seed", type=int, default=1, help="default 1 (seed 0 made the shipped medium policy)")
-    dx.add_argument("--dir", help="training folder (default datasets/policies/<env>/expert-run-seed<seed>)")
-    dx.add_argument("--checkpoint-every", type=int, default=10_000,
-                    help="evaluate (5 episodes) and save the resumable state every N steps (default 10,000)")
-    dx.add_argument("--device", default="cpu")
-    dx.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
-    dx.add_argument("--no-progress", action="store_true")
-    dx.set_defaults(func=cmd_data_expert)
+    expert.add_expert(dsub)
 
     ds_ = dsub.add_parser("ship", help="copy a made behaviour-policy folder into datasets/policies/<env>/")
     ds_.add_argument("--env", required=True, help="env family (hopper, halfcheetah, walker2d)")

@@ -338,7 +338,7 @@ def _rows(path: Path) -> int:
         return len(f["rewards"])
 
 
-def _move_with_cards(path: Path, aside: Path) -> None:
+def move_with_cards(path: Path, aside: Path) -> None:
     """A replica file and its cards, renamed to ``aside`` (and its cards' names)."""
     path.replace(aside)
     for card, card_aside in zip(card_paths(path), card_paths(aside), strict=True):
@@ -365,7 +365,7 @@ def set_aside_if_stale(task) -> Path | None:
     if sha == exp["sha256"]:
         return None
     aside = task.path.with_name(task.path.name.removesuffix(".hdf5") + f".stale-{sha[:8]}.hdf5")
-    _move_with_cards(task.path, aside)
+    move_with_cards(task.path, aside)
     print(f"note: {task.path} is not the replica that {pdir / 'manifest.json'} names (sha256 {sha[:16]}..., "
           f"expected {exp['sha256'][:16]}...): made by an older version of the suite or on another stack. "
           f"Moved aside to {aside}; regenerating it.", file=sys.stderr)
@@ -392,6 +392,8 @@ def _make_kind(env_id, kind, path, pdir, man, progress, size, paths, verify) -> 
     refs = {"ref_random_return": man["references"]["random_return_mean"],
             "ref_expert_return": man["references"]["expert_return_mean"]}
     rule = {"medium_rule": man["medium"]["rule"], "expert_rule": man["expert"]["rule"]}
+    if kind in ("medium", "medium-replay"):  # the expert the medium policy was chosen against, if since replaced
+        rule["expert_rule"] = man["medium"].get("expert_rule", rule["expert_rule"])
     if kind == "random":
         return make_random(env_id, path, size=size, seed=seeds["random"], progress=progress, extra_attrs=refs)
     if kind in ("medium", "expert"):
@@ -497,7 +499,7 @@ def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:
     got = file_digests(path)
     differ = [k for k in DIGEST_KEYS if k in exp.get("arrays", {}) and got.get(k) != exp["arrays"][k]]
     aside = path.with_name(path.name.removesuffix(".hdf5") + ".unverified.hdf5")
-    _move_with_cards(path, aside)
+    move_with_cards(path, aside)
     what = (f"its arrays differ ({', '.join(differ)})" if differ else
             "its arrays are the shipped ones, so only the file's attributes or HDF5 layout differ")
     diffs = stack.differences()

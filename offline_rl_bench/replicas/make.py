@@ -21,7 +21,7 @@ from offline_rl_bench.errors import ConfigError
 from offline_rl_bench.eval import evaluate
 from offline_rl_bench.fsutil import atomic_write_json
 from offline_rl_bench.replicas.behavior import load_actor, load_replay, train_behavior
-from offline_rl_bench.replicas.generate import D4RL_SIZE, card_paths, make_kind, pack_replay
+from offline_rl_bench.replicas.generate import D4RL_SIZE, card_paths, make_kind, move_with_cards, pack_replay
 from offline_rl_bench.replicas.policies import SHIPPED_FILES, made_dir, read_manifest, shipped_dir
 
 #: Budgets. `d4rl` is D4RL's (1M SAC steps, 1M transitions per dataset); `small` finishes on a
@@ -243,3 +243,64 @@ def train_expert(family: str, env_id: str, train_steps: int, seed: int, out_dir:
     best = max(log, key=lambda e: (e["return_mean"], e["step"]))
     return {"dir": out_dir, "log": log, "best": best, "final": log[-1], "targets": targets,
             "done": log[-1]["step"] >= train_steps}
+
+
+def adopt_expert(family: str, run_dir: Path, pdir: Path, step: int | None = None, episodes: int = 10) -> dict:
+    """Make the expert of ``bench data expert``'s run the env's expert policy in the policy folder
+    ``pdir``: its kept actors (the best and the latest, or the one at ``step``) are evaluated over
+    ``episodes`` deterministic episodes and the better one becomes ``expert.pt``. The manifest
+    keeps the replaced expert (``expert_history``), and the medium policy's rule keeps the expert
+    it was chosen against (``medium.expert_rule``), so that the medium, medium-replay and random
+    replicas regenerate to the same bytes. The env's own reference returns (``references.json``)
+    stay those of the first expert, so every replica and committed run of the env keeps one
+    normaliser. The cached expert and medium-expert replicas are moved aside; ``bench data digests
+    --env <env> --write`` then regenerates them and records their digests. Returns the pick."""
+    man = read_manifest(pdir)
+    run = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else None
+    if run is None or not (run_dir / "checkpoints.json").exists():
+        raise ConfigError(f"{run_dir}: not a `bench data expert` folder (run.json and checkpoints.json)")
+    if run["env_id"] != man["env_id"]:
+        raise ConfigError(f"{run_dir}: an expert run of {run['env_id']}, not of {man['env_id']} ({pdir})")
+    log = json.loads((run_dir / "checkpoints.json").read_text())
+    kept = [e for e in log if not e.get("dropped") and (run_dir / e["path"]).is_file()]
+    if step is not None:
+        kept = [e for e in kept if e["step"] == step]
+        if not kept:
+            raise ConfigError(f"--step {step}: no kept actor at that step in {run_dir} (kept: "
+                              f"{', '.join(str(e['step']) for e in log if not e.get('dropped'))})")
+    if not kept:
+        raise ConfigError(f"{run_dir}: no kept actor to adopt")
+    scored = []
+    for e in kept:
+        agent, _ = load_actor(run_dir / e["path"])
+        ev = evaluate(agent.act, man["env_id"], episodes)
+        scored.append((ev["return_mean"], e["step"], e, ev))
+    ret, _, pick, ev = max(scored, key=lambda x: (x[0], x[1]))
+    others = "; ".join(f"step {st:,}: {r:.0f}" for r, st, _, _ in scored if st != pick["step"])
+    rule = (f"a separate behaviour SAC ({run_dir.name}: seed {run['seed']}, {log[-1]['step']:,} steps), its checkpoint "
+            f"at step {pick['step']:,}: the better of its kept actors over {episodes} deterministic episodes "
+            f"({ret:.0f}{'; ' + others if others else ''})")
+    man["medium"].setdefault("expert_rule", man["expert"]["rule"])
+    man.setdefault("expert_history", []).append({**man["expert"], "replaced_by": f"{run_dir.name} step {pick['step']}"})
+    man["expert"] = {"step": pick["step"], "return_mean": ret, "return_std": ev["return_std"], "episodes": episodes,
+                     "rule": rule, "run": run_dir.name, "seed": run["seed"], "train_steps": log[-1]["step"]}
+    first = man["expert_history"][0]
+    note = (f"random: uniform actions; expert: the env's first expert policy (step {first['step']:,} of the seed "
+            f"{man['behavior']['seed']} run), deterministic; fixed eval seeds. Kept when the expert was replaced, so "
+            f"that every replica and run of this env is normalised alike")
+    man["references"] = {**man["references"], "expert_policy": "expert_history[0]", "note": note}
+    refs = json.loads((pdir / "references.json").read_text())
+    atomic_write_json(pdir / "references.json", {**refs, "expert_policy": "expert_history[0]", "note": note}, indent=2)
+    shutil.copyfile(run_dir / pick["path"], pdir / "expert.pt")
+    man.get("replicas", {}).pop("expert", None)
+    man.get("replicas", {}).pop("medium-expert", None)
+    atomic_write_json(pdir / "manifest.json", man, indent=2)
+    aside = []
+    for kind in ("expert", "medium-expert"):
+        path = get_task(f"{family}-{kind}-replica").path
+        if path.exists():
+            to = path.with_name(path.name.removesuffix(".hdf5") + ".replaced-expert.hdf5")
+            move_with_cards(path, to)
+            aside.append(str(to))
+    return {"pick": pick, "return_mean": ret, "scored": [(st, r) for r, st, _, _ in scored], "aside": aside,
+            "rule": rule}
