@@ -274,7 +274,8 @@ def test_bench_data_expert_trains_resumes_and_refuses_another_run_in_its_folder(
     from offline_rl_bench.replicas.behavior import STATE_DIR
 
     d = tmp_path / "expert-run"
-    argv = ["data", "expert", "--env", "hopper", "--checkpoint-every", "200", "--dir", str(d), "--no-progress"]
+    argv = ["data", "expert", "--env", "hopper", "--checkpoint-every", "200", "--start-steps", "100", "--dir", str(d),
+            "--no-progress"]
     assert main([*argv, "--train-steps", "400"]) == 0
     out = capsys.readouterr().out
     assert "hopper expert SAC, seed 1: 400 of 400 steps" in out and "target: an expert returning at least" in out
@@ -284,10 +285,53 @@ def test_bench_data_expert_trains_resumes_and_refuses_another_run_in_its_folder(
     assert [e["step"] for e in log] == [200, 400, 600] and all(e["machine"] and e["code"] for e in log)
     assert len(list(d.glob("policy_*.pt"))) <= 2 and (d / STATE_DIR / "state.pt").exists()
     run = json.loads((d / "run.json").read_text())
-    assert run["seed"] == 1 and run["start_steps"] == 100  # a quarter of the first --train-steps, kept on resume
+    assert run["seed"] == 1 and run["start_steps"] == 100
     assert main([*argv, "--train-steps", "800", "--seed", "2"]) == 2
     assert "trains Hopper-v4 seed 1" in capsys.readouterr().err
     assert main(["data", "expert", "--env", "cheetah", "--dir", str(d)]) == 2
+    assert main([*argv, "--train-steps", "400"]) == 2  # never cut back, never a false "of 400 steps"
+    assert "trained to step 600 already; give --train-steps 600 or more" in capsys.readouterr().err
+    assert main([*argv, "--train-steps", "700"]) == 2
+    assert "not a multiple of --checkpoint-every 200" in capsys.readouterr().err
+    assert main([*argv, "--train-steps", "600", "--seed", "-1"]) == 2
+    assert main([*argv[:-3], "--dir", str(tmp_path / "neg"), "--train-steps", "400", "--seed", "-1"]) == 2
+    assert not (tmp_path / "neg").exists()  # refused before anything was written
+
+
+def test_an_expert_run_in_sittings_is_the_run_in_one_go(tmp_path):
+    import torch
+
+    from offline_rl_bench.fsutil import safe_load
+
+    def run(d, steps):
+        assert main(["data", "expert", "--env", "hopper", "--checkpoint-every", "200", "--start-steps", "100",
+                     "--dir", str(d), "--no-progress", "--train-steps", str(steps)]) == 0
+
+    run(tmp_path / "one", 600)
+    run(tmp_path / "two", 400)
+    run(tmp_path / "two", 600)
+    a, b = (safe_load(tmp_path / d / "policy_00000600.pt")["actor"] for d in ("one", "two"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_behaviour_training_without_its_state_is_refused_not_restarted(tmp_path):
+    from offline_rl_bench.errors import DatasetError
+    from offline_rl_bench.replicas.behavior import STATE_DIR
+
+    _train(tmp_path, 400)
+    kept = sorted(p.name for p in tmp_path.glob("policy_*.pt"))
+    (tmp_path / STATE_DIR / "state.pt").unlink()
+    with pytest.raises(DatasetError, match="state.pt: missing, but .* holds a training \\(2 checkpoints"):
+        _train(tmp_path, 600)
+    assert sorted(p.name for p in tmp_path.glob("policy_*.pt")) == kept
+
+
+def test_behaviour_training_stopped_between_its_state_and_its_log_resumes(tmp_path):
+    log = _train(tmp_path, 400)
+    path = tmp_path / "checkpoints.json"
+    path.write_text(json.dumps(log[:-1]))  # as if stopped after the state at 400 was saved, before the log
+    again = _train(tmp_path, 600)
+    assert [e["step"] for e in again] == [200, 400, 600] and again[1] == log[1]
 
 
 def test_adopting_an_expert_run_changes_only_the_expert_replicas(made, tmp_path, monkeypatch, capsys):
@@ -305,8 +349,10 @@ def test_adopting_an_expert_run_changes_only_the_expert_replicas(made, tmp_path,
               for k in ("random", "medium", "medium-replay", "expert")}
     run = tmp_path / "expert-run"
     assert main(["data", "expert", "--env", "hopper", "--train-steps", "400", "--checkpoint-every", "200",
-                 "--dir", str(run), "--no-progress"]) == 0
+                 "--start-steps", "100", "--dir", str(run), "--no-progress"]) == 0
     argv = ["data", "expert", "--env", "hopper", "--adopt", "--dir", str(run), "--policies", str(pdir)]
+    assert main(["data", "expert", "--env", "walker2d", *argv[4:]]) == 2
+    assert "the policy folder of hopper, not of walker2d" in capsys.readouterr().err
     assert main([*argv, "--step", "300"]) == 2
     assert "--step 300: no kept actor at that step" in capsys.readouterr().err
     assert main(argv) == 0
@@ -319,10 +365,45 @@ def test_adopting_an_expert_run_changes_only_the_expert_replicas(made, tmp_path,
     refs = json.loads((pdir / "references.json").read_text())
     assert {k: refs[k] for k in ("random_return_mean", "expert_return_mean")} == \
         {k: refs_before[k] for k in ("random_return_mean", "expert_return_mean")}  # one normaliser for the env
-    for kind in ("expert", "medium-expert"):  # the cached replicas of the old expert are set aside
-        assert not get_task(f"hopper-{kind}-replica").path.exists()
+    assert main(argv) == 0  # a second adopt of the same actor changes nothing
+    assert "is the expert policy already" in capsys.readouterr().out
+    assert json.loads((pdir / "manifest.json").read_text()) == man
+    # the cached replicas come from the shipped hopper folder, not this one: left in place
+    assert get_task("hopper-expert-replica").path.exists()
     after = {k: make_kind("Hopper-v4", k, tmp_path / f"after-{k}.hdf5", pdir, progress=False)
              for k in ("random", "medium", "medium-replay", "expert")}
     for k in ("random", "medium", "medium-replay"):
         assert file_sha256(after[k]) == file_sha256(before[k]), k  # the same bytes, attributes included
     assert file_sha256(after["expert"]) != file_sha256(before["expert"])
+
+
+def test_adopting_moves_the_replaced_experts_replicas_aside_under_names_of_their_own(made, tmp_path, monkeypatch,
+                                                                                      capsys):
+    import shutil
+
+    import offline_rl_bench.replicas.make as make_mod
+    from offline_rl_bench.data.dataset import file_sha256
+    from offline_rl_bench.replicas.generate import make_kind
+
+    cache = tmp_path / "cache"
+    shutil.copytree(made, cache)
+    monkeypatch.setenv("OFFLINE_RL_BENCH_CACHE", str(cache))
+    pdir = cache / "behavior" / "hopper_seed0"
+    monkeypatch.setattr(make_mod, "policy_dir", lambda env: pdir)  # the env's replicas are made from this folder
+    expert = get_task("hopper-expert-replica").path
+    shas = []
+    for seed in (1, 2):  # two expert runs adopted in turn: two different experts replaced
+        run = tmp_path / f"expert-run-{seed}"
+        assert main(["data", "expert", "--env", "hopper", "--train-steps", "400", "--checkpoint-every", "200",
+                     "--start-steps", "100", "--seed", str(seed), "--dir", str(run), "--no-progress"]) == 0
+        if not expert.exists():
+            make_kind("Hopper-v4", "expert", expert, pdir, progress=False)
+        shas.append(file_sha256(expert))
+        argv = ["data", "expert", "--env", "hopper", "--adopt", "--seed", str(seed), "--dir", str(run),
+                "--policies", str(pdir)]
+        assert main(argv) == 0
+        assert f"moved aside: {expert.with_name(expert.stem + '.replaced-' + shas[-1][:8] + '.hdf5')}" in \
+            capsys.readouterr().out
+        assert not expert.exists()
+    asides = sorted(expert.parent.glob("hopper_expert-replica.replaced-*.hdf5"))
+    assert len(set(shas)) == 2 and sorted(file_sha256(p) for p in asides) == sorted(shas)  # none overwritten

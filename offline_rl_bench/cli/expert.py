@@ -15,8 +15,6 @@ def cmd_data_expert(args) -> int:
 
     if args.env not in env_families():
         raise ConfigError(f"--env {args.env}: unknown env family; choose from {', '.join(env_families())}")
-    if args.train_steps < 1 or args.checkpoint_every < 1:
-        raise ConfigError("--train-steps and --checkpoint-every must be positive")
     choose_threads(args.threads)
     out = Path(args.dir) if args.dir else expert_run_dir(args.env, args.seed)
     if args.adopt:
@@ -24,10 +22,11 @@ def cmd_data_expert(args) -> int:
     if args.step is not None:
         raise ConfigError("--step names the checkpoint to adopt: give it with --adopt")
     command = (f"bench data expert --env {args.env} --train-steps {args.train_steps} --seed {args.seed}"
-               + (f" --checkpoint-every {args.checkpoint_every}" if args.checkpoint_every != 10_000 else ""))
+               + (f" --checkpoint-every {args.checkpoint_every}" if args.checkpoint_every != 10_000 else "")
+               + (f" --start-steps {args.start_steps}" if args.start_steps != 5_000 else ""))
     r = train_expert(args.env, env_families()[args.env], args.train_steps, args.seed, out,
                      checkpoint_every=args.checkpoint_every, device=args.device, progress=not args.no_progress,
-                     command=command)
+                     command=command, start_steps=args.start_steps)
     b, f, t = r["best"], r["final"], r["targets"]
     print(f"{args.env} expert SAC, seed {args.seed}: {f['step']:,} of {args.train_steps:,} steps; final checkpoint "
           f"returns {f['return_mean']:.0f}, best {b['return_mean']:.0f} at step {b['step']:,} (5 deterministic "
@@ -51,12 +50,19 @@ def _adopt_expert(args, run_dir: Path) -> int:
     if not (pdir / "manifest.json").exists():
         raise ConfigError(f"{pdir}: not a policy folder (no manifest.json)")
     r = adopt_expert(args.env, run_dir, pdir, step=args.step)
+    if r["unchanged"]:
+        print(f"{args.env}: {run_dir.name} step {r['pick']['step']:,} is the expert policy already "
+              f"({r['return_mean']:.0f} over 10 deterministic episodes); nothing changed")
+        return 0
     print(f"{args.env}: expert policy = {run_dir.name} step {r['pick']['step']:,}, {r['return_mean']:.0f} over 10 "
           f"deterministic episodes ({', '.join(f'step {st:,}: {ret:.0f}' for st, ret in r['scored'])})")
     print(f"  written: {pdir / 'expert.pt'} and {pdir / 'manifest.json'} (the replaced expert is kept in its "
-          f"expert_history; the env's own references are unchanged)")
+          f"expert_history; the env's own reference returns keep their values, and references.json says whose "
+          f"they are)")
     for a in r["aside"]:
         print(f"  moved aside: {a}")
+    if r["replicas_from"] is None or r["replicas_from"].resolve() != pdir.resolve():
+        print(f"  the cached {args.env} replicas are made from {r['replicas_from']}, not from {pdir}: left alone")
     print(f"  next: bench data digests --env {args.env} --write  (regenerates the expert and medium-expert "
           f"replicas, records their digests, and shows the other kinds' digests unchanged)")
     return 0
@@ -72,6 +78,8 @@ def add_expert(dsub) -> None:
     dx.add_argument("--dir", help="training folder (default datasets/policies/<env>/expert-run-seed<seed>)")
     dx.add_argument("--checkpoint-every", type=int, default=10_000,
                     help="evaluate (5 episodes) and save the resumable state every N steps (default 10,000)")
+    dx.add_argument("--start-steps", type=int, default=5_000,
+                    help="uniform-random steps before the policy acts (default 5,000, as the shipped runs)")
     dx.add_argument("--adopt", action="store_true", help="make the run's better kept actor (10 deterministic "
                     "episodes) the env's expert policy, instead of training")
     dx.add_argument("--step", type=int, help="with --adopt: the kept checkpoint at this step instead")

@@ -3,9 +3,10 @@ SAC, 2x256 tanh-Gaussian, lr 3e-4, batch 256, tau 5e-3, automatic entropy), on t
 SAC backbone (``algorithms/sac.toml`` holds exactly those settings).
 
 One environment step, then one gradient step, after ``start_steps`` uniform-random steps. Every
-``checkpoint_every`` steps the actor is saved (a few hundred kB) and evaluated; the full state
-(networks, optimiser, replay buffer, env RNG position) is saved too, so an interrupted run
-resumes where it stopped.
+``checkpoint_every`` steps the actor is saved (a few hundred kB) and evaluated, and the training
+state is saved: networks, optimisers, random streams and counters, and the actions taken, from
+which the replay buffer is re-simulated (:func:`train_behavior`). An interrupted run resumes
+exactly where it stopped.
 """
 
 from __future__ import annotations
@@ -110,8 +111,23 @@ def train_behavior(env_id: str, out_dir: Path, steps: int, seed: int = 0, start_
         return [e for e in log if e["step"] <= steps]
     step, episode, ep_len, chunks = 0, 0, 0, []
     obs = None
-    if (out_dir / STATE_DIR / "state.pt").exists():
-        st = load_state(out_dir, env_id, seed, steps)
+    state_path = out_dir / STATE_DIR / "state.pt"
+    if not state_path.exists() and not (out_dir / "train_state.pt").exists() and (
+            log or any((out_dir / STATE_DIR).glob("actions_*.npz"))):
+        raise DatasetError(f"{state_path}: missing, but {out_dir} holds a training ({len(log)} checkpoints in "
+                           f"{log_path.name}): restore it (e.g. git checkout -- {state_path}) or train in another "
+                           f"folder. Starting again from step 0 would overwrite its kept actors and chunks")
+    if state_path.exists():
+        st = load_state(out_dir, env_id, seed)
+        if st.get("checkpoint_every", checkpoint_every) != checkpoint_every:
+            raise DatasetError(f"{state_path}: trained with a checkpoint every {st['checkpoint_every']:,} steps, not "
+                               f"{checkpoint_every:,}: give --checkpoint-every {st['checkpoint_every']}")
+        start_steps = st.get("start_steps", start_steps)  # as the run began, however far it now goes
+        if st.get("checkpoint") and (not log or log[-1]["step"] < st["step"]):
+            log.append(st["checkpoint"])  # stopped between the state and the log: the state's entry
+            atomic_write_json(log_path, log, indent=1)
+        if st["step"] >= steps:
+            return [e for e in log if e["step"] <= steps]
         agent.load_full_state(st["agent"])
         step, episode, chunks = st["step"], st["episode"], list(st["chunks"])
         obs, ep_len = _resimulate(env, seed, out_dir, chunks, replay, st, progress)
@@ -152,10 +168,13 @@ def train_behavior(env_id: str, out_dir: Path, steps: int, seed: int = 0, start_
                 ev = evaluate(agent.act, env_id, eval_episodes, seed=20_000)
                 path = out_dir / f"policy_{step:08d}.pt"
                 save_actor(agent, path, env_id, step, ev, seed)
-                log.append({"step": step, "return_mean": ev["return_mean"], "return_std": ev["return_std"],
-                            "path": path.name, "wall_s": round(time.perf_counter() - t0, 1), **made})
+                entry = {"step": step, "return_mean": ev["return_mean"], "return_std": ev["return_std"],
+                         "path": path.name, "wall_s": round(time.perf_counter() - t0, 1), **made}
+                # the state first: a stop before the log is written leaves the state's own entry
+                _save_state(out_dir, agent, replay, step, episode, ep_len, rng, chunks, env_id, seed,
+                            {"start_steps": start_steps, "checkpoint_every": checkpoint_every, "checkpoint": entry})
+                log.append(entry)
                 atomic_write_json(log_path, log, indent=1)
-                _save_state(out_dir, agent, replay, step, episode, ep_len, rng, chunks, env_id, seed)
                 if keep_policies == "best":
                     _prune_policies(out_dir, log)
                 bar.update(task, ret=f"return {ev['return_mean']:.0f}")
@@ -194,7 +213,7 @@ def _env_step(env, obs, act, logp, replay: Replay, seed: int, episode: int, ep_l
 
 
 def _save_state(out_dir: Path, agent, replay: Replay, step: int, episode: int, ep_len: int, rng,
-                chunks: list[dict], env_id: str, seed: int) -> None:
+                chunks: list[dict], env_id: str, seed: int, extra: dict) -> None:
     """The actions since the last saved stretch as a new chunk, then ``state.pt`` naming every
     chunk with its sha256 (written last: a chunk without a state naming it is ignored)."""
     sdir = out_dir / STATE_DIR
@@ -215,11 +234,11 @@ def _save_state(out_dir: Path, agent, replay: Replay, step: int, episode: int, e
     state = {"format": 2, "env_id": env_id, "seed": seed, "agent": agent.full_state(), "step": step,
              "episode": episode, "ep_len": ep_len, "chunks": chunks, "np_rng": rng.bit_generator.state,
              "torch_rng": torch.get_rng_state(), "observations_sha256": _digest(d["observations"][:step]),
-             "rewards_sha256": _digest(d["rewards"][:step]), "machine": stack.cpu_label()}
+             "rewards_sha256": _digest(d["rewards"][:step]), "machine": stack.cpu_label(), **extra}
     atomic_torch_save(state, sdir / "state.pt")
 
 
-def load_state(out_dir: Path, env_id: str, seed: int, steps: int | None = None) -> dict:
+def load_state(out_dir: Path, env_id: str, seed: int) -> dict:
     """``out_dir/state/state.pt``, checked: the env and seed it was made with, and every chunk of
     actions it names present, contiguous and unchanged. A DatasetError names what is wrong."""
     sdir = out_dir / STATE_DIR
@@ -230,8 +249,6 @@ def load_state(out_dir: Path, env_id: str, seed: int, steps: int | None = None) 
     if st["env_id"] != env_id or st["seed"] != seed:
         raise DatasetError(f"{where}: a training state of {st['env_id']} seed {st['seed']}, not of {env_id} seed "
                            f"{seed}: give the matching --env and --seed, or another folder")
-    if steps is not None and st["step"] > steps:
-        raise DatasetError(f"{where}: trained {st['step']:,} steps already, more than the {steps:,} asked for")
     at = 0
     for c in st["chunks"]:
         path = sdir / c["file"]

@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 import torch
 
+from offline_rl_bench.data.dataset import file_sha256
 from offline_rl_bench.data.registry import get_task, replica_targets
 from offline_rl_bench.envs import make_env
 from offline_rl_bench.errors import ConfigError
@@ -22,7 +23,7 @@ from offline_rl_bench.eval import evaluate
 from offline_rl_bench.fsutil import atomic_write_json
 from offline_rl_bench.replicas.behavior import load_actor, load_replay, train_behavior
 from offline_rl_bench.replicas.generate import D4RL_SIZE, card_paths, make_kind, move_with_cards, pack_replay
-from offline_rl_bench.replicas.policies import SHIPPED_FILES, made_dir, read_manifest, shipped_dir
+from offline_rl_bench.replicas.policies import SHIPPED_FILES, made_dir, policy_dir, read_manifest, shipped_dir
 
 #: Budgets. `d4rl` is D4RL's (1M SAC steps, 1M transitions per dataset); `small` finishes on a
 #: 2-core CPU in well under an hour and reaches a medium-level policy, not an expert.
@@ -210,32 +211,43 @@ def expert_run_dir(family: str, seed: int) -> Path:
 
 def train_expert(family: str, env_id: str, train_steps: int, seed: int, out_dir: Path,
                  checkpoint_every: int = 10_000, device: str = "cpu", progress: bool = True,
-                 command: str = "") -> dict:
+                 command: str = "", start_steps: int = 5_000) -> dict:
     """Train (or resume) a separate behaviour SAC for the env's expert policy, D4RL's "trained to
     completion", keeping only the best and the latest actors. The medium and medium-replay
     replicas come from the shipped seed-0 run and are not touched. Returns a summary against the
     env's targets (``datasets/tasks.toml``)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if seed < 0 or train_steps < 1 or checkpoint_every < 1 or start_steps < 0:
+        raise ConfigError("--seed and --start-steps must be 0 or more, --train-steps and --checkpoint-every positive")
+    if train_steps % checkpoint_every:
+        raise ConfigError(f"--train-steps {train_steps:,} is not a multiple of --checkpoint-every {checkpoint_every:,}: "
+                          f"a run that stops there would add a checkpoint off the grid of the others")
     info = out_dir / "run.json"
-    start_steps = min(5_000, train_steps // 4)
+    log_path = out_dir / "checkpoints.json"
+    done = json.loads(log_path.read_text())[-1]["step"] if log_path.exists() and json.loads(log_path.read_text()) \
+        else 0
+    if done > train_steps:
+        raise ConfigError(f"{out_dir}: trained to step {done:,} already; give --train-steps {done:,} or more (a run "
+                          f"goes on, it is never cut back)")
+    out_dir.mkdir(parents=True, exist_ok=True)
     if not info.exists():
         atomic_write_json(info, {
             "env": family, "env_id": env_id, "seed": seed, "checkpoint_every": checkpoint_every,
             "start_steps": start_steps,
             "purpose": "a separate behaviour SAC for the expert policy (D4RL: a policy trained to completion); "
                        "the medium and medium-replay replicas come from the shipped seed-0 run",
-            "settings": "algorithms/sac.toml (D4RL's behaviour SAC: 2x256, lr 3e-4, batch 256, tau 5e-3, automatic "
-                        "entropy), 5k uniform start steps, one update per env step",
+            "settings": f"algorithms/sac.toml (D4RL's behaviour SAC: 2x256, lr 3e-4, batch 256, tau 5e-3, automatic "
+                        f"entropy), {start_steps:,} uniform start steps, one update per env step",
             "command": command,
             "versions": {"gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__, "torch": torch.__version__}},
             indent=2)
     else:
         old = json.loads(info.read_text())
-        if (old.get("env_id"), old.get("seed"), old.get("checkpoint_every")) != (env_id, seed, checkpoint_every):
-            raise ConfigError(f"{info}: this folder trains {old.get('env_id')} seed {old.get('seed')} with "
-                              f"checkpoints every {old.get('checkpoint_every')}; it cannot go on as {env_id} seed "
-                              f"{seed} every {checkpoint_every} (give another --dir)")
-        start_steps = old.get("start_steps", start_steps)  # as the run began, however far it now goes
+        mine = (env_id, seed, checkpoint_every, start_steps)
+        if (old.get("env_id"), old.get("seed"), old.get("checkpoint_every"), old.get("start_steps")) != mine:
+            raise ConfigError(f"{info}: this folder trains {old.get('env_id')} seed {old.get('seed')} with a "
+                              f"checkpoint every {old.get('checkpoint_every')} steps after {old.get('start_steps')} "
+                              f"uniform start steps; it cannot go on as {env_id} seed {seed}, every "
+                              f"{checkpoint_every}, after {start_steps} (give those, or another --dir)")
     log = train_behavior(env_id, out_dir, train_steps, seed=seed, checkpoint_every=checkpoint_every,
                          start_steps=start_steps, device=device, progress=progress,
                          keep_policies="best")
@@ -256,6 +268,8 @@ def adopt_expert(family: str, run_dir: Path, pdir: Path, step: int | None = None
     normaliser. The cached expert and medium-expert replicas are moved aside; ``bench data digests
     --env <env> --write`` then regenerates them and records their digests. Returns the pick."""
     man = read_manifest(pdir)
+    if man.get("env") != family:
+        raise ConfigError(f"{pdir}: the policy folder of {man.get('env')}, not of {family}")
     run = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else None
     if run is None or not (run_dir / "checkpoints.json").exists():
         raise ConfigError(f"{run_dir}: not a `bench data expert` folder (run.json and checkpoints.json)")
@@ -276,6 +290,9 @@ def adopt_expert(family: str, run_dir: Path, pdir: Path, step: int | None = None
         ev = evaluate(agent.act, man["env_id"], episodes)
         scored.append((ev["return_mean"], e["step"], e, ev))
     ret, _, pick, ev = max(scored, key=lambda x: (x[0], x[1]))
+    if man["expert"].get("run") == run_dir.name and man["expert"]["step"] == pick["step"]:
+        return {"pick": pick, "return_mean": ret, "scored": [(st, r) for r, st, _, _ in scored], "aside": [],
+                "unchanged": True}
     others = "; ".join(f"step {st:,}: {r:.0f}" for r, st, _, _ in scored if st != pick["step"])
     rule = (f"a separate behaviour SAC ({run_dir.name}: seed {run['seed']}, {log[-1]['step']:,} steps), its checkpoint "
             f"at step {pick['step']:,}: the better of its kept actors over {episodes} deterministic episodes "
@@ -296,11 +313,12 @@ def adopt_expert(family: str, run_dir: Path, pdir: Path, step: int | None = None
     man.get("replicas", {}).pop("medium-expert", None)
     atomic_write_json(pdir / "manifest.json", man, indent=2)
     aside = []
+    made_from = policy_dir(family)
     for kind in ("expert", "medium-expert"):
         path = get_task(f"{family}-{kind}-replica").path
-        if path.exists():
-            to = path.with_name(path.name.removesuffix(".hdf5") + ".replaced-expert.hdf5")
+        if path.exists() and made_from is not None and made_from.resolve() == pdir.resolve():
+            to = path.with_name(path.name.removesuffix(".hdf5") + f".replaced-{file_sha256(path)[:8]}.hdf5")
             move_with_cards(path, to)
             aside.append(str(to))
     return {"pick": pick, "return_mean": ret, "scored": [(st, r) for r, st, _, _ in scored], "aside": aside,
-            "rule": rule}
+            "rule": rule, "unchanged": False, "replicas_from": made_from}
