@@ -350,7 +350,10 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
         ax.grid(axis="x", alpha=0.3)
     fig.suptitle("Aggregates over all tasks and seeds, 95% stratified-bootstrap CIs" + (f" ({label})" if label else ""),
                  fontsize=11)
-    fig.tight_layout()
+    # A fixed layout, not tight_layout: its axes came out a pixel apart between two checkouts of the
+    # same records (a committed figure must rebuild pixel for pixel wherever the repository lies).
+    height = 0.5 * len(algos) + 1.8
+    fig.subplots_adjust(left=0.07, right=0.99, wspace=0.45, top=1 - 0.75 / height, bottom=0.6 / height)
     _save(fig, path_bars)
     plt.close(fig)
     allv = np.concatenate([np.concatenate(list(v.values())) for v in per_algo.values()])
