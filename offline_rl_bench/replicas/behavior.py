@@ -174,9 +174,9 @@ def train_behavior(env_id: str, out_dir: Path, steps: int, seed: int = 0, start_
                 _save_state(out_dir, agent, replay, step, episode, ep_len, rng, chunks, env_id, seed,
                             {"start_steps": start_steps, "checkpoint_every": checkpoint_every, "checkpoint": entry})
                 log.append(entry)
-                atomic_write_json(log_path, log, indent=1)
                 if keep_policies == "best":
                     _prune_policies(out_dir, log)
+                atomic_write_json(log_path, log, indent=1)
                 bar.update(task, ret=f"return {ev['return_mean']:.0f}")
             if step % 200 == 0:
                 bar.update(task, completed=step)
@@ -188,8 +188,6 @@ def float32_sha256(x: np.ndarray) -> str:
     """sha256 of an array's float32 bytes: the digest a re-simulated replay is checked against."""
     return hashlib.sha256(np.ascontiguousarray(x, dtype=np.float32).tobytes()).hexdigest()
 
-
-_digest = float32_sha256
 
 #: Where :func:`train_behavior` keeps its resumable state, inside the training folder.
 STATE_DIR = "state"
@@ -233,8 +231,8 @@ def _save_state(out_dir: Path, agent, replay: Replay, step: int, episode: int, e
     d = replay.data
     state = {"format": 2, "env_id": env_id, "seed": seed, "agent": agent.full_state(), "step": step,
              "episode": episode, "ep_len": ep_len, "chunks": chunks, "np_rng": rng.bit_generator.state,
-             "torch_rng": torch.get_rng_state(), "observations_sha256": _digest(d["observations"][:step]),
-             "rewards_sha256": _digest(d["rewards"][:step]), "machine": stack.cpu_label(), **extra}
+             "torch_rng": torch.get_rng_state(), "observations_sha256": float32_sha256(d["observations"][:step]),
+             "rewards_sha256": float32_sha256(d["rewards"][:step]), "machine": stack.cpu_label(), **extra}
     atomic_torch_save(state, sdir / "state.pt")
 
 
@@ -267,14 +265,20 @@ def load_state(out_dir: Path, env_id: str, seed: int) -> dict:
     return st
 
 
-def _read_chunk(path: Path) -> tuple[np.ndarray, np.ndarray]:
+def load_npz(path: Path, what: str, need: set[str], fix: str = "") -> dict[str, np.ndarray]:
+    """An ``.npz`` of plain arrays, read whole, or a DatasetError naming it: a cut or damaged file,
+    one holding objects (never unpickled), or one missing a field of ``need``. ``fix``: what to do,
+    appended to the message of an unreadable file."""
     import zipfile
 
     try:
         with np.load(path, allow_pickle=False) as f:
-            return f["actions"], f["action_log_probs"]
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        raise DatasetError(f"{path}: cannot be read as a chunk of actions ({type(e).__name__}: {e})") from None
+            arrays = {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise DatasetError(f"{path}: cannot be read as {what} ({type(e).__name__}: {e}){fix}") from None
+    if need - set(arrays):
+        raise DatasetError(f"{path}: {what} lacks {', '.join(sorted(need - set(arrays)))}")
+    return arrays
 
 
 def _resimulate(env, seed: int, out_dir: Path, chunks: list[dict], replay: Replay, st: dict, progress: bool):
@@ -287,15 +291,16 @@ def _resimulate(env, seed: int, out_dir: Path, chunks: list[dict], replay: Repla
     with progress_bar(progress) as bar:
         task = bar.add_task(f"re-simulating the replay ({st['step']:,} steps)", total=st["step"])
         for c in chunks:
-            acts, logps = _read_chunk(sdir / c["file"])
+            chunk = load_npz(sdir / c["file"], "a chunk of actions", {"actions", "action_log_probs"})
+            acts, logps = chunk["actions"], chunk["action_log_probs"]
             if len(acts) != c["end"] - c["start"]:
                 raise DatasetError(f"{sdir / c['file']}: {len(acts):,} actions, not {c['end'] - c['start']:,}")
             for act, logp in zip(acts, logps, strict=True):
                 obs, episode, ep_len = _env_step(env, obs, act, float(logp), replay, seed, episode, ep_len)
             bar.update(task, completed=c["end"])
     d, n = replay.data, replay.size
-    if (episode, ep_len) != (st["episode"], st["ep_len"]) or _digest(d["observations"][:n]) != \
-            st["observations_sha256"] or _digest(d["rewards"][:n]) != st["rewards_sha256"]:
+    if (episode, ep_len) != (st["episode"], st["ep_len"]) or float32_sha256(d["observations"][:n]) != \
+            st["observations_sha256"] or float32_sha256(d["rewards"][:n]) != st["rewards_sha256"]:
         raise DatasetError(f"{sdir / 'state.pt'}: re-simulating its actions does not give the saved replay (MuJoCo "
                            f"{mujoco.__version__}, gymnasium {gymnasium.__version__}; the state was made on "
                            f"{st.get('machine', 'an unrecorded machine')}): resuming would train on other data")
@@ -319,14 +324,14 @@ def load_replay(out_dir: Path, env_id: str, seed: int, progress: bool = True) ->
 
 
 def _prune_policies(out_dir: Path, log: list[dict]) -> None:
-    """Keep the actors of the best-returning checkpoint and of the latest; mark the others dropped."""
+    """Keep the actors of the best-returning checkpoint and of the latest; mark the others dropped
+    in ``log`` (which the caller then writes)."""
     best = max(log, key=lambda e: (e["return_mean"], e["step"]))
     for e in log:
         if e is best or e is log[-1] or e.get("dropped"):
             continue
         (out_dir / e["path"]).unlink(missing_ok=True)
         e["dropped"] = True
-    atomic_write_json(out_dir / "checkpoints.json", log, indent=1)
 
 
 def save_actor(agent: SACAgent, path: Path, env_id: str, step: int, ev: dict, seed: int) -> None:

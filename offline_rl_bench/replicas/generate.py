@@ -35,8 +35,7 @@ from offline_rl_bench.envs import make_env, make_vec_env
 from offline_rl_bench.errors import DatasetError
 from offline_rl_bench.eval import evaluate
 from offline_rl_bench.progress import progress_bar
-from offline_rl_bench.replicas.behavior import float32_sha256 as _digest
-from offline_rl_bench.replicas.behavior import load_actor
+from offline_rl_bench.replicas.behavior import float32_sha256, load_actor, load_npz
 from offline_rl_bench.replicas.policies import policy_dir, read_manifest
 
 #: D4RL's dataset size: 1M transitions.
@@ -247,8 +246,8 @@ def pack_replay(arrays: dict, env_seed: int) -> dict[str, np.ndarray]:
             "action_log_probs": np.asarray(arrays["infos/action_log_probs"], np.float32),
             "episode_lengths": lengths.astype(np.int64), "episode_ends": kind,
             "episode_seeds": (env_seed + np.arange(len(lengths))).astype(np.int64),
-            "observations_sha256": np.array(_digest(arrays["observations"])),
-            "rewards_sha256": np.array(_digest(arrays["rewards"]))}
+            "observations_sha256": np.array(float32_sha256(arrays["observations"])),
+            "rewards_sha256": np.array(float32_sha256(arrays["rewards"]))}
 
 
 def unpack_replay(env_id: str, pack, source: str = "<pack>", progress: bool = True,
@@ -300,7 +299,7 @@ def unpack_replay(env_id: str, pack, source: str = "<pack>", progress: bool = Tr
               "infos/qpos": np.asarray(out["qpos"], np.float32), "infos/qvel": np.asarray(out["qvel"], np.float32),
               "infos/action_log_probs": np.asarray(pack["action_log_probs"], np.float32)}
     for key, dkey in (("observations", "observations_sha256"), ("rewards", "rewards_sha256")):
-        if episodes is None and _digest(arrays[key]) != str(pack[dkey]):
+        if episodes is None and float32_sha256(arrays[key]) != str(pack[dkey]):
             diffs = stack.differences()
             fix = (f"The installed stack is not the pinned one ({stack.describe(diffs)}); install it from the "
                    f"repository root: {stack.FIX}" if diffs else
@@ -467,19 +466,9 @@ def prefix_arrays(env_id: str, kind: str, pdir: Path, man: dict | None = None) -
 def load_pack(path: Path) -> dict:
     """A shipped ``medium_replay.npz``, read whole, or a DatasetError naming it (a cut or damaged
     file, one holding objects, which are never unpickled, or one missing a field)."""
-    import zipfile
-
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            pack = {k: f[k] for k in f.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise DatasetError(f"{path}: cannot be read as a packed replay ({type(e).__name__}: {e}); restore it from "
-                           f"the repository (git checkout -- {path.name})") from None
     need = {"actions", "action_log_probs", "episode_lengths", "episode_ends", "episode_seeds",
             "observations_sha256", "rewards_sha256"}
-    if need - set(pack):
-        raise DatasetError(f"{path}: a packed replay lacks {', '.join(sorted(need - set(pack)))}")
-    return pack
+    return load_npz(path, "a packed replay", need, fix=f"; restore it from the repository (git checkout -- {path.name})")
 
 
 def verify_replica(path: Path, man: dict, kind: str, pdir: Path) -> bool | None:

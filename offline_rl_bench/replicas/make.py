@@ -90,6 +90,18 @@ def measure_references(env_id: str, expert_path: Path, episodes: int = 10) -> di
             "note": "random: uniform actions; expert: the expert policy, deterministic; fixed eval seeds"}
 
 
+def behaviour_settings(start_steps: int) -> str:
+    """How the behaviour SAC was trained, as its manifest and run.json say it."""
+    start = f"{start_steps // 1000}k" if start_steps and start_steps % 1000 == 0 else f"{start_steps:,}"
+    return (f"algorithms/sac.toml (D4RL's behaviour SAC: 2x256, lr 3e-4, batch 256, tau 5e-3, automatic entropy), "
+            f"{start} uniform start steps, one update per env step")
+
+
+def _versions() -> dict[str, str]:
+    """The versions that decide a behaviour training's and its replicas' numbers."""
+    return {"gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__, "torch": torch.__version__}
+
+
 def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_every: int, seed: int = 0,
              out_dir: Path | None = None, device: str = "cpu", progress: bool = True,
              dataset_path=None, expert_step: int | None = None, medium_step: int | None = None,
@@ -97,8 +109,9 @@ def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_e
     """Train (or resume) the behaviour SAC, write the policy folder, then the five replicas.
     ``dataset_path(kind) -> Path`` says where each file goes."""
     bdir = out_dir or made_dir(family, seed)
+    start_steps = min(5_000, train_steps // 4)
     log = train_behavior(env_id, bdir, train_steps, seed=seed, checkpoint_every=checkpoint_every,
-                         start_steps=min(5_000, train_steps // 4), device=device, progress=progress)
+                         start_steps=start_steps, device=device, progress=progress)
     targets = replica_targets(family)
     expert, expert_rule = pick_expert(log, expert_step)
     medium, medium_rule = pick_medium(log, targets, expert, medium_step)
@@ -116,8 +129,7 @@ def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_e
     manifest = {
         "env": family, "env_id": env_id, "size": size,
         "behavior": {"seed": seed, "train_steps": log[-1]["step"], "checkpoint_every": checkpoint_every,
-                     "settings": "algorithms/sac.toml (D4RL's behaviour SAC: 2x256, lr 3e-4, batch 256, tau 5e-3, "
-                                 "automatic entropy), 5k uniform start steps, one update per env step",
+                     "settings": behaviour_settings(start_steps),
                      "wall_s": log[-1].get("wall_s"), "command": command,
                      "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, device {device}"},
         "medium": {"step": medium["step"], "return_mean": medium["return_mean"], "rule": medium_rule},
@@ -126,7 +138,7 @@ def make_all(family: str, env_id: str, train_steps: int, size: int, checkpoint_e
         "medium_replay": {"file": "medium_replay.npz", "transitions": int(n),
                           "episodes": int(len(pack["episode_lengths"]))},
         "references": refs, "targets": targets,
-        "versions": {"gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__, "torch": torch.__version__},
+        "versions": _versions(),
     }
     atomic_write_json(bdir / "manifest.json", manifest, indent=2)
     paths = {k: Path(dataset_path(k)) for k in KINDS}
@@ -223,8 +235,8 @@ def train_expert(family: str, env_id: str, train_steps: int, seed: int, out_dir:
                           f"a run that stops there would add a checkpoint off the grid of the others")
     info = out_dir / "run.json"
     log_path = out_dir / "checkpoints.json"
-    done = json.loads(log_path.read_text())[-1]["step"] if log_path.exists() and json.loads(log_path.read_text()) \
-        else 0
+    trained = json.loads(log_path.read_text()) if log_path.exists() else []
+    done = trained[-1]["step"] if trained else 0
     if done > train_steps:
         raise ConfigError(f"{out_dir}: trained to step {done:,} already; give --train-steps {done:,} or more (a run "
                           f"goes on, it is never cut back)")
@@ -235,10 +247,7 @@ def train_expert(family: str, env_id: str, train_steps: int, seed: int, out_dir:
             "start_steps": start_steps,
             "purpose": "a separate behaviour SAC for the expert policy (D4RL: a policy trained to completion); "
                        "the medium and medium-replay replicas come from the shipped seed-0 run",
-            "settings": f"algorithms/sac.toml (D4RL's behaviour SAC: 2x256, lr 3e-4, batch 256, tau 5e-3, automatic "
-                        f"entropy), {start_steps:,} uniform start steps, one update per env step",
-            "command": command,
-            "versions": {"gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__, "torch": torch.__version__}},
+            "settings": behaviour_settings(start_steps), "command": command, "versions": _versions()},
             indent=2)
     else:
         old = json.loads(info.read_text())
@@ -290,9 +299,10 @@ def adopt_expert(family: str, run_dir: Path, pdir: Path, step: int | None = None
         ev = evaluate(agent.act, man["env_id"], episodes)
         scored.append((ev["return_mean"], e["step"], e, ev))
     ret, _, pick, ev = max(scored, key=lambda x: (x[0], x[1]))
-    if man["expert"].get("run") == run_dir.name and man["expert"]["step"] == pick["step"]:
-        return {"pick": pick, "return_mean": ret, "scored": [(st, r) for r, st, _, _ in scored], "aside": [],
-                "unchanged": True}
+    result = {"pick": pick, "return_mean": ret, "scored": [(st, r) for r, st, _, _ in scored], "aside": [],
+              "unchanged": man["expert"].get("run") == run_dir.name and man["expert"]["step"] == pick["step"]}
+    if result["unchanged"]:
+        return result
     others = "; ".join(f"step {st:,}: {r:.0f}" for r, st, _, _ in scored if st != pick["step"])
     rule = (f"a separate behaviour SAC ({run_dir.name}: seed {run['seed']}, {log[-1]['step']:,} steps), its checkpoint "
             f"at step {pick['step']:,}: the better of its kept actors over {episodes} deterministic episodes "
@@ -312,13 +322,11 @@ def adopt_expert(family: str, run_dir: Path, pdir: Path, step: int | None = None
     man.get("replicas", {}).pop("expert", None)
     man.get("replicas", {}).pop("medium-expert", None)
     atomic_write_json(pdir / "manifest.json", man, indent=2)
-    aside = []
     made_from = policy_dir(family)
     for kind in ("expert", "medium-expert"):
         path = get_task(f"{family}-{kind}-replica").path
         if path.exists() and made_from is not None and made_from.resolve() == pdir.resolve():
             to = path.with_name(path.name.removesuffix(".hdf5") + f".replaced-{file_sha256(path)[:8]}.hdf5")
             move_with_cards(path, to)
-            aside.append(str(to))
-    return {"pick": pick, "return_mean": ret, "scored": [(st, r) for r, st, _, _ in scored], "aside": aside,
-            "rule": rule, "unchanged": False, "replicas_from": made_from}
+            result["aside"].append(str(to))
+    return {**result, "rule": rule, "replicas_from": made_from}

@@ -338,7 +338,8 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
     plt = _plt()
     algos = sorted(per_algo, key=_algo_key)
     res = {a: {name: stats.stratified_bootstrap_ci(fn, per_algo[a]) for name, fn in AGGREGATES} for a in algos}
-    fig, axes = plt.subplots(1, len(AGGREGATES), figsize=(16, 0.5 * len(algos) + 1.8), squeeze=False)
+    height = 0.5 * len(algos) + 1.8
+    fig, axes = plt.subplots(1, len(AGGREGATES), figsize=(16, height), squeeze=False)
     for ax, (name, _) in zip(axes[0], AGGREGATES, strict=True):
         for i, a in enumerate(algos):
             p, lo, hi = res[a][name]
@@ -352,7 +353,6 @@ def aggregates(per_algo: dict[str, dict[str, np.ndarray]], path_bars: Path, path
                  fontsize=11)
     # A fixed layout, not tight_layout: its axes came out a pixel apart between two checkouts of the
     # same records (a committed figure must rebuild pixel for pixel wherever the repository lies).
-    height = 0.5 * len(algos) + 1.8
     fig.subplots_adjust(left=0.07, right=0.99, wspace=0.45, top=1 - 0.75 / height, bottom=0.6 / height)
     _save(fig, path_bars)
     plt.close(fig)
